@@ -1,0 +1,4 @@
+"""``python -m coatjax``: the command line (see ``coatjax.cli``)."""
+from coatjax.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,50 @@
+"""Input checks shared by the public entry points.
+
+Each check raises a ValueError that names the parameter and the range it must lie in, at the
+call, before anything reaches JAX. Traced values (inside ``jax.grad``/``jit``) cannot be checked
+on the host and are let through untouched, so validation never breaks tracing.
+"""
+from __future__ import annotations
+
+import math
+
+import jax
+import numpy as np
+
+
+def _concrete(value):
+    """The value as a NumPy array, or None if it is traced."""
+    if isinstance(value, jax.core.Tracer):
+        return None
+    try:
+        return np.asarray(value, dtype=float)
+    except (TypeError, ValueError):  # placeholders that JAX puts in a PyTree while transforming it
+        return None
+
+
+def positive(name: str, value, *, upper: float = math.inf, inclusive_upper: bool = True):
+    """Check ``0 < value <= upper`` (finite) for a scalar or array."""
+    v = _concrete(value)
+    if v is None:
+        return value
+    bad = ~np.isfinite(v) | (v <= 0) | ((v > upper) if inclusive_upper else (v >= upper))
+    if np.any(bad):
+        bracket = "]" if inclusive_upper else ")"
+        raise ValueError(f"{name} must be a finite number in (0, {upper:g}{bracket}, got {value!r}")
+    return value
+
+
+def in_range(name: str, value, low: float, high: float):
+    """Check ``low <= value <= high`` (finite) for a scalar or array."""
+    v = _concrete(value)
+    if v is None:
+        return value
+    if np.any(~np.isfinite(v) | (v < low) | (v > high)):
+        raise ValueError(f"{name} must be a finite number in [{low:g}, {high:g}], got {value!r}")
+    return value
+
+
+def choice(name: str, value, allowed):
+    if value not in allowed:
+        raise ValueError(f"{name} must be one of {sorted(allowed)!r}, got {value!r}")
+    return value

@@ -1,0 +1,147 @@
+"""Binder bridges between pigment particles: detection, strain, eq. (1), and contact repulsion.
+
+All forces are central and act along the line of centres. The sign convention is that a
+positive ``bond_force`` pulls the two particles together (tension). Units: lengths in the
+packing's unit, stresses (``A``) in MPa, so forces are in MPa * length^2.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax_md import partition, space
+
+STRAIN_DEFINITIONS = ("gap", "literal")
+
+
+@dataclasses.dataclass(frozen=True)
+class BondTable:
+    """Bonded pairs found once at set-up (fixed topology).
+
+    Attributes:
+      i, j: (M,) int particle indices with ``i < j``.
+      h0: (M,) initial surface gap ``|x_i - x_j| - r_i - r_j`` (length).
+    """
+
+    i: np.ndarray
+    j: np.ndarray
+    h0: np.ndarray
+
+    @property
+    def count(self) -> int:
+        return int(self.i.shape[0])
+
+
+def pairs_within_gap(positions, radii, box, max_gap: float):
+    """All pairs whose surface gap is below ``max_gap``, found with a jax-md neighbour list.
+
+    Free space (no periodic images): a test sample has real ends and surfaces.
+
+    Returns ``(i, j, h)`` NumPy arrays, ``i < j``, with ``h`` the current surface gap.
+    """
+    positions = np.asarray(positions, dtype=float)
+    radii = np.asarray(radii, dtype=float)
+    n = positions.shape[0]
+    if n < 2:
+        empty = np.zeros(0, dtype=int)
+        return empty, empty, np.zeros(0)
+    displacement, _ = space.free()
+    cutoff = 2.0 * float(radii.max()) + float(max_gap)
+    # The cell list needs a box that covers every centre: shift the (possibly deformed) sample
+    # to the origin and pad it, so nothing wraps around.
+    origin = np.minimum(positions.min(axis=0), 0.0)
+    cell_box = np.maximum(np.asarray(box, dtype=float), positions.max(axis=0)) - origin + cutoff
+    shifted = jnp.asarray(positions - origin)
+    neighbor_fn = partition.neighbor_list(
+        displacement, jnp.asarray(cell_box), cutoff, format=partition.OrderedSparse, capacity_multiplier=1.5
+    )
+    nbrs = neighbor_fn.allocate(shifted)
+    # Capacity is fixed at allocation; overflow can only be detected on the host.
+    if bool(nbrs.did_buffer_overflow):
+        nbrs = neighbor_fn.allocate(shifted, extra_capacity=int(nbrs.idx.shape[1]))
+    i, j = (np.asarray(a) for a in nbrs.idx)
+    keep = i < n
+    i, j = i[keep], j[keep]
+    lo, hi = np.minimum(i, j), np.maximum(i, j)
+    h = np.linalg.norm(positions[hi] - positions[lo], axis=1) - radii[lo] - radii[hi]
+    sel = h < max_gap
+    order = np.lexsort((hi[sel], lo[sel]))
+    return lo[sel][order], hi[sel][order], h[sel][order]
+
+
+def find_bonds(positions, radii, box, rn: float) -> BondTable:
+    """Bonds: pairs whose initial surface gap ``h0`` is below ``rn`` times the mean radius."""
+    i, j, h0 = pairs_within_gap(positions, radii, box, rn * float(np.mean(radii)))
+    return BondTable(i=i, j=j, h0=h0)
+
+
+@jax.custom_jvp
+def _tension_potential(x):
+    """``x + expm1(-x)``, the integral of ``1 - exp(-x)``; its custom derivative ``-expm1(-x)``
+    avoids the cancellation of ``1 - exp(-x)`` at the tiny strains (1e-8) of the initial tangent."""
+    return x + jnp.expm1(-x)
+
+
+@_tension_potential.defjvp
+def _tension_potential_jvp(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    return _tension_potential(x), -jnp.expm1(-x) * dx
+
+
+def bond_force(eps, A, B, area):
+    """Eq. (1) with a bridge in compression, force in MPa * length^2 (positive pulls together).
+
+    ``F = A (1 - exp(-B eps)) area`` for ``eps >= 0`` and ``F = A B eps area`` for ``eps < 0``:
+    a compressed bridge resists with the binder's own modulus ``A*B``, so ``F`` and its slope
+    ``A B area`` are continuous at ``eps = 0``. ``area = pi Rb^2``.
+    """
+    tension = -jnp.expm1(-B * jnp.where(eps > 0, eps, 0.0))
+    return A * area * (tension + B * jnp.where(eps > 0, 0.0, eps))
+
+
+def bond_energy(eps, L0, A, B, area, C_literal=None):
+    """Energy stored in one bridge, ``U = L0 * integral_0^eps F(e) de`` (MPa * length^3).
+
+    ``L0`` is the rest length that ``eps`` is measured on (``h0`` for the gap strain), so that
+    ``dU/dh = F``. Tension: ``U = L0 A area (eps + expm1(-B eps)/B)``. Compression: ``U = L0 A B
+    area eps^2 / 2``, or with the paper's literal law ``F = C eps`` (``C_literal`` given),
+    ``U = L0 C eps^2 / 2``. Each branch sees only its own sign of ``eps`` so neither overflows.
+    """
+    # where, not maximum/minimum: at eps == 0 those split the derivative between the branches
+    # and would halve the initial tangent.
+    et, ec = jnp.where(eps > 0, eps, 0.0), jnp.where(eps > 0, 0.0, eps)
+    tension = A * area * _tension_potential(B * et) / B
+    stiffness = A * B * area if C_literal is None else C_literal
+    return L0 * (tension + 0.5 * stiffness * ec**2)
+
+
+def contact_energy(h, C, r_mean):
+    """Repulsion of overlapping surfaces (``h < 0``), bonded or not: ``F = C * (-h) / r_mean``.
+
+    ``C`` is in force units (MPa * length^2): the force at an overlap of one mean radius.
+    ``U = C h^2 / (2 r_mean)`` for ``h < 0``, zero otherwise.
+    """
+    overlap = jnp.maximum(-h, 0.0)
+    return 0.5 * C * overlap**2 / r_mean
+
+
+def safe_norm(dx):
+    """``|dx|`` along the last axis with a finite gradient at 0 (the double-where trick)."""
+    sq = jnp.sum(dx**2, axis=-1)
+    positive = sq > 0
+    return jnp.where(positive, jnp.sqrt(jnp.where(positive, sq, 1.0)), 0.0)
+
+
+def bond_strain(d, h, h0, d0, strain: str = "gap"):
+    """Local strain of a bridge.
+
+    ``"gap"`` (default): ``eps = (h - h0) / h0`` with ``h`` the current surface gap, i.e. the
+    strain of a bridge spanning the gap. ``"center"``: ``eps = (d - d0) / d0`` on the
+    centre-to-centre distance, the strain of a spring between centres (much softer: the same
+    separation change is divided by ``d0 ~ 2`` radii instead of ``h0 ~ 0.01 - 1``).
+    """
+    if strain == "gap":
+        return (h - h0) / h0
+    return (d - d0) / d0

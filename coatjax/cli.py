@@ -1,0 +1,275 @@
+"""Command line: ``coatjax tension|bending|pack|paper|example``.
+
+Examples::
+
+    coatjax example --out runs/example
+    coatjax tension --binder zhu-77 --dim 3 --size 100x10x10 --out runs/zhu77
+    coatjax bending --binder najafi-40 --dim 2 --size 300x30 --seed 1 --out runs/najafi40-bend
+    coatjax pack --dim 3 --size 100x10x10 --seed 0 --out runs/pack
+    coatjax paper --out runs/paper --seeds 0 1 2
+
+Units: stresses in MPa, strains as fractions, lengths (sizes, grips, zones) in particle radii.
+Bad input ends the command with ``coatjax: error: ...`` on stderr and exit status 2.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+PROG = "coatjax"
+EXAMPLE_BINDER = "zhu-77"
+EXAMPLE_SIZE = (60.0, 12.0)
+DEFAULT_PVC = 0.63
+
+
+class _Parser(argparse.ArgumentParser):
+    """An ArgumentParser whose errors are one line, ``coatjax: error: ...``, exit status 2."""
+
+    def error(self, message):  # noqa: D401 - argparse API
+        fail(message)
+
+
+def fail(message: str):
+    """Print ``coatjax: error: message`` (one line) to stderr and exit with status 2."""
+    message = " ".join(str(message).split())
+    print(f"{PROG}: error: {message}", file=sys.stderr)
+    raise SystemExit(2)
+
+
+# --------------------------------------------------------------------------------------------
+# Argument types
+# --------------------------------------------------------------------------------------------
+
+
+def parse_size(text: str) -> tuple:
+    """``"100x10x10"`` -> ``(100.0, 10.0, 10.0)``; box lengths in radii."""
+    parts = str(text).lower().replace("×", "x").split("x")
+    try:
+        values = tuple(float(p) for p in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"must look like 300x30 (2D) or 100x10x10 (3D), box lengths in radii; got {text!r}") from None
+    if not all(math.isfinite(v) and v > 0 for v in values):
+        raise argparse.ArgumentTypeError(f"box lengths must be finite and > 0, got {text!r}")
+    return values
+
+
+def _positive(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text!r}")
+    return value
+
+
+def _seed(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a non-negative integer, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be a non-negative integer, got {text!r}")
+    return value
+
+
+def _pvc(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
+    # The exact bounds (0.05 up to the packing's own fraction or the CPVC) are checked by pack().
+    if not (math.isfinite(value) and 0.0 < value < 1.0):
+        raise argparse.ArgumentTypeError(f"must be a volume fraction in (0, 1) such as 0.63, got {text!r}")
+    return value
+
+
+# --------------------------------------------------------------------------------------------
+# Parser
+# --------------------------------------------------------------------------------------------
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog=PROG, description="Discrete element virtual tests of pigmented coating layers "
+                     "(stresses in MPa, strains as fractions, lengths in particle radii).")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    sub.required = True
+
+    def geometry(p, pvc_default):
+        p.add_argument("--dim", type=int, choices=(2, 3), default=None,
+                       help="2 (disc monolayer) or 3 (spheres); default: the number of --size entries")
+        p.add_argument("--size", type=parse_size, required=True,
+                       help="box lengths in radii, one per dimension: AxB (2D) or AxBxC (3D), e.g. 100x10x10")
+        p.add_argument("--seed", type=_seed, default=0, help="packing seed (default 0)")
+        p.add_argument("--pvc", type=_pvc, default=pvc_default,
+                       help=f"pigment volume concentration (default {pvc_default})" if pvc_default is not None
+                       else "pigment volume concentration to thin the packing to (default: as packed)")
+        p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
+
+    for name, what in (("tension", "uniaxial tension to failure"), ("bending", "three-point bending to failure")):
+        p = sub.add_parser(name, help=what, description=f"Pack a sample and run {what}. Writes DIR/curve.csv, "
+                           "DIR/summary.json and DIR/curve.png.")
+        p.add_argument("--binder", required=True, help="Table 1 binder as SOURCE-LATEX, e.g. zhu-77 or najafi-40")
+        geometry(p, DEFAULT_PVC)
+        p.add_argument("--rn", type=_positive, default=1.0, help="bond criterion: max initial gap, mean radii (default 1)")
+        p.add_argument("--rb", type=_positive, default=1.0, help="bridge radius, mean radii (default 1)")
+        p.add_argument("--C", type=_positive, default=None, help="overlap stiffness, MPa*radius^2 (default: library's)")
+        if name == "tension":
+            p.add_argument("--grip", type=_positive, default=None, help="width of each grip, radii (default: library's, 5)")
+        else:
+            p.add_argument("--support", type=_positive, default=None,
+                           help="width of each end support, radii (default: library's, 5)")
+            p.add_argument("--zone", type=_positive, default=None,
+                           help="width of the pull-up zone, radii (default: library's, 20)")
+        p.add_argument("--solver", choices=("quasistatic", "dynamics"), default="quasistatic",
+                       help="quasistatic (default) or dynamics")
+        p.set_defaults(func=_cmd_test, test=name)
+
+    p = sub.add_parser("pack", help="make a packing and write its report",
+                       description="Pack a sample; writes DIR/packing.json (packing_report) and DIR/packing.npz.")
+    geometry(p, None)
+    p.add_argument("--rn", type=_positive, default=1.0, help="bond criterion for the report (default 1)")
+    p.set_defaults(func=_cmd_pack)
+
+    p = sub.add_parser("paper", help="reproduce the paper's study (all Table 1 binders, 2D and 3D)",
+                       description="Tension and bending of all Table 1 binders at PVC 0.63, 2D 300x30 and "
+                       "3D 100x10x10 (rn 1), plus 3D tension at rn 1.5. Writes results.csv, summary.csv, "
+                       "paper.png, timing.json. Takes hours at full size; --quick for a smoke run.")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
+    p.add_argument("--seeds", type=_seed, nargs="+", default=[0, 1, 2], help="packing seeds (default 0 1 2)")
+    p.add_argument("--quick", action="store_true", help="small samples and one seed (smoke test)")
+    p.add_argument("--binders", nargs="+", default=None, help="restrict to these binders, e.g. zhu-77 najafi-40")
+    p.add_argument("--dims", type=int, nargs="+", choices=(2, 3), default=[2, 3], help="dimensions (default 2 3)")
+    p.set_defaults(func=_cmd_paper)
+
+    p = sub.add_parser("example", help="built-in example: zhu-77, 2D 60x12, tension and bending",
+                       description="Run the built-in example end to end: Table 1 binder zhu-77 on a 2D 60x12 "
+                       "sample in tension and in bending; writes OUT/tension/ and OUT/bending/.")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
+    p.set_defaults(func=_cmd_example)
+    return parser
+
+
+# --------------------------------------------------------------------------------------------
+# Commands
+# --------------------------------------------------------------------------------------------
+
+
+def _check_size(args):
+    """The sample's dimension from --dim and --size (which must agree)."""
+    size, dim = args.size, args.dim
+    if dim is None:
+        if len(size) not in (2, 3):
+            fail(f"argument --size: give 2 (AxB, 2D) or 3 (AxBxC, 3D) box lengths, got {len(size)}: "
+                 f"{'x'.join(f'{s:g}' for s in size)}")
+        args.dim = dim = len(size)
+    if len(size) != dim:
+        fail(f"argument --size: --dim {dim} needs {dim} box lengths ({'AxB' if dim == 2 else 'AxBxC'}), "
+             f"got {len(size)}: {'x'.join(f'{s:g}' for s in size)}")
+
+
+def run_one(test, binder_spec, *, dim, size, pvc, seed, out, rn=1.0, rb=1.0, C=None, solver="quasistatic",
+            test_options=None, progress=True, stream=None):
+    """Pack, run one test, write ``out/curve.csv``, ``out/summary.json``, ``out/curve.png``; print the figures.
+
+    Raises ValueError (from the library) on bad input. Returns the ``TestResult``.
+    """
+    import coatjax
+    from coatjax import io, plots
+
+    stream = stream or sys.stdout
+    try:
+        binder = coatjax.parse_binder(binder_spec)
+    except ValueError as err:
+        raise ValueError(f"argument --binder {binder_spec!r}: {err}") from None
+    t0 = time.perf_counter()
+    packing = coatjax.pack(dim, size, pvc=pvc, seed=seed, progress=progress)
+    t_pack = time.perf_counter() - t0
+    run = coatjax.tension if test == "tension" else coatjax.bending
+    kwargs = dict(rn=rn, rb=rb, solver=solver, progress=progress)
+    if C is not None:
+        kwargs["C"] = C
+    kwargs.update({k: v for k, v in (test_options or {}).items() if v is not None})
+    result = run(packing, binder, **kwargs)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    io.write_curve_csv(result, out / "curve.csv")
+    extra = dict(binder=dict(spec=binder_spec, A=binder.A, B=binder.B, E=binder.E, stf=binder.stf),
+                 sample=dict(dim=dim, size=list(size), pvc=pvc, seed=seed, pack_time=t_pack))
+    io.write_summary_json(result, out / "summary.json", packing=packing, extra=extra)
+    plots.save_result_figure(result, out / "curve.png")
+    failed = "" if result.failed else "  (did not fail within the run)"
+    print(f"{test} {dim}D {'x'.join(f'{s:g}' for s in size)}, binder {binder_spec} "
+          f"(film E = {binder.E:g} MPa), {packing.n} particles, {result.info['bonds']} bonds", file=stream)
+    print(f"  modulus            {result.modulus:.6g} MPa", file=stream)
+    print(f"  max stress         {result.max_stress:.6g} MPa", file=stream)
+    print(f"  strain at failure  {result.strain_at_failure:.6g}{failed}", file=stream)
+    print(f"  run time           {result.run_time:.1f} s (test) + {t_pack:.1f} s (packing)", file=stream)
+    print(f"  wrote {out / 'curve.csv'}, {out / 'summary.json'}, {out / 'curve.png'}", file=stream)
+    return result
+
+
+def _cmd_test(args):
+    _check_size(args)
+    options = dict(grip=args.grip) if args.test == "tension" else dict(support=args.support, zone=args.zone)
+    run_one(args.test, args.binder, dim=args.dim, size=args.size, pvc=args.pvc, seed=args.seed, out=args.out,
+            rn=args.rn, rb=args.rb, C=args.C, solver=args.solver, test_options=options)
+    return 0
+
+
+def _cmd_pack(args):
+    import numpy as np
+
+    import coatjax
+    from coatjax import io
+
+    _check_size(args)
+    t0 = time.perf_counter()
+    packing = coatjax.pack(args.dim, args.size, pvc=args.pvc, seed=args.seed, progress=True)
+    elapsed = time.perf_counter() - t0
+    report = coatjax.packing_report(packing, rn=args.rn)
+    report.update(seed=args.seed, pvc=args.pvc, pack_time=elapsed)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    io.write_json(report, out / "packing.json")
+    np.savez(out / "packing.npz", positions=packing.positions, radii=packing.radii, box=packing.box)
+    print(json.dumps(report, indent=2))
+    print(f"wrote {out / 'packing.json'} and {out / 'packing.npz'} ({elapsed:.1f} s)")
+    return 0
+
+
+def _cmd_paper(args):
+    from coatjax import paper
+
+    seeds = tuple(dict.fromkeys(args.seeds))
+    paper.reproduce(args.out, seeds=seeds, quick=args.quick, binders=args.binders, dims=tuple(args.dims))
+    return 0
+
+
+def _cmd_example(args):
+    t0 = time.perf_counter()
+    out = Path(args.out)
+    for test in ("tension", "bending"):
+        run_one(test, EXAMPLE_BINDER, dim=2, size=EXAMPLE_SIZE, pvc=DEFAULT_PVC, seed=0, out=out / test)
+    print(f"example done in {time.perf_counter() - t0:.1f} s; see {out / 'tension' / 'curve.png'} and "
+          f"{out / 'bending' / 'curve.png'}")
+    return 0
+
+
+def main(argv=None) -> int:
+    """Entry point of the ``coatjax`` command; returns the exit status (errors raise SystemExit(2))."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except ValueError as err:  # the library names the parameter and its range
+        fail(str(err))
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())

@@ -1,0 +1,157 @@
+"""What the tension and bending tests share: input checks, scene assembly, solver, result.
+
+A test module supplies a ``Setup``: which displacement components it prescribes, how they move
+per unit load displacement ``u``, which particles sit on one-sided supports, and how ``u`` and
+the load convert to strain and stress. Everything else is here, once.
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+import warnings
+
+import numpy as np
+
+from coatjax import _validate
+from coatjax import bonds as bonds_lib
+from coatjax import scene as scene_lib
+from coatjax import summary
+from coatjax.binder import Binder
+from coatjax.result import TestResult
+from coatjax.solvers import quasistatic
+
+SOLVERS = ("quasistatic", "dynamics")
+# Default overlap stiffness C as a multiple of a bridge's tensile stiffness A B pi Rb^2.
+# (See the convergence study in README: results change by < 1 % beyond this.)
+CONTACT_FACTOR = 1e3
+
+
+@dataclasses.dataclass(frozen=True)
+class Setup:
+    """Boundary conditions of one virtual test on one packing (NumPy arrays).
+
+    Attributes:
+      prescribed: (N, dim) bool. drive: (N, dim) displacement per unit ``u``.
+      support: (N,) bool one-sided supports. strain_per_u: sample strain per unit ``u``.
+      stress_per_load: stress per unit load (MPa per MPa * length^2). geometry: JSON-able
+        description (gauge length, span, areas ...) for the result.
+    """
+
+    prescribed: np.ndarray
+    drive: np.ndarray
+    support: np.ndarray
+    strain_per_u: float
+    stress_per_load: float
+    geometry: dict
+
+
+def check_packing(packing):
+    """The packing's arrays, checked (users may pass any object with these fields)."""
+    try:
+        x = np.asarray(packing.positions, dtype=float)
+        r = np.asarray(packing.radii, dtype=float)
+        box = np.asarray(packing.box, dtype=float)
+    except AttributeError:
+        raise ValueError("packing must be a coatjax.Packing (positions, radii, box)") from None
+    if x.ndim != 2 or x.shape[1] not in (2, 3) or r.shape != (x.shape[0],) or box.shape != (x.shape[1],):
+        raise ValueError(f"packing must have positions (N, 2 or 3), radii (N,), box (dim,); got "
+                         f"{x.shape}, {r.shape}, {box.shape}")
+    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(r)) and np.all(np.isfinite(box))):
+        raise ValueError("packing positions, radii and box must be finite (no NaN or inf)")
+    if np.any(r <= 0) or np.any(box <= 0):
+        raise ValueError("packing radii and box must be > 0")
+    if np.any(x < 0) or np.any(x >= box):
+        raise ValueError("packing positions must lie inside [0, box)")
+    if x.shape[0] < 2:
+        raise ValueError("packing must hold at least 2 particles")
+    return x, r, box
+
+
+def run_test(name, make_setup, packing, binder, *, rn, rb, C, contact, compression, strain, solver,
+             solver_options, max_strain, progress, failure_drop, extra_options) -> TestResult:
+    """Check the inputs, build the scene, load it to failure and summarise."""
+    t_start = time.perf_counter()
+    x, radii, box = check_packing(packing)
+    if not isinstance(binder, Binder):
+        raise ValueError(f"binder must be a coatjax.Binder, got {type(binder).__name__}")
+    _validate.positive("rn", rn, upper=10.0)
+    _validate.positive("rb", rb, upper=2.0)
+    _validate.choice("compression", compression, scene_lib.COMPRESSION_LAWS)
+    _validate.choice("strain", strain, bonds_lib.STRAIN_DEFINITIONS)
+    _validate.choice("solver", solver, SOLVERS)
+    _validate.positive("failure_drop", failure_drop, upper=0.99)
+    if max_strain is not None:
+        _validate.positive("max_strain", max_strain, upper=10.0)
+    r_mean = float(radii.mean())
+    area = np.pi * (float(rb) * r_mean) ** 2
+    if C is None:
+        C = CONTACT_FACTOR * float(binder.A) * float(binder.B) * area
+    _validate.positive("C", C, upper=1e15)
+
+    setup = make_setup(x, radii, box)
+    structure = scene_lib.Structure(dim=x.shape[1], contact=bool(contact), compression=compression, strain=strain)
+    scene = scene_lib.build_scene(packing, binder, rn=float(rn), rb=float(rb), C=C, prescribed=setup.prescribed,
+                                  drive=setup.drive, support=setup.support, structure=structure)
+    if scene.bond_i.shape[0] == 0:
+        raise ValueError(f"rn={rn} bonds no pair of this packing; rn must exceed the smallest gap "
+                         f"({_smallest_gap(x, radii, box) / r_mean:.3g} mean radii)")
+    u_max = None if max_strain is None else max_strain / setup.strain_per_u
+    label = f"{name} {x.shape[1]}D"
+    if solver == "quasistatic":
+        options = solver_options or quasistatic.QuasiStatic()
+        path = quasistatic.run(scene, options, u_max=u_max, failure_drop=failure_drop, progress=progress, label=label)
+    else:
+        from coatjax.solvers import dynamics
+
+        options = solver_options or dynamics.Dynamics()
+        path = dynamics.run(scene, options, u_max=u_max, progress=progress, label=label)
+
+    strain_curve = path.u * setup.strain_per_u
+    stress_curve = path.load * setup.stress_per_load
+    fail_strain, failed = summary.strain_at_failure(strain_curve, stress_curve, failure_drop)
+    balance = _balance_error(path)
+    _check_overlaps(scene, path, contact, fail_strain / setup.strain_per_u if failed else np.inf)
+    info = dict(particles=int(x.shape[0]), bonds=int(scene.bond_i.shape[0]),
+                bonds_per_particle=2.0 * scene.bond_i.shape[0] / x.shape[0],
+                contact_pairs=int(scene.contact_i.shape[0]), broken=int(path.broken[-1]),
+                force_balance_error=balance, C=float(C), geometry=setup.geometry, solver_stats=path.stats)
+    used = dict(rn=float(rn), rb=float(rb), C=float(C), contact=bool(contact), compression=compression,
+                strain=strain, solver=solver, solver_options=dataclasses.asdict(options),
+                max_strain=max_strain, failure_drop=failure_drop, **extra_options)
+    return TestResult(
+        test=name, strain=strain_curve, stress=stress_curve,
+        modulus=float(path.tangent * setup.stress_per_load / setup.strain_per_u),
+        max_stress=summary.max_stress(stress_curve), strain_at_failure=fail_strain, failed=failed,
+        options=used, run_time=time.perf_counter() - t_start, info=info,
+        positions=path.x, reference_positions=x, radii=radii,
+        bonds=np.stack([np.asarray(scene.bond_i), np.asarray(scene.bond_j)], axis=1), alive=path.alive,
+    )
+
+
+def _smallest_gap(x, radii, box):
+    _, _, h = bonds_lib.pairs_within_gap(x, radii, box, 4.0 * float(radii.max()))
+    return float(h.min()) if h.size else float("inf")
+
+
+def _balance_error(path) -> float:
+    """Largest ``|load + counter| / |load|`` over the loaded equilibria (0 at perfect balance)."""
+    loaded = np.abs(path.load) > 1e-6 * max(np.max(np.abs(path.load)), 1e-300)
+    if not loaded.any():
+        return 0.0
+    return float(np.max(np.abs(path.load[loaded] + path.counter[loaded]) / np.abs(path.load[loaded])))
+
+
+def _check_overlaps(scene, path, contact, u_failed):
+    """Warn if surfaces overlapped before failure where nothing was there to repel them."""
+    if contact:
+        x = path.x
+        i, j, _ = bonds_lib.pairs_within_gap(x, np.asarray(scene.radii), np.max(x, axis=0) + 1.0, 0.0)
+        known = set(zip(np.asarray(scene.contact_i).tolist(), np.asarray(scene.contact_j).tolist()))
+        if any(pair not in known for pair in zip(i.tolist(), j.tolist())):
+            warnings.warn("surfaces overlap that were not contact candidates at set-up: particles moved "
+                          "further than the contact skin", RuntimeWarning, stacklevel=3)
+        return
+    first = path.stats.get("first_overlap_u")
+    if scene.structure.compression == "bridge" and first is not None and first <= u_failed:
+        warnings.warn(f"bonded surfaces overlapped at u={first:.3g}, before the sample failed, in a scene "
+                      "without contact repulsion: pass contact=True", RuntimeWarning, stacklevel=3)

@@ -1,0 +1,773 @@
+"""Dense packings of equal spheres (3D) or discs (2D) that stand for a pigment layer.
+
+A packing is generated at its critical state (the densest random arrangement that the method
+reaches, the "CPVC" state) and may then be thinned to a lower pigment volume concentration by
+shrinking every radius about its fixed centre (:func:`with_pvc`).
+
+Generation method (both 2D and 3D): **jamming of harmonic soft spheres by over-compression and
+decompression** (O'Hern, Silbert, Liu & Nagel, Phys. Rev. E 68, 011306 (2003)), relaxed with
+FIRE (Bitzek et al., Phys. Rev. Lett. 97, 170201 (2006)), in a box that is periodic in every
+direction while the packing is made (so a sample only a few diameters thick has no walls to
+loosen it). Equal particles of diameter ``D`` interact through
+
+    U = 1/2 * sum_{pairs, d_ij < D} (D - d_ij)^2          [length^2, unit stiffness]
+
+The box is fixed and ``D`` is the control variable. Random centres are relaxed at a diameter far
+above jamming (fraction 0.80 in 3D, 0.92 in 2D); ``D`` is then lowered toward the jamming diameter
+``D_J`` by secant steps on the mean overlap of the jammed states (which is linear in
+``D - D_J``), each relaxed from the last jammed state; finally the last jammed state is relaxed at
+``D_J (1 - 3e-5)``, just below jamming, where every overlap vanishes. The common radius is then
+set from the smallest centre distance ``d_min`` (over periodic images) of that state,
+
+    r* = d_min / (2 + min_gap),
+
+so that the closest pair has surface gap exactly ``min_gap * r*`` and nothing overlaps, with or
+without periodic images. The fraction reached is phi_J (1 + min_gap / 2)^-3, i.e. setting the
+default gap (0.5% of the radius) costs 0.75% of phi_J. Measured: 3D phi ~0.636-0.643 for
+(100, 10, 10); 2D area fraction ~0.86-0.87 for (300, 30) (equal discs partly crystallise into
+hexagonal patches).
+
+Lengths: the box is exactly the requested ``size``; the unit is the radius the particles would have
+if the packing reached its nominal fraction, so ``r*`` comes out within ~1% of 1 (``N`` is an
+integer, and the jammed fraction is only known after the run). After generation the centres are
+wrapped into ``[0, box)``; users of a packing treat it in free space, i.e. the sample has cut ends
+and faces, and pairs that touched across a periodic face are no longer neighbours.
+
+Axes: 0 (x) = sample length (tension axis), 1 (y) = thickness (bending direction), 2 (z) = width.
+"""
+from __future__ import annotations
+
+import contextvars
+import dataclasses
+import functools
+import itertools
+import math
+import operator
+from typing import Optional, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax_md import space
+
+from coatjax import _validate
+from coatjax.bonds import find_bonds
+
+# Float32 cannot resolve overlaps of 1e-7 on centres ~100 apart; the package __init__ sets x64
+# too, this keeps the module usable on its own.
+jax.config.update("jax_enable_x64", True)
+
+__all__ = ["Packing", "pack", "with_pvc", "packing_report", "MIN_PVC", "DEFAULT_CPVC"]
+
+#: Lowest pigment volume concentration accepted by :func:`pack` and :func:`with_pvc`.
+MIN_PVC = 0.05
+#: CPVC that a pressed 2D monolayer stands for (the area fraction of discs is not a PVC).
+DEFAULT_CPVC = 0.63
+
+# Nominal fractions that fix N = round(phi_N * V / v_particle), v_particle that of radius 1. They
+# are near the fraction the method reaches after the gap is set, so that r* stays within ~1% of 1.
+_PHI_NOMINAL = {3: 0.64, 2: 0.87}
+# Fraction at which the random start is relaxed, well above jamming (3D ~0.64, 2D discs
+# ~0.84-0.89). Measured for (100, 10, 10): starting from 0.70 gives phi_J ~0.636-0.644, from
+# 0.80 ~0.641-0.648 in fewer FIRE steps, from 0.85-0.90 partial crystallisation (up to 0.66-0.67)
+# and more steps.
+_PHI_START = {3: 0.80, 2: 0.92}
+
+
+# --------------------------------------------------------------------------------------------
+# The packing container
+# --------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class Packing:
+    """Spherical particles in a rectangular box.
+
+    Attributes:
+      positions: (N, dim) float64 centres, every coordinate in ``[0, box)`` (length).
+      radii: (N,) float64 radii > 0 (length).
+      box: (dim,) float64 box lengths > 0 (length). Axis 0 = sample length (tension),
+        axis 1 = thickness (bending), axis 2 = width (3D only).
+
+    The arrays are stored as read-only float64 copies, so a cached packing cannot be altered in
+    place by one of its users.
+    """
+
+    positions: np.ndarray
+    radii: np.ndarray
+    box: np.ndarray
+
+    def __post_init__(self):
+        positions = _as_float_array("positions", self.positions)
+        radii = _as_float_array("radii", self.radii)
+        box = _as_float_array("box", self.box)
+        if positions.ndim != 2 or positions.shape[1] not in (2, 3):
+            raise ValueError(
+                f"positions must have shape (N, dim) with dim 2 or 3, got shape {positions.shape}"
+            )
+        n, dim = positions.shape
+        if n < 1:
+            raise ValueError("positions must hold at least one particle, got shape (0, dim)")
+        if radii.shape != (n,):
+            raise ValueError(f"radii must have shape (N,) = ({n},) to match positions, got {radii.shape}")
+        if box.shape != (dim,):
+            raise ValueError(f"box must have shape (dim,) = ({dim},) to match positions, got {box.shape}")
+        for k in range(dim):
+            _validate.positive(f"box[{k}]", box[k])
+        bad = np.argwhere(~np.isfinite(positions))
+        if bad.size:
+            p, c = bad[0]
+            raise ValueError(
+                f"positions must be finite, got positions[{p}, {c}] = {positions[p, c]!r}"
+            )
+        bad = np.flatnonzero(~np.isfinite(radii) | (radii <= 0))
+        if bad.size:
+            _validate.positive(f"radii[{bad[0]}]", radii[bad[0]])
+        bad = np.argwhere((positions < 0) | (positions >= box))
+        if bad.size:
+            p, c = bad[0]
+            raise ValueError(
+                f"positions must lie in [0, box) on every axis: particle {p} has coordinate {c} = "
+                f"{positions[p, c]!r}, outside [0, {box[c]!r})"
+            )
+        for name, value in (("positions", positions), ("radii", radii), ("box", box)):
+            value.setflags(write=False)
+            object.__setattr__(self, name, value)
+
+    @property
+    def dim(self) -> int:
+        return int(self.positions.shape[1])
+
+    @property
+    def n(self) -> int:
+        return int(self.positions.shape[0])
+
+    @property
+    def mean_radius(self) -> float:
+        return float(np.mean(self.radii))
+
+    @property
+    def volume_fraction(self) -> float:
+        """Solid fraction: 3D ``sum(4/3 pi r^3) / prod(box)``; 2D the area fraction
+        ``sum(pi r^2) / prod(box)``."""
+        return _solid_measure(self.radii, self.dim) / float(np.prod(self.box))
+
+
+def _as_float_array(name, value) -> np.ndarray:
+    try:
+        # A copy, so that freezing it (read-only flag) never touches the caller's array.
+        return np.array(value, dtype=np.float64, copy=True)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{name} must be an array of numbers, got {type(value).__name__}: {err}") from None
+
+
+def _scalar(name: str, value) -> float:
+    """``value`` as a float, or a ValueError naming the parameter (before any range check)."""
+    if isinstance(value, bool) or np.ndim(value) != 0:
+        raise ValueError(f"{name} must be a single number, got {value!r}")
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a single number, got {value!r}") from None
+
+
+def _solid_measure(radii, dim: int) -> float:
+    """Total particle volume (3D, ``4/3 pi r^3``) or area (2D, ``pi r^2``)."""
+    radii = np.asarray(radii, dtype=float)
+    if dim == 3:
+        return float(np.sum(4.0 / 3.0 * np.pi * radii**3))
+    return float(np.sum(np.pi * radii**2))
+
+
+# --------------------------------------------------------------------------------------------
+# PVC by shrinking radii
+# --------------------------------------------------------------------------------------------
+
+
+def with_pvc(packing: Packing, pvc: float, cpvc: Optional[float] = None) -> Packing:
+    """The packing thinned to pigment volume concentration ``pvc`` by shrinking every radius.
+
+    Centres stay where they are and all radii scale by the same factor ``s``, so no pair can come
+    closer and the geometry (the contact network's directions) is kept:
+
+      - 3D, ``cpvc=None``: the packing's own volume fraction ``phi0`` is taken as its PVC, and
+        ``s = (pvc / phi0)^(1/3)`` makes the new volume fraction exactly ``pvc``;
+        ``pvc`` must lie in ``[0.05, phi0]``.
+      - 3D with ``cpvc`` given, or 2D: the packing stands for the CPVC state ``cpvc`` (2D default
+        0.63, since a disc monolayer's area fraction is not a PVC), and the spheres' volume sets
+        ``s = (pvc / cpvc)^(1/3)``; ``pvc`` must lie in ``[0.05, cpvc]``.
+
+    Args:
+      packing: the packing to thin.
+      pvc: target pigment volume concentration (volume fraction, dimensionless).
+      cpvc: the PVC the input packing represents (see above).
+
+    Returns:
+      A new :class:`Packing` with the same centres and box and radii ``s * radii``.
+    """
+    if not isinstance(packing, Packing):
+        raise ValueError(f"packing must be a Packing, got {type(packing).__name__}")
+    if cpvc is None:
+        reference = packing.volume_fraction if packing.dim == 3 else DEFAULT_CPVC
+        what = "the packing's volume fraction" if packing.dim == 3 else "the 2D default cpvc"
+    else:
+        reference, what = _check_cpvc(cpvc), "cpvc"
+    pvc = _check_pvc(pvc, reference, what)
+    scale = (pvc / reference) ** (1.0 / 3.0)
+    return Packing(positions=packing.positions, radii=packing.radii * scale, box=packing.box)
+
+
+def _check_pvc(pvc, upper: float, what: str) -> float:
+    """``pvc`` in ``[MIN_PVC, upper]``: thinning can only lower the fraction of a packing."""
+    pvc = _scalar("pvc", pvc)
+    if upper < MIN_PVC:
+        raise ValueError(f"pvc cannot be set: the upper bound ({what}) {upper:g} is below {MIN_PVC:g}")
+    try:
+        _validate.in_range("pvc", pvc, MIN_PVC, upper)
+    except ValueError as err:
+        raise ValueError(
+            f"{err} (upper bound: {what}; the lower bound {MIN_PVC:g} keeps the particles from "
+            "shrinking to isolated points)"
+        ) from None
+    return pvc
+
+
+def _check_cpvc(cpvc) -> float:
+    cpvc = _scalar("cpvc", cpvc)
+    _validate.positive("cpvc", cpvc, upper=1.0, inclusive_upper=False)
+    return cpvc
+
+
+# --------------------------------------------------------------------------------------------
+# Public generator
+# --------------------------------------------------------------------------------------------
+
+
+def pack(
+    dim: int,
+    size: Sequence[float],
+    pvc: Optional[float] = None,
+    seed: int = 0,
+    *,
+    cpvc: float = DEFAULT_CPVC,
+    min_gap: float = 0.005,
+    progress: bool = False,
+) -> Packing:
+    """A dense packing of equal particles at its critical state, optionally thinned to ``pvc``.
+
+    Method: jamming of harmonic soft spheres (3D) or discs (2D) in a box periodic in every
+    direction: over-compression, FIRE relaxation, secant decompression toward the jamming
+    diameter and a last relaxation just below it where every overlap vanishes; then the common
+    radius ``r* = d_min / (2 + min_gap)`` (see the module docstring). In 2D the result is a
+    monolayer of discs "pressed into the region"; equal discs partly crystallise into hexagonal
+    patches. Costs ~5 s of CPU for (100, 10, 10) (1528 spheres) or (300, 30) (2492 discs) on
+    two cores, including ~1.5 s of compilation per new box shape.
+
+    Args:
+      dim: 2 or 3.
+      size: box lengths in particle radii, a sequence of ``dim`` numbers each >= 4, e.g.
+        ``(300, 30)`` or ``(100, 10, 10)``. The returned box equals ``size`` exactly; the radius
+        comes out within ~1% of 1 for a few hundred particles or more (N is an integer chosen
+        from a nominal fraction, 0.64 in 3D and 0.87 in 2D, before the reached one is known).
+        Boxes of only a few particles jam looser (e.g. phi ~0.58 for (4, 4, 4)).
+      pvc: None for the packing as packed, else the pigment volume concentration to thin it to
+        with :func:`with_pvc`: 3D in ``[0.05, phi0]`` with ``phi0`` the packing's own volume
+        fraction; 2D in ``[0.05, cpvc]``.
+      seed: non-negative int seeding ``numpy.random.default_rng`` for the random start.
+      cpvc: 2D only (ignored in 3D): the CPVC that the pressed monolayer stands for, in (0, 1).
+      min_gap: surface gap of the closest pair, in units of the radius, in ``(0, 0.5]``.
+      progress: print a progress bar (tqdm) while packing.
+
+    Returns:
+      A :class:`Packing`. Deterministic for given arguments; the unthinned packing is cached
+      in-process, so repeated calls are cheap.
+    """
+    _validate.choice("dim", dim, (2, 3))
+    dim = int(dim)
+    size = _check_size(size, dim)
+    seed = _check_seed(seed)
+    min_gap = _scalar("min_gap", min_gap)
+    _validate.positive("min_gap", min_gap, upper=0.5)
+    if dim == 2:
+        cpvc = _check_cpvc(cpvc)
+        if pvc is not None:
+            _check_pvc(pvc, cpvc, "cpvc")  # fail before the costly generation
+    token = _PROGRESS.set(bool(progress))
+    try:
+        packing = _generate(dim, size, seed, min_gap)
+    finally:
+        _PROGRESS.reset(token)
+    if pvc is None:
+        return packing
+    return with_pvc(packing, pvc, cpvc=cpvc if dim == 2 else None)
+
+
+def _check_size(size, dim: int) -> tuple:
+    try:
+        values = tuple(float(s) for s in size)
+    except (TypeError, ValueError):
+        raise ValueError(f"size must be a sequence of {dim} box lengths in radii, got {size!r}") from None
+    if len(values) != dim:
+        raise ValueError(f"size must be a sequence of dim={dim} box lengths in radii, got {size!r}")
+    for v in values:
+        # At least two diameters a side: room for a layer of particles, each well clear of its
+        # own periodic images.
+        _validate.in_range("size (every box length, in radii)", v, 4.0, math.inf)
+    return values
+
+
+def _check_seed(seed) -> int:
+    if isinstance(seed, bool):
+        raise ValueError(f"seed must be a non-negative int, got {seed!r}")
+    try:
+        seed = operator.index(seed)
+    except TypeError:
+        raise ValueError(f"seed must be a non-negative int, got {seed!r}") from None
+    if seed < 0:
+        raise ValueError(f"seed must be a non-negative int, got {seed!r}")
+    return seed
+
+
+def _particle_measure(diameter, dim: int):
+    """Volume (3D) or area (2D) of one particle of diameter ``diameter``."""
+    return math.pi / 6.0 * diameter**3 if dim == 3 else math.pi / 4.0 * diameter**2
+
+
+def _diameter_at(phi: float, n: int, box: np.ndarray) -> float:
+    """Diameter D at which n equal particles fill fraction phi of the box."""
+    dim = box.shape[0]
+    unit = _particle_measure(1.0, dim)
+    return (phi * float(np.prod(box)) / (n * unit)) ** (1.0 / dim)
+
+
+# Whether the generator shows a progress bar; a context variable rather than an argument so that
+# it stays out of the cache key.
+_PROGRESS = contextvars.ContextVar("coatjax_packing_progress", default=False)
+
+
+@functools.lru_cache(maxsize=32)
+def _generate(dim: int, size: tuple, seed: int, min_gap: float) -> Packing:
+    """The unthinned packing, cached on ``(dim, size, seed, min_gap)``."""
+    box = np.asarray(size, dtype=np.float64)
+    volume = float(np.prod(box))
+    n = max(2, int(round(_PHI_NOMINAL[dim] * volume / _particle_measure(2.0, dim))))
+    rng = np.random.default_rng(seed)
+    start = rng.uniform(0.0, 1.0, size=(n, dim)) * box
+    positions, d_min = _jam(start, box, progress=_PROGRESS.get())
+    radius = d_min / (2.0 + min_gap)
+    positions = _wrap(positions, box)
+    return Packing(positions=positions, radii=np.full(n, radius), box=box)
+
+
+def _wrap(positions, box):
+    """Centres mapped into [0, box): ``mod`` can return ``box`` itself for tiny negative input."""
+    positions = np.mod(np.asarray(positions, dtype=np.float64), box)
+    return np.where(positions >= box, positions - box, positions)
+
+
+# --------------------------------------------------------------------------------------------
+# Jamming: periodic harmonic soft spheres, FIRE, decompression toward the jamming diameter
+# --------------------------------------------------------------------------------------------
+
+# FIRE parameters (Bitzek et al. 2006) for unit mass and unit contact stiffness (force = overlap):
+# the stiffest mode of a contact network has omega^2 <~ 2 z_max ~ 24, so dt_max = 0.3 keeps the
+# velocity-Verlet step stable (dt * omega < 2); FIRE itself backs off on any overshoot.
+_FIRE = dict(dt_start=0.05, dt_max=0.3, n_min=5, f_inc=1.1, f_dec=0.5, alpha_start=0.1, f_alpha=0.99)
+_CHUNK = 2000  # FIRE steps per jitted call (the host checks progress between calls)
+_MAX_STEPS = 40000  # per relaxation; a state cut short is still a valid packing at its own d_min
+_FTOL_REL = 3e-2  # force balance to this fraction of the overlap a trial state should keep
+# Secant decompression: each trial aims to leave _APPROACH of the distance to the estimated
+# jamming diameter; the first estimate takes mean overlap = _SLOPE0 (D - D_J) (measured: ~0.5).
+_APPROACH = 0.1
+_SLOPE0 = 0.5
+_MAX_TRIALS = 40
+# Hand over to the unjamming step when the jammed state's mean overlap is below _HANDOVER * D;
+# then relax at D_J (1 - _UNJAM), for at most _UNJAM_STEPS steps per try.
+_HANDOVER = 3e-4
+_UNJAM = 3e-5
+_UNJAM_STEPS = 6000
+# Verlet-list skin (length): pairs within cutoff + skin are listed, and the list is rebuilt (on
+# the host) once some particle has moved skin / 2 since the last build.
+_SKIN = 0.3
+
+
+def _image_shifts(box: np.ndarray, reach: float) -> np.ndarray:
+    """Lattice shifts to add to minimum-image displacements.
+
+    A side shorter than two interaction ranges lets a pair meet through two images at once; on
+    those axes the neighbouring images (-L, 0, +L) are added. Normal boxes need only zero shift.
+    """
+    per_axis = [(-L, 0.0, L) if L < 2.0 * reach else (0.0,) for L in box]
+    return np.array(list(itertools.product(*per_axis)), dtype=np.float64)
+
+
+def _periodic_pairs(positions: np.ndarray, box: np.ndarray, reach: float):
+    """All pairs ``i < j`` whose minimum-image distance is below ``reach`` (periodic box).
+
+    A NumPy cell list: cells of side >= reach, each pair of neighbouring cells visited once, the
+    candidates generated without padding (``np.repeat`` over cell occupancies). An axis with fewer
+    than 3 such cells is kept as one cell (all pairs along it are candidates), which keeps thin
+    boxes exact. jax-md's neighbour list does the same job, but on a CPU its rebuild costs
+    ~50 ms for 1500 particles and the first relaxation from random centres needs hundreds.
+
+    Returns (i, j) int arrays.
+    """
+    n, dim = positions.shape
+    cells = np.floor(box / reach).astype(np.int64)
+    cells = np.where(cells >= 3, cells, 1)
+    coord = np.minimum((positions / box * cells).astype(np.int64), cells - 1)
+    flat = np.ravel_multi_index(coord.T, cells)
+    ncell = int(np.prod(cells))
+    order = np.argsort(flat, kind="stable")
+    counts = np.bincount(flat, minlength=ncell)
+    starts = np.cumsum(counts) - counts
+    cell_coord = np.array(np.unravel_index(np.arange(ncell), cells)).T  # (ncell, dim)
+    axes = [(-1, 0, 1) if c >= 3 else (0,) for c in cells]
+    out_i, out_j = [], []
+    for offset in itertools.product(*axes):
+        nonzero = [o for o in offset if o != 0]
+        if nonzero and nonzero[0] < 0:
+            continue  # the opposite offset visits this pair of cells
+        other = np.ravel_multi_index(((cell_coord + offset) % cells).T, cells)[flat]  # per particle
+        cnt = counts[other]
+        a = np.repeat(np.arange(n), cnt)
+        k = np.arange(a.size) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+        b = order[np.repeat(starts[other], cnt) + k]
+        if not nonzero:
+            keep = a < b
+            a, b = a[keep], b[keep]
+        d = positions[a] - positions[b]
+        d -= box * np.round(d / box)
+        close = np.einsum("ij,ij->i", d, d) < reach**2
+        out_i.append(a[close])
+        out_j.append(b[close])
+    i, j = np.concatenate(out_i), np.concatenate(out_j)
+    return np.minimum(i, j), np.maximum(i, j)
+
+
+@functools.lru_cache(maxsize=8)
+def _relaxer(box_key: tuple, n: int, cutoff: float):
+    """Jitted FIRE relaxation and overlap statistics for n equal soft spheres, periodic box.
+
+    Pair force on i from j (repulsive, along the line of centres, unit stiffness):
+
+        F_ij = max(D - d_ij, 0) (x_i - x_j) / d_ij = max(D / d_ij - 1, 0) (x_i - x_j)   [length]
+
+    over a padded list of pairs (``i = j = n`` marks padding). The second form needs one rsqrt
+    per pair and no square root or division, which on a CPU is most of the cost. ``cutoff`` is
+    the largest diameter used. Cached per box, n and cutoff so the seeds of one size share the
+    compilation; the diameter and tolerance are traced arguments, so one compiled program serves
+    the whole decompression (it is recompiled only if the pair capacity has to grow).
+    """
+    box = np.asarray(box_key, dtype=np.float64)
+    _, shift = space.periodic(jnp.asarray(box))
+    shifts = [jnp.asarray(s) for s in _image_shifts(box, cutoff + _SKIN)]
+    box_j = jnp.asarray(box)
+    half_skin_sq = (0.5 * _SKIN) ** 2
+
+    def min_image(dR):
+        return dR - box_j * jnp.round(dR / box_j)
+
+    def force(R, pairs, diameter):
+        i, j = pairs
+        dR0 = min_image(R[i] - R[j])
+        valid = i < n
+        f = jnp.zeros_like(dR0)
+        for s in shifts:  # a single zero shift unless a side is shorter than two ranges
+            dR = dR0 + s
+            d2 = jnp.sum(dR**2, axis=-1)
+            touching = valid & (d2 < diameter**2) & (d2 > 0.0)
+            scale = jnp.where(touching, diameter * jax.lax.rsqrt(jnp.where(touching, d2, 1.0)) - 1.0, 0.0)
+            f = f + scale[:, None] * dR
+        F = jnp.zeros((n + 1, R.shape[1]), R.dtype).at[i].add(f).at[j].add(-f)
+        return F[:n]
+
+    def stats(R, pairs, diameter):
+        """(rms overlap per particle, mean overlap of overlapping pairs, max overlap, d_min)."""
+        i, j = pairs
+        dR0 = min_image(R[i] - R[j])
+        d = jnp.stack([jnp.sqrt(jnp.sum((dR0 + s) ** 2, axis=-1)) for s in shifts], axis=-1)
+        d = jnp.where((i < n)[:, None], d, jnp.inf)
+        ov = jnp.maximum(diameter - d, 0.0)
+        mean = jnp.sum(ov) / jnp.maximum(jnp.sum(ov > 0), 1)
+        return jnp.sqrt(jnp.sum(ov**2) / n), mean, jnp.max(ov), jnp.min(d)
+
+    p = _FIRE
+
+    def init_state(R, pairs, diameter):
+        """FIRE state (R, V, F, dt, alpha, n_pos, steps) at rest."""
+        zero = jnp.zeros((), jnp.int32)
+        F = force(R, pairs, diameter)
+        return (R, jnp.zeros_like(R), F, jnp.asarray(p["dt_start"]), jnp.asarray(p["alpha_start"]), zero, zero)
+
+    def refresh(state, pairs, diameter):
+        """The same state with its force recomputed (after the pair list was rebuilt)."""
+        return state[:2] + (force(state[0], pairs, diameter),) + state[3:]
+
+    def fire_chunk(state, pairs, reference, diameter, ftol, steps):
+        """Up to ``steps`` FIRE steps (velocity Verlet, then FIRE's velocity mixing).
+
+        Stops early when every net force is below ``ftol`` (length) or when some particle has
+        moved half the skin away from ``reference`` (the pair list must then be rebuilt).
+        """
+
+        def cond(carry):
+            (R, V, F, dt, alpha, n_pos, k), stale = carry
+            converged = jnp.max(jnp.sum(F**2, axis=1)) <= ftol**2
+            return (k < steps) & ~converged & ~stale
+
+        def body(carry):
+            (R, V, F, dt, alpha, n_pos, k), _ = carry
+            V = V + 0.5 * dt * F
+            R = shift(R, dt * V)
+            stale = jnp.max(jnp.sum(min_image(R - reference) ** 2, axis=1)) > half_skin_sq
+            F = force(R, pairs, diameter)
+            V = V + 0.5 * dt * F
+            # FIRE: steer the velocity toward the force while the power F.V is positive; on an
+            # overshoot stop dead and shorten the step. The norms carry no floor (jax-md's FIRE
+            # adds 1e-6 under the root), since near jamming the forces are ~1e-8 and a floor
+            # would switch the steering off.
+            power = jnp.sum(F * V)
+            f_norm = jnp.sqrt(jnp.sum(F**2))
+            v_norm = jnp.sqrt(jnp.sum(V**2))
+            f_hat = F / jnp.where(f_norm > 0, f_norm, 1.0)
+            uphill = power <= 0
+            grow = (~uphill) & (n_pos >= p["n_min"])
+            V = jnp.where(uphill, 0.0, (1.0 - alpha) * V + alpha * v_norm * f_hat)
+            dt = jnp.where(uphill, dt * p["f_dec"], jnp.where(grow, jnp.minimum(dt * p["f_inc"], p["dt_max"]), dt))
+            alpha = jnp.where(uphill, p["alpha_start"], jnp.where(grow, alpha * p["f_alpha"], alpha))
+            n_pos = jnp.where(uphill, 0, n_pos + 1)
+            return (R, V, F, dt, alpha, n_pos, k + 1), stale
+
+        state = state[:-1] + (jnp.zeros((), jnp.int32),)
+        state, stale = jax.lax.while_loop(cond, body, (state, jnp.zeros((), bool)))
+        return state, stale
+
+    return jax.jit(init_state), jax.jit(refresh), jax.jit(fire_chunk), jax.jit(stats)
+
+
+class _PairList:
+    """Host-side Verlet list of pairs within ``cutoff + skin``, padded to a fixed capacity.
+
+    The capacity only grows (in steps of 25%), so the jitted relaxation keeps its shapes.
+    """
+
+    def __init__(self, box: np.ndarray, reach: float):
+        self.box, self.reach, self.capacity = box, reach, 0
+        self.pairs = self.reference = None
+
+    def build(self, R) -> None:
+        R = np.asarray(R)
+        n = R.shape[0]
+        i, j = _periodic_pairs(R, self.box, self.reach)
+        if i.size > self.capacity:
+            self.capacity = int(math.ceil(1.25 * i.size / 64.0)) * 64 + 64
+        pad = self.capacity - i.size
+        idx = np.stack([np.concatenate([i, np.full(pad, n)]), np.concatenate([j, np.full(pad, n)])])
+        self.pairs = jnp.asarray(idx.astype(np.int32))
+        self.reference = jnp.asarray(R)
+
+
+def _relax(tools, R, pair_list: _PairList, diameter: float, ftol: float, max_steps: int = _MAX_STEPS):
+    """FIRE-relax R at ``diameter`` until every net force is below ``ftol`` (length).
+
+    ``pair_list`` must be current for R; it is rebuilt whenever a particle has moved half the
+    skin. Returns (R, steps).
+    """
+    init_state, refresh, fire_chunk, _ = tools
+    diameter = jnp.asarray(diameter, dtype=jnp.float64)
+    ftol = jnp.asarray(ftol, dtype=jnp.float64)
+    state = init_state(R, pair_list.pairs, diameter)
+    total = 0
+    while total < max_steps:
+        chunk = min(_CHUNK, max_steps - total)
+        state, stale = fire_chunk(state, pair_list.pairs, pair_list.reference, diameter, ftol, chunk)
+        steps = int(state[-1])
+        total += steps
+        if bool(stale):
+            pair_list.build(state[0])
+            state = refresh(state, pair_list.pairs, diameter)
+        elif steps < chunk:
+            break
+    return state[0], total
+
+
+def _jam(start: np.ndarray, box: np.ndarray, progress: bool = False):
+    """Jam n equal soft spheres in the periodic box from random centres ``start``.
+
+    1. Over-compress: relax the random start at the diameter of fraction _PHI_START (jammed).
+    2. Decompress toward jamming: near jamming the mean overlap of a jammed state is linear in
+       the distance to the jamming diameter, ``mean_overlap ~ a (D - D_J)``. Each trial estimates
+       ``D_J`` by the secant through the last two jammed states (``a = _SLOPE0`` at first) and
+       relaxes the last jammed state at ``D_J + _APPROACH (D_hi - D_J)``, inside the bracket of
+       known unjammed/jammed diameters (bisection when the estimate falls outside). A trial is
+       jammed if its rms overlap per particle is above 3% of the overlap it was expected to keep.
+       This continues until the mean overlap is below _HANDOVER * D.
+    3. Unjam: relax the last jammed state at ``D_J (1 - x)``, just below the estimated jamming
+       diameter, until no overlap is left (x = _UNJAM, tripled after each failure; a trial that
+       is still jammed refines the estimate). The result has zero overlap at a diameter within
+       ~x of jamming: the residual overlap has vanished rather than been minimised, which would
+       take ~10^5 FIRE steps so close to jamming (critical slowing down).
+
+    Every relaxed state is a valid hard-particle packing at its own minimum centre distance, so
+    the best ``d_min`` seen is what is returned.
+
+    Returns (positions, d_min): centres (in the box) and the exact minimum centre distance over
+    periodic images of that state.
+    """
+    n, dim = start.shape
+    d_start = _diameter_at(_PHI_START[dim], n, box)
+    # The cutoff is the largest diameter ever used; rounding keeps the compile cache hit across
+    # seeds (d_start depends only on n and box).
+    cutoff = float(np.round(d_start, 9))
+    tools = _relaxer(tuple(float(b) for b in box), n, cutoff)
+    stats = tools[-1]
+    pair_list = _PairList(box, cutoff + _SKIN)
+
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=None, desc=f"jamming {n} particles", unit="relaxation", leave=False)
+
+    def relax_from(R, diameter, ftol, max_steps=_MAX_STEPS):
+        pair_list.build(R)
+        R, steps = _relax(tools, jnp.asarray(R), pair_list, diameter, ftol, max_steps)
+        rms, mean, worst, d_min = (float(x) for x in stats(R, pair_list.pairs, diameter))
+        if bar is not None:
+            bar.set_postfix(phi=f"{_phi(d_min, n, box):.4f}", overlap=f"{worst / diameter:.1e}", steps=steps)
+            bar.update(1)
+        return R, rms, mean, worst, d_min
+
+    # 1. over-compressed start
+    R, _, mean, worst, d_min = relax_from(start, d_start, 1e-6 * d_start)
+    best_R, best_d = R, d_min
+    d_hi, R_hi, mean_hi = d_start, R, mean
+    d_lo = d_min  # R at D = d_min has no overlap, so D_J >= d_min along this path
+    history = [(d_hi, mean_hi)]  # jammed (D, mean overlap) for the secant
+
+    def jamming_estimate():
+        slope = _SLOPE0
+        if len(history) >= 2:
+            (d1, m1), (d2, m2) = history[-2:]
+            if m1 > m2 > 0 and d1 > d2:
+                slope = (m1 - m2) / (d1 - d2)
+        return d_hi - mean_hi / slope
+
+    # 2. secant decompression
+    for _ in range(_MAX_TRIALS):
+        if mean_hi <= _HANDOVER * d_hi or d_hi - d_lo <= _UNJAM * d_hi:
+            break
+        d_jam = jamming_estimate()
+        d_try = d_jam + _APPROACH * (d_hi - d_jam)
+        width = d_hi - d_lo
+        if not (d_lo + 0.02 * width < d_try < d_hi - 0.02 * width):
+            d_try = 0.5 * (d_lo + d_hi)
+        expected = max(mean_hi * (d_try - d_jam) / (d_hi - d_jam), 1e-3 * _HANDOVER * d_hi)
+        R, rms, mean, worst, d_min = relax_from(R_hi, d_try, _FTOL_REL * expected)
+        if d_min > best_d:
+            best_R, best_d = R, d_min
+        if rms > 0.03 * expected:
+            d_hi, R_hi, mean_hi = d_try, R, mean
+            history.append((d_hi, mean_hi))
+        else:
+            d_lo = d_try
+        d_lo = max(d_lo, min(best_d, d_hi))
+
+    # 3. unjam just below the estimated jamming diameter
+    x = _UNJAM
+    for _ in range(_MAX_TRIALS):
+        d_try = jamming_estimate() * (1.0 - x)
+        if d_try <= max(d_lo, best_d) or x > 0.1:
+            break  # nothing left to gain below what is already known
+        R, rms, mean, worst, d_min = relax_from(R_hi, d_try, 1e-3 * x * d_try, _UNJAM_STEPS)
+        if d_min > best_d:
+            best_R, best_d = R, d_min
+        if worst <= 0.01 * x * d_try:
+            break  # overlap-free (to 1% of the margin x): done
+        if mean > 0.3 * x * d_try and rms > 0.03 * x * d_try:
+            # still jammed at a clear overlap: the estimate was low; refine it from this state
+            d_hi, R_hi, mean_hi = d_try, R, mean
+            history.append((d_hi, mean_hi))
+        else:
+            x *= 3.0  # too close to jamming to relax in time: step further down
+    if bar is not None:
+        bar.close()
+    best_R = np.asarray(best_R)
+    return best_R, _min_distance_periodic(best_R, box, best_d * 1.01)
+
+
+def _phi(diameter, n, box):
+    return n * _particle_measure(diameter, box.shape[0]) / float(np.prod(box))
+
+
+def _min_distance_periodic(positions: np.ndarray, box: np.ndarray, reach: float) -> float:
+    """Smallest centre distance over all pairs and periodic images (exact).
+
+    Candidate pairs are those closer than ``reach`` (which must exceed the answer). In a
+    rectangular box the nearest image is found axis by axis, since the squared distance is a sum
+    over axes; a particle's own images are ``min(box)`` away.
+    """
+    i, j = _periodic_pairs(positions, box, reach)
+    d = positions[i] - positions[j]
+    d -= box * np.round(d / box)
+    dist = np.sqrt(np.einsum("ij,ij->i", d, d))
+    return float(min(dist.min(initial=np.inf), box.min()))
+
+
+# --------------------------------------------------------------------------------------------
+# Report
+# --------------------------------------------------------------------------------------------
+
+
+def packing_report(packing: Packing, rn: float = 1.0, bins: int = 20) -> dict:
+    """Summary of a packing for logs and run records (JSON-serialisable).
+
+    Near pairs and bonds are taken in free space (the sample's cut ends and faces), with
+    :func:`coatjax.bonds.find_bonds`: a bond joins two particles whose surface gap
+    ``h = |x_i - x_j| - r_i - r_j`` is below ``rn * mean_radius``.
+
+    Returns a dict with: ``n``, ``dim``, ``box``, ``volume_fraction`` (2D: the area fraction, also
+    under ``area_fraction``), ``mean_radius``, ``gap`` (statistics of the near-pair gaps, length:
+    ``count``, ``n_overlapping`` (h < 0), ``min``, ``p01``, ``p05``, ``p50``, ``max_gap``, and
+    ``histogram`` with ``counts`` and ``edges`` over ``[0, rn * mean_radius]``; statistics are None
+    if there is no near pair), ``rn``, ``bonds``, ``bonds_per_particle`` = 2 M / N and
+    ``isolated_fraction`` (particles with no bond).
+    """
+    if not isinstance(packing, Packing):
+        raise ValueError(f"packing must be a Packing, got {type(packing).__name__}")
+    rn = _scalar("rn", rn)
+    _validate.positive("rn", rn)
+    if isinstance(bins, bool) or not isinstance(bins, (int, np.integer)) or bins < 1:
+        raise ValueError(f"bins must be a positive int, got {bins!r}")
+    max_gap = float(rn) * packing.mean_radius
+    bonds = find_bonds(packing.positions, packing.radii, packing.box, float(rn))
+    h = np.asarray(bonds.h0, dtype=float)
+    counts, edges = np.histogram(h, bins=int(bins), range=(0.0, max_gap))
+    has = h.size > 0
+    gap = {
+        "count": int(h.size),
+        "n_overlapping": int(np.sum(h < 0)),
+        "min": float(h.min()) if has else None,
+        "p01": float(np.percentile(h, 1)) if has else None,
+        "p05": float(np.percentile(h, 5)) if has else None,
+        "p50": float(np.percentile(h, 50)) if has else None,
+        "max_gap": max_gap,
+        "histogram": {"counts": [int(c) for c in counts], "edges": [float(e) for e in edges]},
+    }
+    degree = np.bincount(np.concatenate([bonds.i, bonds.j]).astype(int), minlength=packing.n)
+    report = {
+        "n": packing.n,
+        "dim": packing.dim,
+        "box": [float(b) for b in packing.box],
+        "volume_fraction": packing.volume_fraction,
+        "mean_radius": packing.mean_radius,
+        "gap": gap,
+        "rn": float(rn),
+        "bonds": bonds.count,
+        "bonds_per_particle": 2.0 * bonds.count / packing.n,
+        "isolated_fraction": float(np.mean(degree == 0)),
+    }
+    if packing.dim == 2:
+        report["area_fraction"] = packing.volume_fraction
+    return report

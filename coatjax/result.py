@@ -1,0 +1,59 @@
+"""The result of a virtual test: curve, summary figures, options and run time."""
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+
+
+@dataclasses.dataclass(frozen=True)
+class TestResult:
+    """A virtual test's outcome.
+
+    Attributes:
+      test: "tension" or "bending".
+      strain, stress: the curve (fraction, MPa); in bending eq. (3) and eq. (2).
+      modulus: exact initial slope d stress / d strain (MPa).
+      max_stress: peak stress (MPa). strain_at_failure: see ``summary.strain_at_failure``.
+      failed: whether the sample failed within the run.
+      options: every option used (JSON-able). run_time: wall seconds, compilation included.
+      info: scene and solver diagnostics (particles, bonds, broken bonds, force balance, ...).
+      positions, bonds, alive: final positions, (M, 2) bonded pairs and their final state, for plots.
+      reference_positions, radii: the packing as loaded.
+    """
+
+    test: str
+    strain: np.ndarray
+    stress: np.ndarray
+    modulus: float
+    max_stress: float
+    strain_at_failure: float
+    failed: bool
+    options: dict
+    run_time: float
+    info: dict
+    positions: np.ndarray = dataclasses.field(repr=False)
+    reference_positions: np.ndarray = dataclasses.field(repr=False)
+    radii: np.ndarray = dataclasses.field(repr=False)
+    bonds: np.ndarray = dataclasses.field(repr=False)
+    alive: np.ndarray = dataclasses.field(repr=False)
+
+    def summary(self) -> dict:
+        return dict(test=self.test, modulus=self.modulus, max_stress=self.max_stress,
+                    strain_at_failure=self.strain_at_failure, failed=self.failed)
+
+    def to_dict(self) -> dict:
+        """JSON-able: summary figures, the curve, the options used and the run time."""
+        out = self.summary()
+        out.update(strain=self.strain.tolist(), stress=self.stress.tolist(), options=self.options,
+                   run_time=self.run_time, info=self.info)
+        return json.loads(json.dumps(out, default=_jsonable))
+
+
+def _jsonable(value):
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    raise TypeError(f"not JSON-able: {type(value)}")

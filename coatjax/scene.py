@@ -1,0 +1,181 @@
+"""A scene: a packing with its bonds, boundary conditions and binder, ready for a solver.
+
+A scene has two parts. ``Structure`` is static (hashable, part of the traced program): the
+dimension, whether overlap contacts exist, the compression law and the strain definition. A
+scene that leaves contacts out compiles a program with no contact term at all. ``Scene``
+holds the arrays (a PyTree): reference positions, bond topology, prescribed displacements, and
+the binder parameters kept as arrays so that changing them never retraces.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from coatjax import bonds as bonds_lib
+
+COMPRESSION_LAWS = ("bridge", "literal")
+
+
+@dataclasses.dataclass(frozen=True)
+class Structure:
+    """Static configuration of a scene (changes here retrace; they never change in a sweep).
+
+    Attributes:
+      dim: 2 or 3.
+      contact: whether overlapping surfaces repel (a candidate list found at set-up).
+      compression: ``"bridge"``: a compressed bridge resists with the binder's modulus and
+        overlaps repel with ``C``; ``"literal"``: the paper's ``F = C eps`` for every
+        neighbour pair closer than its initial gap (broken bonds included).
+      strain: ``"gap"`` or ``"center"``, see ``bonds.bond_strain``.
+    """
+
+    dim: int
+    contact: bool = True
+    compression: str = "bridge"
+    strain: str = "gap"
+
+
+def _arrays(cls):
+    fields = [f.name for f in dataclasses.fields(cls)]
+    meta = [n for n in fields if n == "structure"]
+    return jax.tree_util.register_dataclass(cls, data_fields=[n for n in fields if n not in meta], meta_fields=meta)
+
+
+@_arrays
+@dataclasses.dataclass(frozen=True)
+class Scene:
+    """Arrays of a scene. Lengths in the packing's unit, forces in MPa * length^2.
+
+    Attributes:
+      x0: (N, dim) reference positions.
+      radii: (N,) radii as simulated.
+      bond_i, bond_j: (M,) bonded pairs; h0, d0: their initial surface gap and centre distance.
+      contact_i, contact_j: (K,) candidate pairs for overlap repulsion (empty without contact).
+      prescribed: (N, dim) bool, displacement components set by the test (grips, pull-up zone).
+      drive: (N, dim) displacement of each prescribed component per unit load displacement ``u``.
+      support: (N,) bool, particles that a one-sided support keeps from moving up (+y).
+      A, B, stf: binder (MPa, -, fraction). area: bridge cross-section ``pi Rb^2``.
+      C: contact (or literal compression) stiffness, MPa * length^2. r_mean: mean radius.
+      structure: the static ``Structure``.
+    """
+
+    x0: jax.Array
+    radii: jax.Array
+    bond_i: jax.Array
+    bond_j: jax.Array
+    h0: jax.Array
+    d0: jax.Array
+    contact_i: jax.Array
+    contact_j: jax.Array
+    prescribed: jax.Array
+    drive: jax.Array
+    support: jax.Array
+    A: jax.Array
+    B: jax.Array
+    stf: jax.Array
+    area: jax.Array
+    C: jax.Array
+    r_mean: jax.Array
+    structure: Structure
+
+    @property
+    def n(self) -> int:
+        return self.x0.shape[0]
+
+    @property
+    def rest_length(self):
+        return self.h0 if self.structure.strain == "gap" else self.d0
+
+
+def build_scene(packing, binder, *, rn, rb, C, prescribed, drive, support, structure: Structure,
+                contact_skin: float = 0.5) -> Scene:
+    """Find the bonds (and contact candidates) of ``packing`` and assemble a ``Scene``.
+
+    ``rn``, ``rb`` and ``contact_skin`` are multiples of the mean radius as simulated. Contact
+    candidates are the pairs with gap below ``max(rn, contact_skin)`` mean radii at set-up: a
+    fixed list, valid while no particle moves more than about half the skin relative to its
+    neighbours (solvers check this and warn).
+    """
+    radii = np.asarray(packing.radii, dtype=float)
+    x0 = np.asarray(packing.positions, dtype=float)
+    r_mean = float(radii.mean())
+    table = bonds_lib.find_bonds(x0, radii, packing.box, rn)
+    if structure.contact:
+        ci, cj, _ = bonds_lib.pairs_within_gap(x0, radii, packing.box, max(rn, contact_skin) * r_mean)
+    else:
+        ci = cj = np.zeros(0, dtype=int)
+    d0 = np.linalg.norm(x0[table.j] - x0[table.i], axis=1)
+    f = jnp.asarray
+    return Scene(
+        x0=f(x0), radii=f(radii), bond_i=f(table.i), bond_j=f(table.j), h0=f(table.h0), d0=f(d0),
+        contact_i=f(ci), contact_j=f(cj), prescribed=f(prescribed), drive=f(drive), support=f(support),
+        A=f(binder.A, dtype=float), B=f(binder.B, dtype=float), stf=f(binder.stf, dtype=float),
+        area=math.pi * (rb * r_mean) ** 2 * jnp.ones((), dtype=float), C=f(C, dtype=float),
+        r_mean=f(r_mean), structure=structure,
+    )
+
+
+def pair_geometry(x, scene: Scene, i, j):
+    """Centre distance ``d`` and surface gap ``h`` of pairs ``(i, j)`` at positions ``x``."""
+    d = bonds_lib.safe_norm(x[j] - x[i])
+    return d, d - scene.radii[i] - scene.radii[j]
+
+
+def strains(x, scene: Scene):
+    """(M,) local strain of every bond at positions ``x``."""
+    d, h = pair_geometry(x, scene, scene.bond_i, scene.bond_j)
+    return bonds_lib.bond_strain(d, h, scene.h0, scene.d0, scene.structure.strain)
+
+
+def bond_pair_energy(d, alive, scene: Scene):
+    """(M,) energy of each bond as a function of its centre distance ``d`` (MPa * length^3).
+
+    ``alive`` (M,) weights each bond (1 intact, 0 broken; fractional values are allowed).
+    """
+    h = d - scene.radii[scene.bond_i] - scene.radii[scene.bond_j]
+    eps = bonds_lib.bond_strain(d, h, scene.h0, scene.d0, scene.structure.strain)
+    L0 = scene.rest_length
+    if scene.structure.compression == "literal":
+        # The paper's F = C eps applies to every neighbour pair closer than its initial gap,
+        # broken or not; only the tensile branch belongs to the (breakable) bridge.
+        stretched = eps > 0
+        tension = bonds_lib.bond_energy(jnp.where(stretched, eps, 0.0), L0, scene.A, scene.B, scene.area)
+        return alive * tension + 0.5 * scene.C * L0 * jnp.where(stretched, 0.0, eps) ** 2
+    return alive * bonds_lib.bond_energy(eps, L0, scene.A, scene.B, scene.area)
+
+
+def contact_pair_energy(d, scene: Scene):
+    """(K,) overlap repulsion of each contact candidate as a function of its centre distance."""
+    h = d - scene.radii[scene.contact_i] - scene.radii[scene.contact_j]
+    return bonds_lib.contact_energy(h, scene.C, scene.r_mean)
+
+
+def pair_distances(x, scene: Scene):
+    """Centre distances of the bonds and (if the scene has contacts) of the contact pairs."""
+    d_bond = bonds_lib.safe_norm(x[scene.bond_j] - x[scene.bond_i])
+    if not scene.structure.contact:
+        return d_bond, None
+    return d_bond, bonds_lib.safe_norm(x[scene.contact_j] - x[scene.contact_i])
+
+
+def energy(x, alive, scene: Scene):
+    """Total elastic energy (MPa * length^3) of the scene at positions ``x``."""
+    d_bond, d_contact = pair_distances(x, scene)
+    total = jnp.sum(bond_pair_energy(d_bond, alive, scene))
+    if d_contact is not None:
+        total = total + jnp.sum(contact_pair_energy(d_contact, scene))
+    return total
+
+
+def bond_stiffness_bound(scene: Scene):
+    """Upper bound of any pair's axial stiffness ``dF/dh`` (MPa * length): for the time step
+    and for scaling tolerances. The bridge law is stiffest at ``eps <= 0``: ``A B area / L0``."""
+    k = jnp.max(scene.A * scene.B * scene.area / scene.rest_length) if scene.bond_i.shape[0] else 0.0
+    if scene.structure.contact or scene.structure.compression == "literal":
+        k_c = scene.C / scene.r_mean if scene.structure.compression == "bridge" else jnp.max(scene.C / scene.rest_length)
+        k = jnp.maximum(k, k_c)
+    return k

@@ -1,0 +1,183 @@
+"""Energy minimisation by a truncated Newton method (Newton-Krylov) with a Jacobi preconditioner.
+
+Why not FIRE: bridges at gaps near 0.005 radii are ~200x stiffer than those at one radius, and a
+random network adds soft modes on top, so first-order minimisers need thousands of iterations to
+reach the force balance a modulus needs. Newton's method on this nearly quadratic energy
+converges in a few steps; each step solves ``H p = -g`` by preconditioned conjugate gradients
+using Hessian-vector products only, from the exact pair blocks of ``PairHessian``: no matrix is
+ever built.
+
+Degenerate directions (zero-stiffness shear modes of a lattice, particles that lost every bond)
+carry no gradient, so CG never moves along them; a negative-curvature direction (a buckling
+bridge) ends CG early, as in Steihaug's method. Only the free components (``free`` mask) move.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from coatjax import bonds as bonds_lib
+from coatjax import scene as scene_lib
+
+
+class MinimiseInfo(NamedTuple):
+    newton_steps: jax.Array
+    cg_steps: jax.Array
+    residual: jax.Array  # max |force| on a free component at the end, MPa * length^2
+    converged: jax.Array
+
+
+class PairHessian(NamedTuple):
+    """The Hessian of a sum of central pair energies ``U(d)``, held as one 3-term block per pair.
+
+    For the pair ``(i, j)`` with unit vector ``n = (x_j - x_i)/d``, force ``f = U'(d)`` and axial
+    stiffness ``k = U''(d)``, the block is ``k n n^T + (f/d)(I - n n^T)``; it enters ``H`` as
+    ``+block`` at ``(i,i)`` and ``(j,j)`` and ``-block`` at ``(i,j)`` and ``(j,i)``. Held this way,
+    a Hessian-vector product is one gather and one scatter per pair: no autodiff, no matrix.
+    """
+
+    i: jax.Array
+    j: jax.Array
+    n: jax.Array       # (P, dim)
+    k: jax.Array       # (P,)
+    f_over_d: jax.Array  # (P,)
+
+    def matvec(self, v):
+        w = v[self.j] - v[self.i]
+        along = jnp.sum(self.n * w, axis=1, keepdims=True)
+        hw = self.k[:, None] * along * self.n + self.f_over_d[:, None] * (w - along * self.n)
+        return jnp.zeros_like(v).at[self.j].add(hw).at[self.i].add(-hw)
+
+    def diagonal(self, n_particles):
+        """Positive approximation of the diagonal (transverse term in absolute value): the
+        Jacobi preconditioner."""
+        n2 = self.n**2
+        block = self.k[:, None] * n2 + jnp.abs(self.f_over_d)[:, None] * (1.0 - n2)
+        diag = jnp.zeros((n_particles, self.n.shape[1]), self.n.dtype)
+        return diag.at[self.i].add(block).at[self.j].add(block)
+
+
+def _pair_terms(x, i, j, pair_energy):
+    dx = x[j] - x[i]
+    d = bonds_lib.safe_norm(dx)
+    safe_d = jnp.where(d > 0, d, 1.0)
+    first = lambda r: jax.grad(lambda s: jnp.sum(pair_energy(s)))(r)
+    f, k = jax.jvp(first, (d,), (jnp.ones_like(d),))
+    return dx / safe_d[:, None], k, f / safe_d
+
+
+def pair_hessian(x, alive, scene) -> PairHessian:
+    """The exact Hessian of ``scene.energy`` at ``x``, as pair blocks (bonds, then contacts)."""
+    n, k, fd = _pair_terms(x, scene.bond_i, scene.bond_j, lambda d: scene_lib.bond_pair_energy(d, alive, scene))
+    i, j = scene.bond_i, scene.bond_j
+    if scene.structure.contact:
+        n_c, k_c, fd_c = _pair_terms(x, scene.contact_i, scene.contact_j,
+                                     lambda d: scene_lib.contact_pair_energy(d, scene))
+        i, j = jnp.concatenate([i, scene.contact_i]), jnp.concatenate([j, scene.contact_j])
+        n, k, fd = jnp.concatenate([n, n_c]), jnp.concatenate([k, k_c]), jnp.concatenate([fd, fd_c])
+    return PairHessian(i, j, n, k, fd)
+
+
+def _masked_system(hessian, free, n_particles):
+    """Operator and Jacobi preconditioner of ``H`` restricted to the free components."""
+    diag = hessian.diagonal(n_particles) * free
+    scale = jnp.max(diag)
+    # A whisper of Levenberg damping keeps CG well posed on exactly singular directions.
+    damping = 1e-12 * scale
+    minv = free / (diag + damping + jnp.where(free > 0, 0.0, 1.0))
+    return (lambda v: hessian.matvec(v * free) * free + damping * v), minv
+
+
+def _pcg(hvp, b, minv, rtol, max_iter):
+    """Preconditioned CG for ``H p = b``; stops at ``|r| <= rtol |b|`` or on negative curvature."""
+
+    def cond(s):
+        k, _, r, _, _, stop = s
+        return (k < max_iter) & ~stop & (jnp.linalg.norm(r) > rtol * jnp.linalg.norm(b))
+
+    def body(s):
+        k, p, r, z_dir, rz, _ = s
+        hz = hvp(z_dir)
+        curvature = jnp.vdot(z_dir, hz)
+        negative = curvature <= 0
+        alpha = rz / jnp.where(negative, 1.0, curvature)
+        # On negative curvature keep what we have; if nothing yet, the preconditioned gradient.
+        p_new = jnp.where(negative, jnp.where(k == 0, minv * b, p), p + alpha * z_dir)
+        r_new = jnp.where(negative, r, r - alpha * hz)
+        z = minv * r_new
+        rz_new = jnp.vdot(r_new, z)
+        d_new = z + (rz_new / jnp.where(rz == 0, 1.0, rz)) * z_dir
+        return k + 1, p_new, r_new, d_new, rz_new, negative
+
+    z = minv * b
+    init = (jnp.zeros((), jnp.int32), jnp.zeros_like(b), b, z, jnp.vdot(b, z), jnp.zeros((), bool))
+    k, p, *_ = jax.lax.while_loop(cond, body, init)
+    return p, k
+
+
+def minimise(x, free, alive, scene, *, force_tol, max_newton=60, max_cg=4000, cg_rtol=1e-6):
+    """Minimise the scene's energy over the components where ``free`` is 1.
+
+    Args:
+      x: (N, dim) start; prescribed components keep their values.
+      free: (N, dim) 1.0 where a component may move, 0.0 where it is held.
+      alive: (M,) bond weights.
+      force_tol: stop when every free force component is below this (MPa * length^2).
+
+    Returns ``(x, MinimiseInfo)``.
+    """
+    energy = lambda y: scene_lib.energy(y, alive, scene)
+    grad = jax.grad(energy)
+
+    def masked_grad(y):
+        return grad(y) * free
+
+    def cond(s):
+        it, _, g, _, _ = s
+        return (it < max_newton) & (jnp.max(jnp.abs(g)) > force_tol)
+
+    def body(s):
+        it, y, g, e, cg_total = s
+        hvp, minv = _masked_system(pair_hessian(y, alive, scene), free, y.shape[0])
+        p, k = _pcg(hvp, -g, minv, cg_rtol, max_cg)
+        slope = jnp.vdot(g, p)
+        # Backtracking on the energy, with slack for its round-off near the minimum.
+        slack = 1e-13 * (jnp.abs(e) + 1.0)
+
+        def ls_cond(c):
+            a, e_try = c
+            return (e_try > e + 1e-4 * a * slope + slack) & (a > 1e-8)
+
+        def ls_body(c):
+            a, _ = c
+            return a * 0.5, energy(y + 0.5 * a * p)
+
+        alpha, e_new = jax.lax.while_loop(ls_cond, ls_body, (jnp.ones((), y.dtype), energy(y + p)))
+        y_new = y + alpha * p
+        return it + 1, y_new, masked_grad(y_new), e_new, cg_total + k
+
+    g0 = masked_grad(x)
+    init = (jnp.zeros((), jnp.int32), x, g0, energy(x), jnp.zeros((), jnp.int32))
+    it, x, g, _, cg_total = jax.lax.while_loop(cond, body, init)
+    residual = jnp.max(jnp.abs(g))
+    return x, MinimiseInfo(it, cg_total, residual, residual <= force_tol)
+
+
+def linear_response(x, free, alive, scene, direction, *, rtol=1e-10, max_cg=20000):
+    """Free displacement ``v`` that balances a prescribed displacement ``direction`` to first order.
+
+    Solves ``H_ff v = -(H direction)_f`` at ``x``; ``direction + v`` is the tangent of the
+    equilibrium path, so ``d(reaction)/du`` comes out exactly (no fitted slope).
+    """
+    hessian = pair_hessian(x, alive, scene)
+    hvp, minv = _masked_system(hessian, free, x.shape[0])
+    rhs = -hessian.matvec(direction) * free
+    v, k = _pcg(hvp, rhs, minv, rtol, max_cg)
+    return v * free, k
+
+
+def hessian_diagonal(x, alive, scene):
+    """(N, dim) positive approximation of the Hessian diagonal of the scene's energy."""
+    return pair_hessian(x, alive, scene).diagonal(x.shape[0])

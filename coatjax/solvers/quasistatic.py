@@ -1,0 +1,262 @@
+"""Quasi-static loading: displacement steps, equilibrium by energy minimisation, breakage cascade.
+
+At each load displacement ``u`` the free particles are brought to equilibrium (Newton-Krylov
+minimisation, ``solvers.newton``). A step that would overshoot a bond's strain to failure by more
+than ``break_tol`` is cut back by a secant estimate of where the first bond fails, so the peak
+is located rather than stepped over. Bonds past failure then break for good, and the scene is
+re-equilibrated at the same ``u`` until no further bond fails (the cascade) before the next step.
+Step lengths adapt so that no intact bond's strain grows by more than ``step * stf`` per step.
+Results do not depend on any time or rate: there is none.
+
+One-sided supports (bending) are an active set: a held particle is released when the support
+would have to pull it down to hold it, and held again if it rises above its start.
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+import warnings
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from coatjax import scene as scene_lib
+from coatjax import _validate
+from coatjax.solvers import newton
+
+
+@dataclasses.dataclass(frozen=True)
+class QuasiStatic:
+    """Options of the quasi-static solver.
+
+    Attributes:
+      step: largest strain increment of any intact bond per load step, as a fraction of stf.
+      break_tol: the first failure of a step is located to within ``break_tol * stf``.
+      force_tol: equilibrium tolerance on every free force component, relative to a bridge's
+        maximum force ``A pi Rb^2`` (never below what float round-off of the positions allows,
+        ``16 eps k_max |x|_max`` with ``k_max`` the stiffest pair).
+      max_steps: load steps at most (a warning says if the sample had not failed by then).
+      stop_fraction: the run ends once the load after a break falls below this fraction of peak.
+      cg_rtol: relative residual at which each Newton step's conjugate-gradient solve stops.
+      tail: after failure, loading goes on to ``tail`` times the failure displacement.
+    """
+
+    step: float = 0.1
+    break_tol: float = 0.002
+    force_tol: float = 1e-6
+    max_steps: int = 4000
+    stop_fraction: float = 0.02
+    cg_rtol: float = 1e-2
+    tail: float = 1.2
+
+    def __post_init__(self):
+        _validate.positive("step", self.step, upper=1.0)
+        _validate.positive("break_tol", self.break_tol, upper=1.0)
+        _validate.positive("force_tol", self.force_tol, upper=1e-2)
+        _validate.positive("max_steps", self.max_steps, upper=1e7)
+        _validate.in_range("stop_fraction", self.stop_fraction, 0.0, 0.5)
+        _validate.in_range("tail", self.tail, 1.0, 100.0)
+        _validate.positive("cg_rtol", self.cg_rtol, upper=0.5)
+
+
+@dataclasses.dataclass(frozen=True)
+class LoadPath:
+    """What a loading run recorded (NumPy arrays, one entry per equilibrium).
+
+    Attributes:
+      u: load displacement (length). load: force the loading device applies along the load axis
+        (MPa * length^2). counter: the force of all other constraints along that axis (equal and
+        opposite to ``load`` at equilibrium). broken: bonds broken so far. tangent: exact
+        ``d load / d u`` at ``u = 0``. x, alive: final positions and bond state. stats: solver
+        counters and timings.
+    """
+
+    u: np.ndarray
+    load: np.ndarray
+    counter: np.ndarray
+    broken: np.ndarray
+    tangent: float
+    x: np.ndarray
+    alive: np.ndarray
+    stats: dict
+
+
+@partial(jax.jit, static_argnames=("max_newton", "max_cg"))
+def _equilibrium(x, free, alive, scene, force_tol, cg_rtol, max_newton=60, max_cg=4000):
+    x, info = newton.minimise(x, free, alive, scene, force_tol=force_tol, cg_rtol=cg_rtol, max_newton=max_newton,
+                              max_cg=max_cg)
+    g = jax.grad(scene_lib.energy)(x, alive, scene)
+    _, gaps = scene_lib.pair_geometry(x, scene, scene.bond_i, scene.bond_j)
+    return x, g, scene_lib.strains(x, scene), jnp.min(gaps), info
+
+
+@jax.jit
+def _initial_tangent(free, scene):
+    """``(d load/du, d eps/du, dx/du)`` at the unloaded reference state, all bonds intact."""
+    alive = jnp.ones(scene.bond_i.shape, scene.x0.dtype)
+    v, _ = newton.linear_response(scene.x0, free, alive, scene, scene.drive)
+    path = scene.drive + v
+    grad = jax.grad(scene_lib.energy)
+    dg = jax.jvp(lambda y: grad(y, alive, scene), (scene.x0,), (path,))[1]
+    deps = jax.jvp(lambda y: scene_lib.strains(y, scene), (scene.x0,), (path,))[1]
+    return jnp.vdot(dg, scene.drive), deps, path
+
+
+def load_axis(scene) -> int:
+    return int(np.argmax(np.abs(np.asarray(scene.drive)).sum(axis=0)))
+
+
+def run(scene, options: QuasiStatic = QuasiStatic(), *, u_max=None, failure_drop=0.5, progress=False,
+        label="") -> LoadPath:
+    """Load ``scene`` quasi-statically until it fails (or ``u_max`` / ``max_steps``).
+
+    The sample has failed once the load after a breakage cascade is at most ``failure_drop``
+    times the peak; loading goes on to ``tail`` times that displacement (to show the curve past
+    failure), or until the load falls below ``stop_fraction`` of the peak.
+    """
+    t_start = time.perf_counter()
+    x0 = np.asarray(scene.x0)
+    prescribed = np.asarray(scene.prescribed)
+    drive = np.asarray(scene.drive)
+    support = np.asarray(scene.support)
+    stf = float(scene.stf)
+    axis = load_axis(scene)
+    # Forces cannot be resolved below the round-off of positions times the stiffest pair.
+    resolution = 16 * np.finfo(x0.dtype).eps * float(scene_lib.bond_stiffness_bound(scene)) * float(np.abs(x0).max())
+    force_tol = max(options.force_tol * float(scene.A * scene.area), resolution)
+    held = support.copy()
+
+    def free_mask():
+        free = (~prescribed).astype(float)
+        free[held, 1] = 0.0
+        return free
+
+    def place(x, u):
+        x = np.where(prescribed, x0 + u * drive, x)
+        x[held, 1] = x0[held, 1]
+        return x
+
+    counters = dict(first_overlap_u=None, minimisations=0, newton_steps=0, cg_steps=0, unconverged=0, max_residual=0.0, refinements=0)
+
+    def equilibrate(x, alive, u):
+        """Equilibrium for the current bonds, with the supports' active set resolved."""
+        nonlocal held
+        for _ in range(50):
+            x, g, eps, min_gap, info = _equilibrium(jnp.asarray(x), jnp.asarray(free_mask()), jnp.asarray(alive),
+                                                    scene, force_tol, options.cg_rtol)
+            x, g, eps = np.array(x), np.asarray(g), np.asarray(eps)
+            if float(min_gap) < 0 and counters["first_overlap_u"] is None:
+                counters["first_overlap_u"] = u
+            counters["minimisations"] += 1
+            counters["newton_steps"] += int(info.newton_steps)
+            counters["cg_steps"] += int(info.cg_steps)
+            counters["unconverged"] += int(not bool(info.converged))
+            counters["max_residual"] = max(counters["max_residual"], float(info.residual))
+            if not support.any():
+                break
+            release = held & (g[:, 1] > force_tol)
+            rehold = support & ~held & (x[:, 1] > x0[:, 1] + 1e-12)
+            if not (release.any() or rehold.any()):
+                break
+            held = (held & ~release) | rehold
+            x = place(x, u)
+        constrained = prescribed[:, axis] | (held if axis == 1 else np.zeros_like(held))
+        load = float(np.sum(g * drive))
+        counter = float(np.sum(np.where(constrained & (drive[:, axis] == 0), g[:, axis], 0.0)))
+        return x, eps, load, counter
+
+    t0 = time.perf_counter()
+    tangent, deps_du, path = (np.asarray(a) for a in _initial_tangent(jnp.asarray(free_mask()), scene))
+    tangent = float(tangent)
+    t_tangent = time.perf_counter() - t0
+    rate = float(np.max(np.abs(deps_du))) if deps_du.size else 0.0
+    if rate <= 0:
+        raise ValueError("the load reaches no bond: no bonded path joins the loaded particles (check rn and grip)")
+    u_first_break = stf / rate
+    du = options.step * u_first_break
+    limit_chosen = u_max is not None
+    u_max = 100.0 * u_first_break if u_max is None else u_max
+
+    alive = np.ones(scene.bond_i.shape[0])
+    x, eps_prev = x0.copy(), np.zeros_like(alive)
+    u_current, peak, ended, u_failed = 0.0, 0.0, False, None
+    rec = dict(u=[0.0], load=[0.0], counter=[0.0], broken=[0])
+    velocity, steps = path, 0
+
+    def record(u, load, counter):
+        rec["u"].append(u), rec["load"].append(load), rec["counter"].append(counter)
+        rec["broken"].append(int(alive.size - alive.sum()))
+
+    bar = _progress(progress, label)
+    while steps < options.max_steps and u_current < u_max:
+        du = min(du, u_max - u_current)
+        refinements = 0
+        while True:
+            u_try = u_current + du
+            x_new, eps, load, counter = equilibrate(place(x + du * velocity, u_try), alive, u_try)
+            over = (alive > 0) & (eps > stf * (1 + options.break_tol))
+            if over.any() and refinements < 12:
+                # Secant on each overshooting bond's strain: where would it have crossed stf?
+                target = stf * (1 + 0.5 * options.break_tol)
+                rise = np.maximum(eps - eps_prev, 1e-300)
+                t = np.min(np.where(over, (target - eps_prev) / rise, 1.0))
+                du *= float(np.clip(t, 0.02, 0.9))
+                refinements += 1
+                counters["refinements"] += 1
+                continue
+            break
+        steps += 1
+        u_current = u_try
+        record(u_try, load, counter)
+        peak = max(peak, load)
+        deps = np.max(np.where(alive > 0, eps - eps_prev, 0.0))
+        failing = _most_strained(eps, alive, stf, options.break_tol)
+        if failing.any():
+            while failing.any():  # the cascade, at fixed u
+                alive[failing] = 0.0
+                x_new, eps, load, counter = equilibrate(x_new, alive, u_try)
+                failing = _most_strained(eps, alive, stf, options.break_tol)
+            record(u_try, load, counter)
+            velocity = path
+            if u_failed is None and load <= failure_drop * peak:
+                u_failed = u_try
+            if load < options.stop_fraction * peak:
+                ended = True
+        if u_failed is not None and u_try >= options.tail * u_failed:
+            ended = True
+        else:
+            velocity = (x_new - x) / du
+        du_next = du * float(np.clip(options.step * stf / max(deps, 1e-300), 0.5, 2.0))
+        x, eps_prev, du = x_new, eps, du_next
+        bar.update(1)
+        bar.set_postfix(u=f"{u_try:.3g}", load=f"{load:.3g}", broken=rec["broken"][-1])
+        if ended:
+            break
+    bar.close()
+    if not ended and not (limit_chosen and u_current >= u_max * (1 - 1e-12)):
+        warnings.warn(f"{label or 'the run'} stopped at u={u_current:.4g} after {steps} steps before the sample "
+                      "failed; raise max_steps or max_strain", RuntimeWarning, stacklevel=3)
+    if counters["unconverged"]:
+        warnings.warn(f"{counters['unconverged']} of {counters['minimisations']} minimisations stopped above the force "
+                      "tolerance", RuntimeWarning, stacklevel=3)
+    stats = dict(counters, steps=steps, failed=ended, tangent_seconds=t_tangent,
+                 seconds=time.perf_counter() - t_start, force_tol=force_tol)
+    return LoadPath(u=np.array(rec["u"]), load=np.array(rec["load"]), counter=np.array(rec["counter"]),
+                    broken=np.array(rec["broken"]), tangent=tangent, x=x, alive=alive, stats=stats)
+
+
+def _most_strained(eps, alive, stf, tolerance):
+    """Bonds to break next: those past ``stf`` within ``tolerance`` (in units of stf) of the most
+    strained. Breaking them in order of strain, not all at once, keeps the crack path from
+    depending on the load step; bonds strained alike (a lattice) still break together."""
+    ratio = np.where(alive > 0, eps / stf, -np.inf)
+    top = ratio.max(initial=-np.inf)
+    return (ratio > 1.0) & (ratio >= top - tolerance)
+
+
+def _progress(enabled, label):
+    from tqdm.auto import tqdm
+
+    return tqdm(desc=label or "loading", unit="step", disable=not enabled, leave=False)

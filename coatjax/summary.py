@@ -1,0 +1,31 @@
+"""Summary figures of a stress-strain curve: modulus, maximum stress, strain at failure.
+
+``modulus`` is not fitted to the curve: bonds at gaps near 0.005 radii turn nonlinear at sample
+strains near 1e-5, so any visible stretch of the curve is already softer than the initial slope.
+The quasi-static solver gives the exact initial tangent ``d stress / d strain`` at zero load from
+one linear solve (``solvers.newton.linear_response``), and that is the modulus.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+def max_stress(stress) -> float:
+    """The peak of the curve (MPa); the curve's points are equilibria just before each break."""
+    return float(np.max(stress)) if len(stress) else 0.0
+
+
+def strain_at_failure(strain, stress, failure_drop: float = 0.5):
+    """Strain at which the sample has failed, and whether it did.
+
+    Failure is the first equilibrium after the peak at which the stress has fallen to
+    ``failure_drop`` (default one half) of the peak or below; with displacement control this is
+    the load step whose breakage cascade took the load away. Returns ``(strain, failed)``; if
+    the curve never drops that far, the last strain reached and ``False``.
+    """
+    strain, stress = np.asarray(strain), np.asarray(stress)
+    peak_at = int(np.argmax(stress))
+    below = np.nonzero(stress[peak_at:] <= failure_drop * stress[peak_at])[0]
+    if below.size == 0:
+        return float(strain[-1]), False
+    return float(strain[peak_at + below[0]]), True

@@ -1,0 +1,63 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from coatjax import bonds
+
+
+def test_force_is_eq1_in_tension_and_linear_in_compression():
+    A, B, area = 9.4, 24.0, np.pi
+    eps = np.array([-0.3, -1e-6, 0.0, 1e-6, 0.05, 2.0])
+    f = np.asarray(bonds.bond_force(eps, A, B, area))
+    expected = np.where(eps > 0, A * (1 - np.exp(-B * eps)) * area, A * B * eps * area)
+    np.testing.assert_allclose(f, expected, rtol=1e-12, atol=1e-300)
+
+
+def test_force_is_the_derivative_of_the_energy():
+    # dU/dh = F, with eps = (h - h0)/h0 and U = h0 * integral F deps.
+    A, B, area, h0 = 15.5, 29.0, np.pi * 0.8**2, 0.03
+    h = jnp.linspace(0.2 * h0, 4 * h0, 41)
+    dU = jax.vmap(jax.grad(lambda hh: bonds.bond_energy((hh - h0) / h0, h0, A, B, area)))(h)
+    np.testing.assert_allclose(dU, bonds.bond_force((h - h0) / h0, A, B, area), rtol=1e-10)
+    # and agrees with a central finite difference of the energy itself
+    U = lambda hh: bonds.bond_energy((hh - h0) / h0, h0, A, B, area)
+    step = 1e-7 * h0
+    fd = (U(h + step) - U(h - step)) / (2 * step)
+    np.testing.assert_allclose(fd, dU, rtol=1e-6)
+
+
+def test_initial_tangent_is_exact_at_zero_strain():
+    # The slope at eps = 0 must be A*B*area from both sides; a max/min split would halve it.
+    A, B, area = 32.0, 36.0, 1.0
+    k = jax.grad(jax.grad(lambda e: bonds.bond_energy(e, 1.0, A, B, area)))(0.0)
+    assert float(k) == pytest.approx(A * B * area, rel=1e-14)
+    tiny = jax.grad(lambda e: bonds.bond_energy(e, 1.0, A, B, area))(1e-12)
+    assert float(tiny) == pytest.approx(A * B * area * 1e-12, rel=1e-9)
+
+
+def test_energy_stays_finite_far_in_compression_and_tension():
+    e = bonds.bond_energy(jnp.array([-50.0, 500.0]), 0.005, 32.0, 36.0, 1.0)
+    g = jax.vmap(jax.grad(lambda x: bonds.bond_energy(x, 0.005, 32.0, 36.0, 1.0)))(jnp.array([-50.0, 500.0]))
+    assert np.all(np.isfinite(e)) and np.all(np.isfinite(g))
+
+
+def test_contact_repels_only_on_overlap():
+    f = jax.vmap(jax.grad(lambda h: bonds.contact_energy(h, 1e6, 1.0)))(jnp.array([-0.01, 0.0, 0.01]))
+    np.testing.assert_allclose(f, [-1e4, 0.0, 0.0])
+
+
+def test_find_bonds_matches_brute_force():
+    rng = np.random.default_rng(1)
+    x = rng.uniform(0, 1, (150, 3)) * np.array([20.0, 8.0, 8.0])
+    r = np.full(150, 0.7)
+    table = bonds.find_bonds(x, r, np.array([20.0, 8.0, 8.0]), rn=1.0)
+    d = np.linalg.norm(x[:, None] - x[None], axis=-1) - 1.4
+    i, j = np.nonzero(np.triu(d < 0.7, 1))
+    assert set(zip(table.i.tolist(), table.j.tolist())) == set(zip(i.tolist(), j.tolist()))
+    np.testing.assert_allclose(table.h0, d[table.i, table.j])
+
+
+def test_safe_norm_has_finite_gradient_at_zero():
+    g = jax.grad(lambda v: bonds.safe_norm(v))(jnp.zeros(3))
+    assert np.all(np.isfinite(g))

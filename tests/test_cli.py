@@ -1,0 +1,168 @@
+"""Command line, run records (io) and the paper reproduction on a reduced set."""
+import csv
+import json
+import math
+import sys
+
+import numpy as np
+import pytest
+
+from coatjax import cli, io, paper
+from coatjax.binder import binder_table
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+SIZE_2D = "40x10"  # the conftest's small 2D packing: shared packing cache and compiled programs
+
+
+def test_tension_writes_curve_summary_and_figure(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert cli.main(["tension", "--binder", "zhu-77", "--dim", "2", "--size", SIZE_2D, "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    strain, stress = io.read_curve_csv(out / "curve.csv")
+    assert len(strain) >= 5 and strain.shape == stress.shape
+    assert strain[0] == 0.0 and stress[0] == 0.0 and np.all(np.diff(strain) >= 0)
+    assert np.all(np.isfinite(stress)) and stress.max() > 0
+    with open(out / "curve.csv") as fh:
+        assert next(csv.reader(fh)) == ["strain", "stress_MPa"]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["test"] == "tension" and summary["modulus"] > 0
+    assert summary["max_stress"] == pytest.approx(stress.max())
+    assert summary["strain_at_failure"] > 0 and summary["failed"] is True
+    assert summary["options"]["rn"] == 1.0 and summary["run_time"] > 0
+    assert summary["packing"]["n"] == summary["info"]["particles"] > 10
+    assert summary["binder"]["A"] == 9.4 and summary["sample"]["size"] == [40.0, 10.0]
+    png = (out / "curve.png").read_bytes()
+    assert png.startswith(PNG_MAGIC) and len(png) > 10_000
+    for word in ("modulus", "max stress", "strain at failure", "run time"):
+        assert word in printed
+    assert f"{summary['modulus']:.6g}" in printed
+
+
+@pytest.mark.parametrize("args,names", [
+    (["tension", "--binder", "foo"], "--binder"),
+    (["tension", "--binder", "zhu-99"], "latex must be one of"),
+    (["bending", "--binder", "nobody-40"], "source must be one of"),
+    (["tension", "--size", "10x"], "--size"),
+    (["tension", "--size", "40x10x10"], "--size"),
+    (["tension", "--dim", "3"], "--size"),
+    (["tension", "--size", "40x10x10x10"], "--size"),
+    (["tension", "--dim", "4"], "--dim"),
+    (["tension", "--pvc", "2"], "--pvc"),
+    (["tension", "--pvc", "0.01"], "pvc"),
+    (["tension", "--grip", "-1"], "--grip"),
+    (["bending", "--zone", "abc"], "--zone"),
+    (["tension", "--solver", "euler"], "--solver"),
+    (["tension", "--size", "2x10"], "size"),
+    (["tension", "--grip", "30"], "grip"),
+])
+def test_bad_input_exits_2_with_one_line(args, names, tmp_path, capsys):
+    argv = list(args)
+    if "--binder" not in argv:
+        argv += ["--binder", "zhu-77"]
+    if "--size" not in argv:
+        argv += ["--size", SIZE_2D]
+    argv += ["--out", str(tmp_path / "bad")]
+    with pytest.raises(SystemExit) as exc:
+        cli.main(argv)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    last = [line for line in err.replace("\r", "\n").splitlines() if line.strip()][-1]  # after any progress bar
+    assert last.startswith("coatjax: error: ") and names in last
+    assert "Traceback" not in err
+    assert not (tmp_path / "bad" / "summary.json").exists()
+
+
+def test_missing_out_and_command(capsys):
+    for argv in (["tension", "--binder", "zhu-77", "--size", SIZE_2D], []):
+        with pytest.raises(SystemExit) as exc:
+            cli.main(argv)
+        assert exc.value.code == 2
+    assert capsys.readouterr().err.count("coatjax: error: ") == 2
+
+
+def test_parse_size():
+    assert cli.parse_size("100x10x10") == (100.0, 10.0, 10.0)
+    assert cli.parse_size("300X30") == (300.0, 30.0)
+    for bad in ("10x", "x", "10x-3", "axb", "10xnan"):
+        with pytest.raises(Exception):
+            cli.parse_size(bad)
+
+
+def test_pack_command(tmp_path, capsys):
+    out = tmp_path / "pack"
+    assert cli.main(["pack", "--size", SIZE_2D, "--seed", "0", "--out", str(out)]) == 0
+    report = json.loads((out / "packing.json").read_text())
+    printed = capsys.readouterr().out
+    assert report["dim"] == 2 and report["box"] == [40.0, 10.0] and report["n"] > 10 and report["bonds"] > 0
+    assert json.loads(printed[:printed.rindex("}") + 1]) == report
+    data = np.load(out / "packing.npz")
+    assert data["positions"].shape == (report["n"], 2)
+
+
+def test_python_dash_m(tmp_path, monkeypatch, capsys):
+    # ``python -m coatjax`` runs coatjax/__main__.py; run it in-process (a subprocess would re-import JAX)
+    import runpy
+
+    monkeypatch.setattr(sys, "argv", ["coatjax", "tension", "--binder", "foo", "--size", SIZE_2D,
+                                      "--out", str(tmp_path)])
+    with pytest.raises(SystemExit) as exc:
+        runpy.run_module("coatjax", run_name="__main__")
+    assert exc.value.code == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1].startswith("coatjax: error: argument --binder")
+
+
+def test_curve_csv_round_trip(tmp_path):
+    class R:
+        strain = np.array([0.0, 1e-4, 2.5e-4])
+        stress = np.array([0.0, 1.23456789012345, 0.5])
+
+    path = io.write_curve_csv(R, tmp_path / "a" / "c.csv")
+    strain, stress = io.read_curve_csv(path)
+    np.testing.assert_array_equal(strain, R.strain)
+    np.testing.assert_array_equal(stress, R.stress)
+    (tmp_path / "bad.csv").write_text("x,y\n1,2\n")
+    with pytest.raises(ValueError, match="header"):
+        io.read_curve_csv(tmp_path / "bad.csv")
+
+
+def test_paper_plan_covers_the_study():
+    runs = paper.plan()
+    assert len(runs) == 8 * 3 * (2 + 3)  # binders x seeds x (2D: tension, bending; 3D: + tension rn 1.5)
+    assert {r[2] for r in runs} == {(300.0, 30.0), (100.0, 10.0, 10.0)}
+    extra = [r for r in runs if r[7] != 1.0]
+    assert len(extra) == 8 * 3 and all(r[0] == 3 and r[6] == "tension" and r[7] == 1.5 for r in extra)
+    quick = paper.plan(seeds=(4, 5), quick=True)
+    assert {r[1] for r in quick} == {4} and len(quick) == 8 * 5
+    with pytest.raises(ValueError):
+        paper.plan(binders=["zhu-1"])
+
+
+def test_paper_reproduce_reduced(tmp_path, monkeypatch):
+    # the quick set restricted to two binders in 2D, on the small 40x10 packing shared with the tests above
+    monkeypatch.setitem(paper.QUICK_SIZES, 2, (40.0, 10.0))
+    binders = ["zhu-77", "najafi-40"]
+    rows = paper.reproduce(tmp_path, quick=True, progress=False, binders=binders, dims=(2,))
+    assert len(rows) == 4
+    with open(tmp_path / "results.csv", newline="") as fh:
+        written = list(csv.DictReader(fh))
+    assert len(written) == 4
+    assert {(r["source"], float(r["latex"]), r["test"]) for r in written} == {
+        (s, lx, t) for s, lx in (("zhu", 77.0), ("najafi", 40.0)) for t in ("tension", "bending")}
+    table = {(t["source"], t["latex_wt_pct"]): t for t in binder_table()}
+    for r in written:
+        assert r["error"] == "", r["error"]
+        assert r["dim"] == "2" and r["seed"] == "0" and float(r["rn"]) == 1.0
+        assert float(r["modulus"]) > 0 and float(r["max_stress"]) > 0 and float(r["strain_at_failure"]) > 0
+        t = table[(r["source"], float(r["latex"]))]
+        assert float(r["binder_E"]) == pytest.approx(t["A_MPa"] * t["B"])
+        assert float(r["binder_stf"]) == pytest.approx(t["stf_pct"] / 100)
+    summary = paper.read_csv(tmp_path / "summary.csv")
+    assert len(summary) == 4
+    for s in summary:
+        match = [r for r in rows if (r["source"], r["latex"], r["test"]) == (s["source"], s["latex"], s["test"])]
+        assert s["n"] == 1 and s["modulus_mean"] == pytest.approx(match[0]["modulus"])
+        assert math.isnan(s["modulus_std"])
+        assert s["modulus_over_binder_E"] == pytest.approx(s["modulus_mean"] / s["binder_E"])
+    assert (tmp_path / "paper.png").read_bytes().startswith(PNG_MAGIC)
+    timing = json.loads((tmp_path / "timing.json").read_text())
+    assert timing["runs"] == 4 and timing["errors"] == 0 and timing["total_wall_time_s"] > 0

@@ -1,0 +1,32 @@
+"""The quasi-static solver: its answers must not depend on its own step."""
+import numpy as np
+import pytest
+
+import coatjax as cj
+
+
+@pytest.mark.parametrize("test", ["tension", "bending"])
+def test_halving_the_step_changes_results_by_under_one_percent(small_2d, test):
+    run = getattr(cj, test)
+    binder = cj.binder_from_table("najafi", 60)
+    kw = dict(support=4.0, zone=8.0) if test == "bending" else {}
+    coarse = run(small_2d, binder, **kw)
+    fine = run(small_2d, binder, solver_options=cj.QuasiStatic(step=0.05, break_tol=0.001), **kw)
+    assert fine.info["solver_stats"]["steps"] > coarse.info["solver_stats"]["steps"]
+    for q in ("modulus", "max_stress", "strain_at_failure"):
+        assert getattr(fine, q) == pytest.approx(getattr(coarse, q), rel=0.01), q
+
+
+def test_modulus_is_the_slope_of_the_curve_at_small_strain(small_2d):
+    """The exact tangent against a secant taken at a strain far below the first break."""
+    binder = cj.binder_from_table("zhu", 100)
+    res = cj.tension(small_2d, binder, max_strain=1e-9, solver_options=cj.QuasiStatic(step=0.001, force_tol=1e-9))
+    secant = res.stress[-1] / res.strain[-1]
+    assert secant == pytest.approx(res.modulus, rel=1e-5)
+
+
+def test_bad_solver_options():
+    with pytest.raises(ValueError, match="step"):
+        cj.QuasiStatic(step=0.0)
+    with pytest.raises(ValueError, match="force_tol"):
+        cj.QuasiStatic(force_tol=1.0)

@@ -1,0 +1,87 @@
+"""Physics of the assembled scene: Newton's third law, invariances, forces from the energy."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import coatjax as cj
+from coatjax import scene as scene_lib
+
+
+def _scene(packing, contact=True, compression="bridge"):
+    n, dim = packing.positions.shape
+    binder = cj.binder_from_table("zhu", 58)
+    structure = scene_lib.Structure(dim=dim, contact=contact, compression=compression)
+    return scene_lib.build_scene(packing, binder, rn=1.0, rb=1.0, C=1e4, prescribed=np.zeros((n, dim), bool),
+                                 drive=np.zeros((n, dim)), support=np.zeros(n, bool), structure=structure)
+
+
+def _deformed(scene, seed=0, amplitude=0.02):
+    rng = np.random.default_rng(seed)
+    return scene.x0 + amplitude * jnp.asarray(rng.standard_normal(scene.x0.shape))
+
+
+def _rotation(dim, seed=3):
+    q, _ = np.linalg.qr(np.random.default_rng(seed).standard_normal((dim, dim)))
+    return q * np.sign(np.linalg.det(q))
+
+
+@pytest.fixture(scope="module", params=["2d", "3d"])
+def scene(request, small_2d, small_3d):
+    return _scene(small_2d if request.param == "2d" else small_3d)
+
+
+def test_newtons_third_law(scene):
+    alive = jnp.ones(scene.bond_i.shape)
+    f = -jax.grad(scene_lib.energy)(_deformed(scene), alive, scene)
+    scale = float(jnp.max(jnp.abs(f)))
+    assert scale > 0
+    np.testing.assert_allclose(np.asarray(jnp.sum(f, axis=0)), 0.0, atol=1e-10 * scale * scene.n)
+
+
+def test_energy_and_forces_invariant_under_translation_and_rotation(scene):
+    alive = jnp.ones(scene.bond_i.shape)
+    x = _deformed(scene)
+    e = scene_lib.energy(x, alive, scene)
+    f = jax.grad(scene_lib.energy)(x, alive, scene)
+    shift = jnp.asarray(np.linspace(3.0, -7.0, scene.x0.shape[1]))
+    rot = jnp.asarray(_rotation(scene.x0.shape[1]))
+    e_t = scene_lib.energy(x + shift, alive, scene)
+    e_r = scene_lib.energy(x @ rot.T, alive, scene)
+    f_r = jax.grad(scene_lib.energy)(x @ rot.T, alive, scene)
+    assert float(e) > 0
+    assert float(e_t) == pytest.approx(float(e), rel=1e-9)
+    assert float(e_r) == pytest.approx(float(e), rel=1e-9)
+    np.testing.assert_allclose(np.asarray(f_r), np.asarray(f @ rot.T), atol=1e-8 * float(jnp.max(jnp.abs(f))))
+
+
+def test_gradient_matches_finite_differences_of_the_energy(scene):
+    alive = jnp.ones(scene.bond_i.shape).at[::3].set(0.0)
+    x = _deformed(scene, seed=2)
+    g = jax.grad(scene_lib.energy)(x, alive, scene)
+    rng = np.random.default_rng(5)
+    for _ in range(3):
+        v = jnp.asarray(rng.standard_normal(x.shape))
+        h = 1e-6
+        fd = (scene_lib.energy(x + h * v, alive, scene) - scene_lib.energy(x - h * v, alive, scene)) / (2 * h)
+        assert float(fd) == pytest.approx(float(jnp.vdot(g, v)), rel=1e-6)
+
+
+def test_broken_bonds_carry_no_force_and_contacts_repel_overlaps(small_2d):
+    scene = _scene(small_2d)
+    nothing = jnp.zeros(scene.bond_i.shape)
+    # pull everything apart by 10 %: with every bond broken, no force remains
+    x = scene.x0 * 1.1
+    assert float(jnp.max(jnp.abs(jax.grad(scene_lib.energy)(x, nothing, scene)))) == 0.0
+    # squeeze by 10 %: overlaps appear and only contacts resist
+    x = scene.x0 * 0.9
+    assert float(scene_lib.energy(x, nothing, scene)) > 0.0
+    no_contact = _scene(small_2d, contact=False)
+    assert float(scene_lib.energy(x, nothing, no_contact)) == 0.0
+
+
+def test_literal_law_repels_broken_neighbours(small_2d):
+    scene = _scene(small_2d, contact=False, compression="literal")
+    nothing = jnp.zeros(scene.bond_i.shape)
+    assert float(scene_lib.energy(scene.x0 * 0.999, nothing, scene)) > 0.0
+    assert float(scene_lib.energy(scene.x0 * 1.001, nothing, scene)) == 0.0
