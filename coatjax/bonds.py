@@ -7,6 +7,7 @@ packing's unit, stresses (``A``) in MPa, so forces are in MPa * length^2.
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -34,6 +35,13 @@ class BondTable:
         return int(self.i.shape[0])
 
 
+@functools.lru_cache(maxsize=32)
+def _neighbor_fn(cell_box: tuple, cutoff: float):
+    displacement, _ = space.free()
+    return partition.neighbor_list(displacement, jnp.asarray(cell_box), cutoff, format=partition.OrderedSparse,
+                                   capacity_multiplier=1.5)
+
+
 def pairs_within_gap(positions, radii, box, max_gap: float):
     """All pairs whose surface gap is below ``max_gap``, found with a jax-md neighbour list.
 
@@ -47,16 +55,15 @@ def pairs_within_gap(positions, radii, box, max_gap: float):
     if n < 2:
         empty = np.zeros(0, dtype=int)
         return empty, empty, np.zeros(0)
-    displacement, _ = space.free()
     cutoff = 2.0 * float(radii.max()) + float(max_gap)
     # The cell list needs a box that covers every centre: shift the (possibly deformed) sample
-    # to the origin and pad it, so nothing wraps around.
+    # to the origin and pad it, so nothing wraps around. Rounding the box up to whole cells lets
+    # calls on similar samples share one compiled neighbour list.
     origin = np.minimum(positions.min(axis=0), 0.0)
-    cell_box = np.maximum(np.asarray(box, dtype=float), positions.max(axis=0)) - origin + cutoff
+    cover = np.maximum(np.asarray(box, dtype=float), positions.max(axis=0)) - origin + cutoff
+    cell_box = tuple(float(c) for c in np.ceil(cover / cutoff) * cutoff)
     shifted = jnp.asarray(positions - origin)
-    neighbor_fn = partition.neighbor_list(
-        displacement, jnp.asarray(cell_box), cutoff, format=partition.OrderedSparse, capacity_multiplier=1.5
-    )
+    neighbor_fn = _neighbor_fn(cell_box, round(cutoff, 12))
     nbrs = neighbor_fn.allocate(shifted)
     # Capacity is fixed at allocation; overflow can only be detected on the host.
     if bool(nbrs.did_buffer_overflow):

@@ -104,7 +104,7 @@ def run_test(name, make_setup, packing, binder, *, rn, rb, C, contact, compressi
         from coatjax.solvers import dynamics
 
         options = solver_options or dynamics.Dynamics()
-        path = dynamics.run(scene, options, u_max=u_max, progress=progress, label=label)
+        path = dynamics.run(scene, options, u_max=u_max, failure_drop=failure_drop, progress=progress, label=label)
 
     strain_curve = path.u * setup.strain_per_u
     stress_curve = path.load * setup.stress_per_load
@@ -134,7 +134,10 @@ def _smallest_gap(x, radii, box):
 
 
 def _balance_error(path) -> float:
-    """Largest ``|load + counter| / |load|`` over the loaded equilibria (0 at perfect balance)."""
+    """Largest ``|load + counter| / |load|`` up to the peak (0 at perfect balance). Past the peak
+    the load tends to zero and the ratio says nothing."""
+    upto = int(np.argmax(path.load)) + 1
+    path = dataclasses.replace(path, load=path.load[:upto], counter=path.counter[:upto])
     loaded = np.abs(path.load) > 1e-6 * max(np.max(np.abs(path.load)), 1e-300)
     if not loaded.any():
         return 0.0

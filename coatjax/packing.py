@@ -13,7 +13,7 @@ loosen it). Equal particles of diameter ``D`` interact through
     U = 1/2 * sum_{pairs, d_ij < D} (D - d_ij)^2          [length^2, unit stiffness]
 
 The box is fixed and ``D`` is the control variable. Random centres are relaxed at a diameter far
-above jamming (fraction 0.80 in 3D, 0.92 in 2D); ``D`` is then lowered toward the jamming diameter
+above jamming (fraction 0.75 in 3D, 0.92 in 2D); ``D`` is then lowered toward the jamming diameter
 ``D_J`` by secant steps on the mean overlap of the jammed states (which is linear in
 ``D - D_J``), each relaxed from the last jammed state; finally the last jammed state is relaxed at
 ``D_J (1 - 3e-5)``, just below jamming, where every overlap vanishes. The common radius is then
@@ -22,10 +22,10 @@ set from the smallest centre distance ``d_min`` (over periodic images) of that s
     r* = d_min / (2 + min_gap),
 
 so that the closest pair has surface gap exactly ``min_gap * r*`` and nothing overlaps, with or
-without periodic images. The fraction reached is phi_J (1 + min_gap / 2)^-3, i.e. setting the
-default gap (0.5% of the radius) costs 0.75% of phi_J. Measured: 3D phi ~0.636-0.643 for
-(100, 10, 10); 2D area fraction ~0.86-0.87 for (300, 30) (equal discs partly crystallise into
-hexagonal patches).
+without periodic images. The fraction reached is phi_J (1 + min_gap / 2)^-dim, i.e. setting the
+default gap (0.5% of the radius) costs 0.75% of phi_J in 3D. Measured (gap set): 3D
+phi = 0.636-0.644 for (30, 10, 10) and (100, 10, 10); 2D area fraction 0.865-0.873 for
+(300, 30) (equal discs partly crystallise into hexagonal patches).
 
 Lengths: the box is exactly the requested ``size``; the unit is the radius the particles would have
 if the packing reached its nominal fraction, so ``r*`` comes out within ~1% of 1 (``N`` is an
@@ -68,10 +68,11 @@ DEFAULT_CPVC = 0.63
 # are near the fraction the method reaches after the gap is set, so that r* stays within ~1% of 1.
 _PHI_NOMINAL = {3: 0.64, 2: 0.87}
 # Fraction at which the random start is relaxed, well above jamming (3D ~0.64, 2D discs
-# ~0.84-0.89). Measured for (100, 10, 10): starting from 0.70 gives phi_J ~0.636-0.644, from
-# 0.80 ~0.641-0.648 in fewer FIRE steps, from 0.85-0.90 partial crystallisation (up to 0.66-0.67)
-# and more steps.
-_PHI_START = {3: 0.80, 2: 0.92}
+# ~0.84-0.89). The deeper the over-compression, the denser the jammed state, until equal spheres
+# start to crystallise. Measured final fractions (gap set), seeds 0-11 of (30, 10, 10) and 0-6 of
+# (100, 10, 10): from 0.70, 0.634-0.641; from 0.75, 0.636-0.644; from 0.80, 0.638-0.648 but one
+# (30, 10, 10) seed crystallised to 0.68; from 0.85-0.90 more crystallisation and more steps.
+_PHI_START = {3: 0.75, 2: 0.92}
 
 
 # --------------------------------------------------------------------------------------------

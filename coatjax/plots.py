@@ -107,12 +107,22 @@ def _failure_index(result, strain, stress) -> int:
 
 
 def displacement_scale(result, target: float = TARGET_DISPLACEMENT) -> float:
-    """Factor that draws the largest particle displacement as ``target`` mean radii (1 if none)."""
+    """Default displacement magnification of :func:`plot_sample`.
+
+    The factor that draws the large displacements, the 99th percentile of the particles' x-y
+    displacement magnitudes, as ``target`` mean radii; never below 1 (displacements are not
+    drawn shrunk). The percentile, not the maximum, so that a few particles set loose by the
+    breakage do not decide the scale of the whole sample. 1 if nothing moved.
+    """
     disp = np.asarray(result.positions, float) - np.asarray(result.reference_positions, float)
-    biggest = float(np.max(np.linalg.norm(disp[:, :2], axis=1))) if disp.size else 0.0
-    if not np.isfinite(biggest) or biggest <= 0.0:
+    size = np.linalg.norm(disp[:, :2], axis=1) if disp.size else np.zeros(1)
+    size = size[np.isfinite(size)]
+    large = float(np.percentile(size, 99)) if size.size else 0.0
+    if large <= 0.0:
+        large = float(size.max()) if size.size else 0.0
+    if large <= 0.0:
         return 1.0
-    return target * float(np.mean(result.radii)) / biggest
+    return max(1.0, target * float(np.mean(result.radii)) / large)
 
 
 def plot_sample(result, ax=None, magnification: float | None = None, *, show_intact: bool = True):
@@ -125,8 +135,9 @@ def plot_sample(result, ax=None, magnification: float | None = None, *, show_int
     Args:
       result: a ``TestResult``.
       ax: axes to draw on (a new figure if None).
-      magnification: displacement magnification; default (None) draws the largest
-        displacement as ``TARGET_DISPLACEMENT`` (2) mean radii. 1 draws the true positions.
+      magnification: displacement magnification; default (None): :func:`displacement_scale`,
+        which draws the large displacements as ``TARGET_DISPLACEMENT`` (2) mean radii.
+        1 draws the true positions.
       show_intact: draw the intact bonds.
 
     Returns the axes. The collections carry the labels ``PARTICLES_LABEL``, ``INTACT_LABEL``

@@ -23,6 +23,8 @@ class TestResult:
       reference_positions, radii: the packing as loaded.
     """
 
+    __test__ = False  # not a pytest test class, despite the name
+
     test: str
     strain: np.ndarray
     stress: np.ndarray

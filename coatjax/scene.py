@@ -31,12 +31,15 @@ class Structure:
         overlaps repel with ``C``; ``"literal"``: the paper's ``F = C eps`` for every
         neighbour pair closer than its initial gap (broken bonds included).
       strain: ``"gap"`` or ``"center"``, see ``bonds.bond_strain``.
+      coarse_cells: number of particle aggregates of the solver's coarse level (set by
+        ``build_scene``; 0 turns the coarse level off).
     """
 
     dim: int
     contact: bool = True
     compression: str = "bridge"
     strain: str = "gap"
+    coarse_cells: int = 0
 
 
 def _arrays(cls):
@@ -58,6 +61,7 @@ class Scene:
       prescribed: (N, dim) bool, displacement components set by the test (grips, pull-up zone).
       drive: (N, dim) displacement of each prescribed component per unit load displacement ``u``.
       support: (N,) bool, particles that a one-sided support keeps from moving up (+y).
+      aggregate: (N,) int, the coarse cell of each particle (for the solver's preconditioner).
       A, B, stf: binder (MPa, -, fraction). area: bridge cross-section ``pi Rb^2``.
       C: contact (or literal compression) stiffness, MPa * length^2. r_mean: mean radius.
       structure: the static ``Structure``.
@@ -74,6 +78,7 @@ class Scene:
     prescribed: jax.Array
     drive: jax.Array
     support: jax.Array
+    aggregate: jax.Array
     A: jax.Array
     B: jax.Array
     stf: jax.Array
@@ -91,6 +96,20 @@ class Scene:
         return self.h0 if self.structure.strain == "gap" else self.d0
 
 
+def aggregates(x0, target: int = 400):
+    """Group particles into at most about ``target`` cubic cells (index per particle, count)."""
+    lo, hi = x0.min(axis=0), x0.max(axis=0) + 1e-9
+    extent = hi - lo
+    n = x0.shape[0]
+    wanted = max(1, min(target, n // 8))
+    side = (np.prod(extent) / wanted) ** (1.0 / x0.shape[1])
+    cells = np.maximum(1, np.floor(extent / side)).astype(int)
+    index = np.minimum(((x0 - lo) / extent * cells).astype(int), cells - 1)
+    flat = np.ravel_multi_index(index.T, cells)
+    used, compact = np.unique(flat, return_inverse=True)
+    return compact, int(used.size)
+
+
 def build_scene(packing, binder, *, rn, rb, C, prescribed, drive, support, structure: Structure,
                 contact_skin: float = 0.5) -> Scene:
     """Find the bonds (and contact candidates) of ``packing`` and assemble a ``Scene``.
@@ -103,17 +122,23 @@ def build_scene(packing, binder, *, rn, rb, C, prescribed, drive, support, struc
     radii = np.asarray(packing.radii, dtype=float)
     x0 = np.asarray(packing.positions, dtype=float)
     r_mean = float(radii.mean())
-    table = bonds_lib.find_bonds(x0, radii, packing.box, rn)
-    if structure.contact:
-        ci, cj, _ = bonds_lib.pairs_within_gap(x0, radii, packing.box, max(rn, contact_skin) * r_mean)
-    else:
-        ci = cj = np.zeros(0, dtype=int)
+    # One neighbour search serves both lists: bonds are the near pairs within rn.
+    i, j, h = bonds_lib.pairs_within_gap(x0, radii, packing.box, max(rn, contact_skin if structure.contact else 0) * r_mean)
+    if h.size and h.min() <= 0:
+        k = int(np.argmin(h))
+        raise ValueError(f"packing particles {i[k]} and {j[k]} overlap (surface gap {h[k]:.3g}); every initial "
+                         "gap must be > 0, since a bridge's strain is measured on it")
+    bonded = h < rn * r_mean
+    table = bonds_lib.BondTable(i=i[bonded], j=j[bonded], h0=h[bonded])
+    ci, cj = (i, j) if structure.contact else (np.zeros(0, dtype=int),) * 2
     d0 = np.linalg.norm(x0[table.j] - x0[table.i], axis=1)
+    aggregate, n_coarse = aggregates(x0)
+    structure = dataclasses.replace(structure, coarse_cells=n_coarse if n_coarse > 1 else 0)
     f = jnp.asarray
     return Scene(
         x0=f(x0), radii=f(radii), bond_i=f(table.i), bond_j=f(table.j), h0=f(table.h0), d0=f(d0),
         contact_i=f(ci), contact_j=f(cj), prescribed=f(prescribed), drive=f(drive), support=f(support),
-        A=f(binder.A, dtype=float), B=f(binder.B, dtype=float), stf=f(binder.stf, dtype=float),
+        aggregate=f(aggregate), A=f(binder.A, dtype=float), B=f(binder.B, dtype=float), stf=f(binder.stf, dtype=float),
         area=math.pi * (rb * r_mean) ** 2 * jnp.ones((), dtype=float), C=f(C, dtype=float),
         r_mean=f(r_mean), structure=structure,
     )
@@ -173,9 +198,14 @@ def energy(x, alive, scene: Scene):
 
 def bond_stiffness_bound(scene: Scene):
     """Upper bound of any pair's axial stiffness ``dF/dh`` (MPa * length): for the time step
-    and for scaling tolerances. The bridge law is stiffest at ``eps <= 0``: ``A B area / L0``."""
-    k = jnp.max(scene.A * scene.B * scene.area / scene.rest_length) if scene.bond_i.shape[0] else 0.0
-    if scene.structure.contact or scene.structure.compression == "literal":
-        k_c = scene.C / scene.r_mean if scene.structure.compression == "bridge" else jnp.max(scene.C / scene.rest_length)
-        k = jnp.maximum(k, k_c)
+    and for scaling tolerances. The bridge law is stiffest at ``eps <= 0``: ``A B area / L0``
+    (``L0`` the rest length its strain is measured on); the literal law's ``C / L0``; overlap
+    contacts ``C / r_mean``."""
+    k = jnp.zeros((), scene.x0.dtype)
+    if scene.bond_i.shape[0]:
+        k = jnp.max(scene.A * scene.B * scene.area / scene.rest_length)
+        if scene.structure.compression == "literal":
+            k = jnp.maximum(k, jnp.max(scene.C / scene.rest_length))
+    if scene.structure.contact:
+        k = jnp.maximum(k, scene.C / scene.r_mean)
     return k

@@ -43,7 +43,7 @@ def test_tension_writes_curve_summary_and_figure(tmp_path, capsys):
     (["tension", "--binder", "zhu-99"], "latex must be one of"),
     (["bending", "--binder", "nobody-40"], "source must be one of"),
     (["tension", "--size", "10x"], "--size"),
-    (["tension", "--size", "40x10x10"], "--size"),
+    (["tension", "--dim", "2", "--size", "40x10x10"], "--size"),
     (["tension", "--dim", "3"], "--size"),
     (["tension", "--size", "40x10x10x10"], "--size"),
     (["tension", "--dim", "4"], "--dim"),

@@ -4,7 +4,6 @@ independence, stability with the stiffest bonds, one-sided supports, option chec
 Scenes are small and shared (module fixtures), so each compiled program is built once.
 """
 import types
-import warnings
 
 import jax
 import jax.numpy as jnp
@@ -13,11 +12,13 @@ import pytest
 
 import coatjax as cj
 from coatjax import scene as scene_lib
-from coatjax.solvers import dynamics, quasistatic
+from coatjax.solvers import dynamics
 from coatjax.tension import tension_setup
 
 BINDER = cj.Binder(A=32.0, B=36.0, stf=0.13)  # the stiffest binder of Table 1
 GRIP = 2.5
+# Tension scenes leave contacts out (as tension_scene does, so that programs are shared): with
+# them the contact stiffness C sets the time step and a run takes ~10x the steps.
 
 
 def square_lattice(nx, ny, a=2.1):
@@ -55,10 +56,10 @@ def rel(a, b):
 @pytest.fixture(scope="module")
 def random_runs():
     packing = random_packing()
-    qs = cj.tension(packing, BINDER, rn=0.5, grip=GRIP)
+    qs = cj.tension(packing, BINDER, rn=0.5, grip=GRIP, contact=False)
     opts = dynamics.Dynamics()
-    dyn = cj.tension(packing, BINDER, rn=0.5, grip=GRIP, solver="dynamics", solver_options=opts)
-    slow = cj.tension(packing, BINDER, rn=0.5, grip=GRIP, solver="dynamics",
+    dyn = cj.tension(packing, BINDER, rn=0.5, grip=GRIP, contact=False, solver="dynamics", solver_options=opts)
+    slow = cj.tension(packing, BINDER, rn=0.5, grip=GRIP, contact=False, solver="dynamics",
                       solver_options=dynamics.Dynamics(rate=opts.rate / 2))
     return qs, dyn, slow
 
@@ -156,7 +157,7 @@ def test_records_are_consistent(random_runs):
 
 @pytest.fixture(scope="module")
 def lattice_run():
-    return cj.tension(square_lattice(12, 4), BINDER, rn=0.5, grip=1.5, solver="dynamics")
+    return cj.tension(square_lattice(12, 4), BINDER, rn=0.5, grip=1.5, contact=False, solver="dynamics")
 
 
 # The quasi-static solver reproduces the lattice's exact solution (tests/test_tension.py): 4 chains of
@@ -234,6 +235,8 @@ def test_supports_are_one_sided():
     x, x0 = res.positions, res.reference_positions
     ends = (x0[:, 0] < support) | (x0[:, 0] > packing.box[0] - support)
     assert np.all(x[ends, 1] <= x0[ends, 1])
+    # both sides of the constraint occur: some held at their start, some moved down off it
+    assert np.any(x[ends, 1] == x0[ends, 1]) and np.any(x[ends, 1] < x0[ends, 1] - 1e-3)
     assert res.info["solver_stats"]["steps"] > 0
 
 
@@ -262,8 +265,9 @@ def test_public_api_and_early_stop_warns():
     assert dynamics.__all__ == ["Dynamics", "run"]
     packing = random_packing()
     with pytest.raises(ValueError, match="solver_options"):
-        cj.tension(packing, BINDER, rn=0.5, grip=GRIP, solver="dynamics", solver_options=cj.QuasiStatic())
+        cj.tension(packing, BINDER, rn=0.5, grip=GRIP, contact=False, solver="dynamics",
+                   solver_options=cj.QuasiStatic())
     with pytest.warns(RuntimeWarning, match="before the sample failed"):
-        res = cj.tension(packing, BINDER, rn=0.5, grip=GRIP, solver="dynamics",
-                         solver_options=dynamics.Dynamics(max_steps=3000))
+        res = cj.tension(packing, BINDER, rn=0.5, grip=GRIP, contact=False,
+                         solver="dynamics", solver_options=dynamics.Dynamics(max_steps=3000))
     assert res.info["solver_stats"]["steps"] == 3000 and not res.failed

@@ -1,4 +1,5 @@
 """Figures: curve and sample panels, failed bonds drawn red at their reference positions, no pyplot leaks."""
+import dataclasses
 import math
 
 import numpy as np
@@ -70,7 +71,16 @@ def test_sample_default_magnification_shows_two_radii(no_pyplot_leak):
     r = synthetic_result()
     scale = plots.displacement_scale(r)
     disp = np.linalg.norm((r.positions - r.reference_positions)[:, :2], axis=1)
-    assert math.isclose(scale * disp.max(), plots.TARGET_DISPLACEMENT * r.radii.mean(), rel_tol=1e-12)
+    assert math.isclose(scale * np.percentile(disp, 99), plots.TARGET_DISPLACEMENT * r.radii.mean(), rel_tol=1e-12)
+    assert 100 < scale < 300  # the right half moved by ~0.01 radii
+    # a particle set loose and flying off does not decide the scale; large motions are not shrunk
+    x1 = np.concatenate([r.positions] * 10)  # 120 particles, one of them 50 radii away
+    x1[0, 0] += 50.0
+    loose = dataclasses.replace(r, positions=x1, reference_positions=np.concatenate([r.reference_positions] * 10),
+                                radii=np.concatenate([r.radii] * 10))
+    assert plots.displacement_scale(loose) > 0.5 * scale
+    moved = dataclasses.replace(r, positions=r.reference_positions + 10.0)
+    assert plots.displacement_scale(moved) == 1.0
     ax = plots.plot_sample(r)
     particles = _collection(ax, plots.PARTICLES_LABEL, EllipseCollection)
     shown = particles.get_offsets()

@@ -40,10 +40,11 @@ load is that of the deflection, ``~ damping * rate / pi`` of the first-break loa
 Modulus. ``LoadPath.tangent`` is the initial slope of the run's own curve (as the paper reads
 it): the coefficient ``b`` of a least-squares fit ``load = a + b u + c u^2`` to the recorded
 points with ``u`` below ``u_w = u_fb * min(fit_window, 0.1 / (B stf))``. The second bound keeps
-``B eps < 0.1`` in every bond, where the quadratic fit of eq. (1) is good to ~0.1 %; the slope
-is only as good as the curve is linear there. For strongly nonlinear binders (large ``B stf``)
-that window is a small fraction of a period unless ``rate`` is small. The exact linear tangent
-is in ``stats["tangent_linear"]`` for comparison.
+``B eps < 0.1`` in every bond, where the quadratic fit of eq. (1) is good to ~0.1 %: the slope is
+only as good as the curve is smooth and nearly linear there. For strongly nonlinear binders
+(large ``B stf``) the window lasts a fraction of a period; the steady start keeps the fit
+accurate all the same (0.1 % for ``B stf = 48``), but a run started any other way would not be.
+The exact linear tangent is in ``stats["tangent_linear"]`` for comparison.
 
 Records. Every ``record_every`` steps the solver records ``u``, the load (``sum grad E * drive``:
 the force the loading device applies, MPa * length^2), the counter force (the other
@@ -370,7 +371,7 @@ def run(scene, options: Dynamics = Dynamics(), *, u_max=None, failure_drop=0.5, 
     free_qs = (~prescribed).astype(float)
     free_qs[support, 1] = 0.0
     linear = quasistatic._initial_tangent(jnp.asarray(free_qs), scene)
-    tangent_linear, deps_du, path = (np.asarray(a) for a in linear)
+    tangent_linear, deps_du, path, _ = (np.asarray(a) for a in linear)
     tangent_linear = float(tangent_linear)
     deps_max = float(np.max(np.abs(deps_du))) if deps_du.size else 0.0
     if deps_max <= 0:

@@ -80,17 +80,56 @@ def pair_hessian(x, alive, scene) -> PairHessian:
     return PairHessian(i, j, n, k, fd)
 
 
-def _masked_system(hessian, free, n_particles):
-    """Operator and Jacobi preconditioner of ``H`` restricted to the free components."""
+def _masked_system(hessian, free, scene):
+    """Operator and two-level preconditioner of ``H`` restricted to the free components.
+
+    Jacobi alone leaves the sample's long-wavelength modes to CG, which then needs iterations
+    in proportion to the sample's length in particles. The second level corrects them: the
+    particles are grouped into aggregates (``scene.aggregate``, cells a few radii wide); the
+    Galerkin coarse matrix ``K_c = P^T H P`` for rigid translations of each aggregate is small
+    and dense, so it is factored outright. ``M^-1 = D^-1 + P K_c^-1 P^T`` (additive).
+    """
+    n_particles, dim = free.shape
     diag = hessian.diagonal(n_particles) * free
     scale = jnp.max(diag)
     # A whisper of Levenberg damping keeps CG well posed on exactly singular directions.
     damping = 1e-12 * scale
     minv = free / (diag + damping + jnp.where(free > 0, 0.0, 1.0))
-    return (lambda v: hessian.matvec(v * free) * free + damping * v), minv
+    n_coarse = scene.structure.coarse_cells
+    if n_coarse == 0:
+        precond = lambda r: minv * r
+    else:
+        factor = _coarse_factor(hessian, free, scene.aggregate, n_coarse)
+
+        def precond(r):
+            coarse = jax.ops.segment_sum(r * free, scene.aggregate, n_coarse).reshape(-1)
+            correction = jax.scipy.linalg.cho_solve(factor, coarse).reshape(n_coarse, dim)
+            return minv * r + correction[scene.aggregate] * free
+
+    return (lambda v: hessian.matvec(v * free) * free + damping * v), precond
 
 
-def _pcg(hvp, b, minv, rtol, max_iter):
+def _coarse_factor(hessian, free, aggregate, n_coarse):
+    """Cholesky factor of the aggregates' Galerkin matrix (transverse terms in absolute value)."""
+    dim = free.shape[1]
+    nn = hessian.n[:, :, None] * hessian.n[:, None, :]
+    block = hessian.k[:, None, None] * nn + jnp.abs(hessian.f_over_d)[:, None, None] * (jnp.eye(dim) - nn)
+    fi, fj = free[hessian.i], free[hessian.j]
+    ai, aj = aggregate[hessian.i], aggregate[hessian.j]
+    comp = jnp.arange(dim)
+    kc = jnp.zeros((n_coarse * dim, n_coarse * dim), block.dtype)
+    for a, b, fa, fb, sign in ((ai, ai, fi, fi, 1.0), (aj, aj, fj, fj, 1.0), (ai, aj, fi, fj, -1.0),
+                               (aj, ai, fj, fi, -1.0)):
+        rows = (a[:, None] * dim + comp)[:, :, None] + 0 * comp
+        cols = (b[:, None] * dim + comp)[:, None, :] + 0 * comp[:, None]
+        kc = kc.at[rows, cols].add(sign * fa[:, :, None] * block * fb[:, None, :])
+    d = jnp.diagonal(kc)
+    # Aggregates with nothing free (grips) get an identity row; a relative shift keeps it definite.
+    kc = kc + jnp.diag(jnp.where(d > 0, 1e-10 * jnp.max(d), 1.0))
+    return jax.scipy.linalg.cho_factor(kc)
+
+
+def _pcg(hvp, b, precond, rtol, max_iter):
     """Preconditioned CG for ``H p = b``; stops at ``|r| <= rtol |b|`` or on negative curvature."""
 
     def cond(s):
@@ -104,14 +143,14 @@ def _pcg(hvp, b, minv, rtol, max_iter):
         negative = curvature <= 0
         alpha = rz / jnp.where(negative, 1.0, curvature)
         # On negative curvature keep what we have; if nothing yet, the preconditioned gradient.
-        p_new = jnp.where(negative, jnp.where(k == 0, minv * b, p), p + alpha * z_dir)
+        p_new = jnp.where(negative, jnp.where(k == 0, precond(b), p), p + alpha * z_dir)
         r_new = jnp.where(negative, r, r - alpha * hz)
-        z = minv * r_new
+        z = precond(r_new)
         rz_new = jnp.vdot(r_new, z)
         d_new = z + (rz_new / jnp.where(rz == 0, 1.0, rz)) * z_dir
         return k + 1, p_new, r_new, d_new, rz_new, negative
 
-    z = minv * b
+    z = precond(b)
     init = (jnp.zeros((), jnp.int32), jnp.zeros_like(b), b, z, jnp.vdot(b, z), jnp.zeros((), bool))
     k, p, *_ = jax.lax.while_loop(cond, body, init)
     return p, k
@@ -140,8 +179,8 @@ def minimise(x, free, alive, scene, *, force_tol, max_newton=60, max_cg=4000, cg
 
     def body(s):
         it, y, g, e, cg_total = s
-        hvp, minv = _masked_system(pair_hessian(y, alive, scene), free, y.shape[0])
-        p, k = _pcg(hvp, -g, minv, cg_rtol, max_cg)
+        hvp, precond = _masked_system(pair_hessian(y, alive, scene), free, scene)
+        p, k = _pcg(hvp, -g, precond, cg_rtol, max_cg)
         slope = jnp.vdot(g, p)
         # Backtracking on the energy, with slack for its round-off near the minimum.
         slack = 1e-13 * (jnp.abs(e) + 1.0)
@@ -172,9 +211,9 @@ def linear_response(x, free, alive, scene, direction, *, rtol=1e-10, max_cg=2000
     equilibrium path, so ``d(reaction)/du`` comes out exactly (no fitted slope).
     """
     hessian = pair_hessian(x, alive, scene)
-    hvp, minv = _masked_system(hessian, free, x.shape[0])
+    hvp, precond = _masked_system(hessian, free, scene)
     rhs = -hessian.matvec(direction) * free
-    v, k = _pcg(hvp, rhs, minv, rtol, max_cg)
+    v, k = _pcg(hvp, rhs, precond, rtol, max_cg)
     return v * free, k
 
 

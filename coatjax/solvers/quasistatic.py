@@ -94,14 +94,14 @@ def _equilibrium(x, free, alive, scene, force_tol, cg_rtol, max_newton=60, max_c
 
 @jax.jit
 def _initial_tangent(free, scene):
-    """``(d load/du, d eps/du, dx/du)`` at the unloaded reference state, all bonds intact."""
+    """``(d load/du, d eps/du, dx/du, d grad/du)`` at the unloaded reference state, all bonds intact."""
     alive = jnp.ones(scene.bond_i.shape, scene.x0.dtype)
     v, _ = newton.linear_response(scene.x0, free, alive, scene, scene.drive)
     path = scene.drive + v
     grad = jax.grad(scene_lib.energy)
     dg = jax.jvp(lambda y: grad(y, alive, scene), (scene.x0,), (path,))[1]
     deps = jax.jvp(lambda y: scene_lib.strains(y, scene), (scene.x0,), (path,))[1]
-    return jnp.vdot(dg, scene.drive), deps, path
+    return jnp.vdot(dg, scene.drive), deps, path, dg
 
 
 def load_axis(scene) -> int:
@@ -168,7 +168,14 @@ def run(scene, options: QuasiStatic = QuasiStatic(), *, u_max=None, failure_drop
         return x, eps, load, counter
 
     t0 = time.perf_counter()
-    tangent, deps_du, path = (np.asarray(a) for a in _initial_tangent(jnp.asarray(free_mask()), scene))
+    for _ in range(50):
+        # The supports' active set at the first instant of loading: a support that the tangent
+        # response would pull upwards on (its particle pushed down) lets go.
+        tangent, deps_du, path, dg = (np.asarray(a) for a in _initial_tangent(jnp.asarray(free_mask()), scene))
+        release = held & (dg[:, 1] > 1e-9 * max(abs(float(tangent)), 1e-300))
+        if not release.any():
+            break
+        held = held & ~release
     tangent = float(tangent)
     t_tangent = time.perf_counter() - t0
     rate = float(np.max(np.abs(deps_du))) if deps_du.size else 0.0
