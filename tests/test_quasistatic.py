@@ -30,3 +30,22 @@ def test_bad_solver_options():
         cj.QuasiStatic(step=0.0)
     with pytest.raises(ValueError, match="force_tol"):
         cj.QuasiStatic(force_tol=1.0)
+
+
+def test_literal_law_tangent_takes_each_bond_on_its_loading_side(small_2d):
+    """With F = C eps in compression the tangent depends on direction; it must match the curve."""
+    binder = cj.binder_from_table("zhu", 58)
+    bridge = binder.A * binder.B * np.pi * small_2d.mean_radius**2
+    res = cj.tension(small_2d, binder, C=100 * bridge, compression="literal", max_strain=1e-8,
+                     solver_options=cj.QuasiStatic(step=0.01, force_tol=1e-9))
+    assert res.stress[1] / res.strain[1] == pytest.approx(res.modulus, rel=1e-3)
+    default = cj.tension(small_2d, binder, max_strain=1e-8)
+    assert res.modulus > 1.2 * default.modulus  # stiffer compression, stiffer coating
+
+
+def test_default_law_does_not_depend_on_C(small_2d):
+    binder = cj.binder_from_table("zhu", 58)
+    bridge = binder.A * binder.B * np.pi * small_2d.mean_radius**2
+    soft, stiff = (cj.bending(small_2d, binder, C=f * bridge, support=4.0, zone=8.0) for f in (1e2, 1e4))
+    for q in ("modulus", "max_stress", "strain_at_failure"):
+        assert getattr(soft, q) == pytest.approx(getattr(stiff, q), rel=0.01), q

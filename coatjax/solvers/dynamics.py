@@ -21,7 +21,7 @@ transverse ``|F|/d`` for bonds, ``C / r_mean`` for contact candidates, ``C / L0`
 literal compression law). ``dt = dt_safety * 2 / omega_max``: velocity Verlet is stable for
 ``omega dt < 2``.
 
-Loading speed. The quasi-static initial tangent (``quasistatic._initial_tangent``) gives the
+Loading speed. The quasi-static initial tangent (``quasistatic.initial_tangent``) gives the
 load stiffness ``K = d load / du``, the equilibrium path ``p = dx/du`` and the displacement of
 the first break ``u_fb = stf / max |d eps / du|``. The fundamental period of the loading mode
 is ``T1 = 2 pi / omega_1`` with ``omega_1^2 = K / M_eff`` and the Rayleigh mass
@@ -370,9 +370,7 @@ def run(scene, options: Dynamics = Dynamics(), *, u_max=None, failure_drop=0.5, 
     # Linear response at the reference state (supports held, as the quasi-static solver starts).
     free_qs = (~prescribed).astype(float)
     free_qs[support, 1] = 0.0
-    linear = quasistatic._initial_tangent(jnp.asarray(free_qs), scene)
-    tangent_linear, deps_du, path, _ = (np.asarray(a) for a in linear)
-    tangent_linear = float(tangent_linear)
+    tangent_linear, deps_du, path, _ = quasistatic.initial_tangent(scene, free_qs, support.copy())
     deps_max = float(np.max(np.abs(deps_du))) if deps_du.size else 0.0
     if deps_max <= 0:
         raise ValueError("the load reaches no bond: no bonded path joins the loaded particles (check rn and grip)")

@@ -93,15 +93,54 @@ def _equilibrium(x, free, alive, scene, force_tol, cg_rtol, max_newton=60, max_c
 
 
 @jax.jit
-def _initial_tangent(free, scene):
-    """``(d load/du, d eps/du, dx/du, d grad/du)`` at the unloaded reference state, all bonds intact."""
+def _initial_tangent(free, scene, probe):
+    """``(d load/du, d eps/du, dx/du, d grad/du)`` at the unloaded state, all bonds intact.
+
+    ``probe`` is a vanishing displacement (~1e-10 radii) along the expected loading path: where
+    the compressive and tensile stiffness of a bond differ (the literal law), it puts each bond
+    on the branch that loading takes it to; elsewhere it changes nothing.
+    """
     alive = jnp.ones(scene.bond_i.shape, scene.x0.dtype)
-    v, _ = newton.linear_response(scene.x0, free, alive, scene, scene.drive)
+    x = scene.x0 + probe
+    v, _ = newton.linear_response(x, free, alive, scene, scene.drive)
     path = scene.drive + v
     grad = jax.grad(scene_lib.energy)
-    dg = jax.jvp(lambda y: grad(y, alive, scene), (scene.x0,), (path,))[1]
-    deps = jax.jvp(lambda y: scene_lib.strains(y, scene), (scene.x0,), (path,))[1]
+    dg = jax.jvp(lambda y: grad(y, alive, scene), (x,), (path,))[1]
+    deps = jax.jvp(lambda y: scene_lib.strains(y, scene), (x,), (path,))[1]
     return jnp.vdot(dg, scene.drive), deps, path, dg
+
+
+def initial_tangent(scene, free, held):
+    """The exact tangent of the equilibrium path at zero load, with two active sets resolved:
+    supports that the response would pull on let go, and (literal law) each bond takes the
+    stiffness of the side, tension or compression, that loading moves it to."""
+    free = free.copy()
+    probe = np.zeros(scene.x0.shape)
+    if scene.structure.compression == "literal":
+        # Start from the path of a bond law equally stiff both ways.
+        smooth = dataclasses.replace(scene, structure=dataclasses.replace(scene.structure, compression="bridge"))
+        _, deps, path, _ = (np.asarray(a) for a in _initial_tangent(jnp.asarray(free), smooth, jnp.asarray(probe)))
+        probe = 1e-10 * float(scene.r_mean) * path / np.abs(path).max()
+        signs = np.sign(deps)
+    else:
+        signs = None
+    previous = np.inf
+    for _ in range(50):
+        tangent, deps, path, dg = (np.asarray(a) for a in _initial_tangent(jnp.asarray(free), scene, jnp.asarray(probe)))
+        release = held & (dg[:, 1] > 1e-9 * max(abs(float(tangent)), 1e-300))
+        held = held & ~release
+        free[release, 1] = 1.0
+        new_signs = np.sign(deps) if scene.structure.compression == "literal" else None
+        # Settled when no bond changes side, or when only bonds at zero strain rate flip (then
+        # the tangent no longer moves).
+        settled = new_signs is None or np.array_equal(new_signs, signs) or abs(tangent - previous) <= 1e-12 * abs(tangent)
+        previous = tangent
+        if not release.any() and (new_signs is None or settled):
+            break
+        signs = new_signs
+        if new_signs is not None:
+            probe = 1e-10 * float(scene.r_mean) * path / np.abs(path).max()
+    return float(tangent), deps, path, held
 
 
 def load_axis(scene) -> int:
@@ -168,15 +207,7 @@ def run(scene, options: QuasiStatic = QuasiStatic(), *, u_max=None, failure_drop
         return x, eps, load, counter
 
     t0 = time.perf_counter()
-    for _ in range(50):
-        # The supports' active set at the first instant of loading: a support that the tangent
-        # response would pull upwards on (its particle pushed down) lets go.
-        tangent, deps_du, path, dg = (np.asarray(a) for a in _initial_tangent(jnp.asarray(free_mask()), scene))
-        release = held & (dg[:, 1] > 1e-9 * max(abs(float(tangent)), 1e-300))
-        if not release.any():
-            break
-        held = held & ~release
-    tangent = float(tangent)
+    tangent, deps_du, path, held = initial_tangent(scene, free_mask(), held)
     t_tangent = time.perf_counter() - t0
     rate = float(np.max(np.abs(deps_du))) if deps_du.size else 0.0
     if rate <= 0:
