@@ -219,7 +219,7 @@ def run(scene, options: QuasiStatic = QuasiStatic(), *, u_max=None, failure_drop
 
     alive = np.ones(scene.bond_i.shape[0])
     x, eps_prev = x0.copy(), np.zeros_like(alive)
-    u_current, peak, ended, u_failed = 0.0, 0.0, False, None
+    u_current, peak, ended, u_failed, x_failed = 0.0, 0.0, False, None, None
     rec = dict(u=[0.0], load=[0.0], counter=[0.0], broken=[0])
     velocity, steps = path, 0
 
@@ -259,7 +259,7 @@ def run(scene, options: QuasiStatic = QuasiStatic(), *, u_max=None, failure_drop
             record(u_try, load, counter)
             velocity = path
             if u_failed is None and load <= failure_drop * peak:
-                u_failed = u_try
+                u_failed, x_failed = u_try, x_new.copy()
             if load < options.stop_fraction * peak:
                 ended = True
         if u_failed is not None and u_try >= options.tail * u_failed:
@@ -279,7 +279,7 @@ def run(scene, options: QuasiStatic = QuasiStatic(), *, u_max=None, failure_drop
     if counters["unconverged"]:
         warnings.warn(f"{counters['unconverged']} of {counters['minimisations']} minimisations stopped above the force "
                       "tolerance", RuntimeWarning, stacklevel=3)
-    stats = dict(counters, steps=steps, failed=ended, tangent_seconds=t_tangent,
+    stats = dict(counters, steps=steps, failed=ended, x_at_failure=x if x_failed is None else x_failed, tangent_seconds=t_tangent,
                  seconds=time.perf_counter() - t_start, force_tol=force_tol)
     return LoadPath(u=np.array(rec["u"]), load=np.array(rec["load"]), counter=np.array(rec["counter"]),
                     broken=np.array(rec["broken"]), tangent=tangent, x=x, alive=alive, stats=stats)
