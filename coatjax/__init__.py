@@ -14,10 +14,8 @@ from coatjax.result import TestResult  # noqa: E402
 from coatjax.solvers.quasistatic import QuasiStatic  # noqa: E402
 from coatjax.tension import tension  # noqa: E402
 
-try:  # written alongside; keep the package importable while it is
-    from coatjax.packing import Packing, pack, packing_report, with_pvc  # noqa: E402
-except ImportError:  # pragma: no cover
-    pass
+from coatjax.packing import Packing, pack, packing_report, with_pvc  # noqa: E402
+from coatjax.solvers.dynamics import Dynamics  # noqa: E402
 
 __all__ = ["Binder", "binder_from_table", "binder_table", "parse_binder", "tension", "bending", "TestResult",
-           "QuasiStatic", "Packing", "pack", "packing_report", "with_pvc"]
+           "QuasiStatic", "Dynamics", "Packing", "pack", "packing_report", "with_pvc"]

@@ -156,7 +156,7 @@ def _pcg(hvp, b, precond, rtol, max_iter):
     return p, k
 
 
-def minimise(x, free, alive, scene, *, force_tol, max_newton=60, max_cg=4000, cg_rtol=1e-6):
+def minimise(x, free, alive, scene, *, force_tol, max_newton=60, max_cg=4000, cg_rtol=1e-6, max_move=None):
     """Minimise the scene's energy over the components where ``free`` is 1.
 
     Args:
@@ -164,11 +164,14 @@ def minimise(x, free, alive, scene, *, force_tol, max_newton=60, max_cg=4000, cg
       free: (N, dim) 1.0 where a component may move, 0.0 where it is held.
       alive: (M,) bond weights.
       force_tol: stop when every free force component is below this (MPa * length^2).
+      max_move: largest move of any component per Newton step (default a tenth of the mean
+        radius).
 
     Returns ``(x, MinimiseInfo)``.
     """
     energy = lambda y: scene_lib.energy(y, alive, scene)
     grad = jax.grad(energy)
+    max_move = 0.1 * scene.r_mean if max_move is None else max_move
 
     def masked_grad(y):
         return grad(y) * free
@@ -181,6 +184,9 @@ def minimise(x, free, alive, scene, *, force_tol, max_newton=60, max_cg=4000, cg
         it, y, g, e, cg_total = s
         hvp, precond = _masked_system(pair_hessian(y, alive, scene), free, scene)
         p, k = _pcg(hvp, -g, precond, cg_rtol, max_cg)
+        # A loose fragment pushed by a contact has (almost) no stiffness along its escape, so
+        # the Newton step there is unbounded; no particle moves more than max_move per step.
+        p = p * jnp.minimum(1.0, max_move / jnp.maximum(jnp.max(jnp.abs(p)), 1e-300))
         slope = jnp.vdot(g, p)
         # Backtracking on the energy, with slack for its round-off near the minimum.
         slack = 1e-13 * (jnp.abs(e) + 1.0)
