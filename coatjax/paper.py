@@ -158,6 +158,7 @@ def reproduce(out, seeds=(0, 1, 2), quick=False, progress=True, binders=None, di
                 warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
         row["warnings"] = " | ".join(messages)
         rows.append(row)
+        write_results(rows, out / "results.csv")  # after every run: a long study keeps what it has
         if bar is not None:
             bar.update(1)
         say(_run_line(row))

@@ -32,7 +32,8 @@ class QuasiStatic:
     """Options of the quasi-static solver.
 
     Attributes:
-      step: largest strain increment of any intact bond per load step, as a fraction of stf.
+      step: largest strain increment of any intact bond per load step, as a fraction of stf,
+        and largest increment of its force as a fraction of its strength ``A pi Rb^2``.
       break_tol: the first failure of a step is located to within ``break_tol * stf``.
       force_tol: equilibrium tolerance on every free force component, relative to a bridge's
         maximum force ``A pi Rb^2`` (never below what float round-off of the positions allows,
@@ -213,7 +214,8 @@ def run(scene, options: QuasiStatic = QuasiStatic(), *, u_max=None, failure_drop
     if rate <= 0:
         raise ValueError("the load reaches no bond: no bonded path joins the loaded particles (check rn and grip)")
     u_first_break = stf / rate
-    du = options.step * u_first_break
+    # The first step: within both limits, on the initial tangent (d force/d eps = B at eps = 0).
+    du = options.step * u_first_break * min(1.0, 1.0 / (float(scene.B) * stf))
     limit_chosen = u_max is not None
     u_max = 100.0 * u_first_break if u_max is None else u_max
 
@@ -250,6 +252,10 @@ def run(scene, options: QuasiStatic = QuasiStatic(), *, u_max=None, failure_drop
         record(u_try, load, counter)
         peak = max(peak, load)
         deps = np.max(np.where(alive > 0, eps - eps_prev, 0.0))
+        # Eq. (1) saturates within a strain of a few 1/B: where B*stf is large the force, not the
+        # strain, is what a step must resolve.
+        saturation = lambda e: -np.expm1(-float(scene.B) * np.maximum(e, 0.0))
+        dforce = np.max(np.where(alive > 0, saturation(eps) - saturation(eps_prev), 0.0))
         failing = _most_strained(eps, alive, stf, options.break_tol)
         if failing.any():
             while failing.any():  # the cascade, at fixed u
@@ -266,7 +272,8 @@ def run(scene, options: QuasiStatic = QuasiStatic(), *, u_max=None, failure_drop
             ended = True
         else:
             velocity = (x_new - x) / du
-        du_next = du * float(np.clip(options.step * stf / max(deps, 1e-300), 0.5, 2.0))
+        growth = min(options.step * stf / max(deps, 1e-300), options.step / max(dforce, 1e-300))
+        du_next = du * float(np.clip(growth, 0.5, 2.0))
         x, eps_prev, du = x_new, eps, du_next
         bar.update(1)
         bar.set_postfix(u=f"{u_try:.3g}", load=f"{load:.3g}", broken=rec["broken"][-1])
