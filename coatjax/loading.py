@@ -149,14 +149,13 @@ def _check_overlaps(scene, path, contact, u_failed):
     if contact:
         # At failure, not at the end: past failure, fragments fly apart and what overlaps no longer
         # changes a result.
-        x = path.stats.pop("x_at_failure", path.x)
+        x = path.x if path.x_failure is None else path.x_failure
         i, j, _ = bonds_lib.pairs_within_gap(x, np.asarray(scene.radii), np.max(x, axis=0) + 1.0, 0.0)
         known = set(zip(np.asarray(scene.contact_i).tolist(), np.asarray(scene.contact_j).tolist()))
         if any(pair not in known for pair in zip(i.tolist(), j.tolist())):
             warnings.warn("surfaces overlap that were not contact candidates at set-up: particles moved "
                           "further than the contact skin", RuntimeWarning, stacklevel=3)
         return
-    path.stats.pop("x_at_failure", None)
     first = path.stats.get("first_overlap_u")
     if scene.structure.compression == "bridge" and first is not None and first <= u_failed:
         warnings.warn(f"bonded surfaces overlapped at u={first:.3g}, before the sample failed, in a scene "

@@ -71,7 +71,8 @@ class LoadPath:
         (MPa * length^2). counter: the force of all other constraints along that axis (equal and
         opposite to ``load`` at equilibrium). broken: bonds broken so far. tangent: exact
         ``d load / d u`` at ``u = 0``. x, alive: final positions and bond state. stats: solver
-        counters and timings.
+        counters and timings. x_failure: positions at the equilibrium where the sample failed
+        (None if it did not, or if the solver does not record it).
     """
 
     u: np.ndarray
@@ -82,6 +83,7 @@ class LoadPath:
     x: np.ndarray
     alive: np.ndarray
     stats: dict
+    x_failure: np.ndarray | None = None
 
 
 @partial(jax.jit, static_argnames=("max_newton", "max_cg"))
@@ -268,10 +270,10 @@ def run(scene, options: QuasiStatic = QuasiStatic(), *, u_max=None, failure_drop
                 u_failed, x_failed = u_try, x_new.copy()
             if load < options.stop_fraction * peak:
                 ended = True
-        if u_failed is not None and u_try >= options.tail * u_failed:
-            ended = True
         else:
             velocity = (x_new - x) / du
+        if u_failed is not None and u_try >= options.tail * u_failed:
+            ended = True
         growth = min(options.step * stf / max(deps, 1e-300), options.step / max(dforce, 1e-300))
         du_next = du * float(np.clip(growth, 0.5, 2.0))
         x, eps_prev, du = x_new, eps, du_next
@@ -286,10 +288,11 @@ def run(scene, options: QuasiStatic = QuasiStatic(), *, u_max=None, failure_drop
     if counters["unconverged"]:
         warnings.warn(f"{counters['unconverged']} of {counters['minimisations']} minimisations stopped above the force "
                       "tolerance", RuntimeWarning, stacklevel=3)
-    stats = dict(counters, steps=steps, failed=ended, x_at_failure=x if x_failed is None else x_failed, tangent_seconds=t_tangent,
+    stats = dict(counters, steps=steps, failed=ended, tangent_seconds=t_tangent,
                  seconds=time.perf_counter() - t_start, force_tol=force_tol)
     return LoadPath(u=np.array(rec["u"]), load=np.array(rec["load"]), counter=np.array(rec["counter"]),
-                    broken=np.array(rec["broken"]), tangent=tangent, x=x, alive=alive, stats=stats)
+                    broken=np.array(rec["broken"]), tangent=tangent, x=x, alive=alive, stats=stats,
+                    x_failure=x_failed)
 
 
 def _most_strained(eps, alive, stf, tolerance):
