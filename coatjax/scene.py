@@ -57,7 +57,9 @@ class Scene:
       x0: (N, dim) reference positions.
       radii: (N,) radii as simulated.
       bond_i, bond_j: (M,) bonded pairs; h0, d0: their initial surface gap and centre distance.
-      contact_i, contact_j: (K,) candidate pairs for overlap repulsion (empty without contact).
+      contact_i, contact_j: (K,) candidate pairs for overlap repulsion (empty without contact);
+        the bonds come first (``contact_i[:M] == bond_i``), so a solver can hold one Hessian
+        block per pair.
       prescribed: (N, dim) bool, displacement components set by the test (grips, pull-up zone).
       drive: (N, dim) displacement of each prescribed component per unit load displacement ``u``.
       support: (N,) bool, particles that a one-sided support keeps from moving up (+y).
@@ -130,7 +132,9 @@ def build_scene(packing, binder, *, rn, rb, C, prescribed, drive, support, struc
                          "gap must be > 0, since a bridge's strain is measured on it")
     bonded = h < rn * r_mean
     table = bonds_lib.BondTable(i=i[bonded], j=j[bonded], h0=h[bonded])
-    ci, cj = (i, j) if structure.contact else (np.zeros(0, dtype=int),) * 2
+    # Bonded pairs first: the candidate list then starts with the bond list (see ``Scene``).
+    order = np.argsort(~bonded, kind="stable")
+    ci, cj = (i[order], j[order]) if structure.contact else (np.zeros(0, dtype=int),) * 2
     d0 = np.linalg.norm(x0[table.j] - x0[table.i], axis=1)
     aggregate, n_coarse = aggregates(x0)
     structure = dataclasses.replace(structure, coarse_cells=n_coarse if n_coarse > 1 else 0)

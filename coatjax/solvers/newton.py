@@ -1,4 +1,4 @@
-"""Energy minimisation by a truncated Newton method (Newton-Krylov) with a Jacobi preconditioner.
+"""Energy minimisation by a truncated Newton method (Newton-Krylov), two-level preconditioned.
 
 Why not FIRE: bridges at gaps near 0.005 radii are ~200x stiffer than those at one radius, and a
 random network adds soft modes on top, so first-order minimisers need thousands of iterations to
@@ -46,17 +46,23 @@ class PairHessian(NamedTuple):
 
     def matvec(self, v):
         w = v[self.j] - v[self.i]
-        along = jnp.sum(self.n * w, axis=1, keepdims=True)
-        hw = self.k[:, None] * along * self.n + self.f_over_d[:, None] * (w - along * self.n)
+        along = self.n[:, 0] * w[:, 0]
+        for c in range(1, w.shape[1]):  # explicit: XLA's CPU row-reduction over 2-3 columns is slow
+            along = along + self.n[:, c] * w[:, c]
+        hw = ((self.k - self.f_over_d) * along)[:, None] * self.n + self.f_over_d[:, None] * w
         return jnp.zeros_like(v).at[self.j].add(hw).at[self.i].add(-hw)
 
+    def blocks(self, positive=False):
+        """(P, dim, dim) pair blocks; ``positive`` takes the transverse term in absolute value
+        (a positive definite stand-in for preconditioners)."""
+        nn = self.n[:, :, None] * self.n[:, None, :]
+        f_over_d = jnp.abs(self.f_over_d) if positive else self.f_over_d
+        return self.k[:, None, None] * nn + f_over_d[:, None, None] * (jnp.eye(self.n.shape[1]) - nn)
+
     def diagonal(self, n_particles):
-        """Positive approximation of the diagonal (transverse term in absolute value): the
-        Jacobi preconditioner."""
-        n2 = self.n**2
-        block = self.k[:, None] * n2 + jnp.abs(self.f_over_d)[:, None] * (1.0 - n2)
-        diag = jnp.zeros((n_particles, self.n.shape[1]), self.n.dtype)
-        return diag.at[self.i].add(block).at[self.j].add(block)
+        """Positive approximation of the Hessian's diagonal (transverse term in absolute value)."""
+        d = jnp.diagonal(self.blocks(positive=True), axis1=1, axis2=2)
+        return jnp.zeros((n_particles, self.n.shape[1]), d.dtype).at[self.i].add(d).at[self.j].add(d)
 
 
 def _pair_terms(x, i, j, pair_energy):
@@ -69,51 +75,57 @@ def _pair_terms(x, i, j, pair_energy):
 
 
 def pair_hessian(x, alive, scene) -> PairHessian:
-    """The exact Hessian of ``scene.energy`` at ``x``, as pair blocks (bonds, then contacts)."""
+    """The exact Hessian of ``scene.energy`` at ``x``, as pair blocks.
+
+    With contacts, the bonds are the first candidates (``Scene``), so a bonded pair's bridge and
+    contact terms share one block: a matvec then touches each pair once, not twice.
+    """
     n, k, fd = _pair_terms(x, scene.bond_i, scene.bond_j, lambda d: scene_lib.bond_pair_energy(d, alive, scene))
-    i, j = scene.bond_i, scene.bond_j
-    if scene.structure.contact:
-        n_c, k_c, fd_c = _pair_terms(x, scene.contact_i, scene.contact_j,
-                                     lambda d: scene_lib.contact_pair_energy(d, scene))
-        i, j = jnp.concatenate([i, scene.contact_i]), jnp.concatenate([j, scene.contact_j])
-        n, k, fd = jnp.concatenate([n, n_c]), jnp.concatenate([k, k_c]), jnp.concatenate([fd, fd_c])
-    return PairHessian(i, j, n, k, fd)
+    if not scene.structure.contact:
+        return PairHessian(scene.bond_i, scene.bond_j, n, k, fd)
+    m = scene.bond_i.shape[0]
+    n, k_c, fd_c = _pair_terms(x, scene.contact_i, scene.contact_j, lambda d: scene_lib.contact_pair_energy(d, scene))
+    return PairHessian(scene.contact_i, scene.contact_j, n, k_c.at[:m].add(k), fd_c.at[:m].add(fd))
 
 
 def _masked_system(hessian, free, scene):
     """Operator and two-level preconditioner of ``H`` restricted to the free components.
 
-    Jacobi alone leaves the sample's long-wavelength modes to CG, which then needs iterations
-    in proportion to the sample's length in particles. The second level corrects them: the
-    particles are grouped into aggregates (``scene.aggregate``, cells a few radii wide); the
-    Galerkin coarse matrix ``K_c = P^T H P`` for rigid translations of each aggregate is small
-    and dense, so it is factored outright. ``M^-1 = D^-1 + P K_c^-1 P^T`` (additive).
+    Level one is block Jacobi: the exact inverse of each particle's ``dim x dim`` diagonal block
+    (transverse terms in absolute value, so it stays positive). It leaves the sample's
+    long-wavelength modes to CG, which then needs iterations in proportion to the sample's length
+    in particles; the second level corrects them: the particles are grouped into aggregates
+    (``scene.aggregate``, cells a few radii wide); the Galerkin coarse matrix ``K_c = P^T H P``
+    for rigid translations of each aggregate is small and dense, so it is factored outright.
+    ``M^-1 = D^-1 + P K_c^-1 P^T`` (additive).
     """
     n_particles, dim = free.shape
-    diag = hessian.diagonal(n_particles) * free
-    scale = jnp.max(diag)
+    blocks = hessian.blocks(positive=True)
+    diag = jnp.zeros((n_particles, dim, dim), blocks.dtype).at[hessian.i].add(blocks).at[hessian.j].add(blocks)
+    mask = free[:, :, None] * free[:, None, :]
+    scale = jnp.max(jnp.diagonal(diag, axis1=1, axis2=2))
     # A whisper of Levenberg damping keeps CG well posed on exactly singular directions.
     damping = 1e-12 * scale
-    minv = free / (diag + damping + jnp.where(free > 0, 0.0, 1.0))
+    held = jnp.eye(dim) * (damping + (1.0 - free[:, :, None]))
+    diag_inv = jnp.linalg.inv(diag * mask + held) * mask
+    jacobi = lambda r: jnp.einsum("nab,nb->na", diag_inv, r)
     n_coarse = scene.structure.coarse_cells
     if n_coarse == 0:
-        precond = lambda r: minv * r
+        precond = jacobi
     else:
-        factor = _coarse_factor(hessian, free, scene.aggregate, n_coarse)
+        factor = _coarse_factor(blocks, hessian, free, scene.aggregate, n_coarse)
 
         def precond(r):
             coarse = jax.ops.segment_sum(r * free, scene.aggregate, n_coarse).reshape(-1)
             correction = jax.scipy.linalg.cho_solve(factor, coarse).reshape(n_coarse, dim)
-            return minv * r + correction[scene.aggregate] * free
+            return jacobi(r) + correction[scene.aggregate] * free
 
     return (lambda v: hessian.matvec(v * free) * free + damping * v), precond
 
 
-def _coarse_factor(hessian, free, aggregate, n_coarse):
-    """Cholesky factor of the aggregates' Galerkin matrix (transverse terms in absolute value)."""
+def _coarse_factor(block, hessian, free, aggregate, n_coarse):
+    """Cholesky factor of the aggregates' Galerkin matrix, from the positive pair ``blocks``."""
     dim = free.shape[1]
-    nn = hessian.n[:, :, None] * hessian.n[:, None, :]
-    block = hessian.k[:, None, None] * nn + jnp.abs(hessian.f_over_d)[:, None, None] * (jnp.eye(dim) - nn)
     fi, fj = free[hessian.i], free[hessian.j]
     ai, aj = aggregate[hessian.i], aggregate[hessian.j]
     comp = jnp.arange(dim)

@@ -1,0 +1,55 @@
+"""The Newton solver's Hessian and preconditioner against autodiff."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import coatjax as cj
+from coatjax import scene as scene_lib
+from coatjax.solvers import newton
+
+
+def _scene(packing, contact, compression):
+    n, dim = packing.positions.shape
+    structure = scene_lib.Structure(dim=dim, contact=contact, compression=compression)
+    return scene_lib.build_scene(packing, cj.binder_from_table("zhu", 58), rn=0.3, rb=1.0, C=1e4,
+                                 prescribed=np.zeros((n, dim), bool), drive=np.zeros((n, dim)),
+                                 support=np.zeros(n, bool), structure=structure)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("contact,compression", [(True, "bridge"), (False, "bridge"), (True, "literal")])
+def test_pair_hessian_is_the_energy_hessian(dim, contact, compression, small_2d, small_3d):
+    scene = _scene(small_2d if dim == 2 else small_3d, contact, compression)
+    if contact:
+        # One block per pair relies on the bonds leading the contact candidates.
+        m = scene.bond_i.shape[0]
+        assert scene.contact_i.shape[0] > m
+        np.testing.assert_array_equal(np.asarray(scene.contact_i[:m]), np.asarray(scene.bond_i))
+        np.testing.assert_array_equal(np.asarray(scene.contact_j[:m]), np.asarray(scene.bond_j))
+    rng = np.random.default_rng(0)
+    # Large enough that bonds stretch, compress and some surfaces overlap.
+    x = scene.x0 + 0.05 * jnp.asarray(rng.standard_normal(scene.x0.shape))
+    alive = jnp.asarray((rng.random(scene.bond_i.shape[0]) > 0.2).astype(float))
+    v = jnp.asarray(rng.standard_normal(scene.x0.shape))
+    grad = lambda y: jax.grad(scene_lib.energy)(y, alive, scene)
+    expected = jax.jvp(grad, (x,), (v,))[1]
+    got = newton.pair_hessian(x, alive, scene).matvec(v)
+    scale = float(jnp.max(jnp.abs(expected)))
+    assert scale > 0
+    np.testing.assert_allclose(np.asarray(got), np.asarray(expected), atol=1e-9 * scale)
+
+
+def test_preconditioner_is_symmetric_positive(small_3d):
+    scene = _scene(small_3d, True, "bridge")
+    x = scene.x0 + 0.02 * jnp.asarray(np.random.default_rng(1).standard_normal(scene.x0.shape))
+    free = jnp.ones(scene.x0.shape).at[:5].set(0.0)
+    _, precond = newton._masked_system(newton.pair_hessian(x, jnp.ones(scene.bond_i.shape), scene), free, scene)
+    n = scene.x0.size
+    basis = jnp.eye(n).reshape(n, *scene.x0.shape)
+    m = np.asarray(jax.vmap(precond)(basis).reshape(n, n))
+    np.testing.assert_allclose(m, m.T, atol=1e-12 * np.abs(m).max())
+    held = np.asarray(free).reshape(-1) == 0
+    eig = np.linalg.eigvalsh(m[~held][:, ~held])
+    assert eig.min() > 0
+    assert np.abs(m[held]).max() == 0.0
