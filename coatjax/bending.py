@@ -45,7 +45,7 @@ def bending_setup(x, radii, box, support: float, zone: float) -> Setup:
 
 def bending(packing, binder, rn=1.0, rb=1.0, *, support=5.0, zone=20.0, C=None, contact=True,
             compression="bridge", strain="gap", solver="quasistatic", solver_options=None, max_strain=None,
-            failure_drop=0.5, progress=False):
+            failure_drop=0.5, progress=False, smooth=None):
     """Three-point bending test of a coating layer to failure.
 
     Arguments as for ``tension``, except: ``support`` is the width of each end zone and ``zone``
@@ -59,4 +59,5 @@ def bending(packing, binder, rn=1.0, rb=1.0, *, support=5.0, zone=20.0, C=None, 
     return run_test("bending", lambda x, r, box: bending_setup(x, r, box, support, zone), packing, binder,
                     rn=rn, rb=rb, C=C, contact=contact, compression=compression, strain=strain, solver=solver,
                     solver_options=solver_options, max_strain=max_strain, progress=progress,
-                    failure_drop=failure_drop, extra_options=dict(support=float(support), zone=float(zone)))
+                    failure_drop=failure_drop, extra_options=dict(support=float(support), zone=float(zone)),
+                    smooth=smooth)

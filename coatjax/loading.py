@@ -14,11 +14,13 @@ import numpy as np
 
 from coatjax import _validate
 from coatjax import bonds as bonds_lib
+from coatjax import gradients
+from coatjax import smooth as smooth_lib
 from coatjax import scene as scene_lib
 from coatjax import summary
 from coatjax.binder import Binder
 from coatjax.result import TestResult
-from coatjax.solvers import quasistatic
+from coatjax.solvers import quasistatic, sensitivity
 
 SOLVERS = ("quasistatic", "dynamics")
 # Default overlap stiffness C as a multiple of a bridge's tensile stiffness A B pi Rb^2.
@@ -68,9 +70,18 @@ def check_packing(packing):
 
 
 def run_test(name, make_setup, packing, binder, *, rn, rb, C, contact, compression, strain, solver,
-             solver_options, max_strain, progress, failure_drop, extra_options) -> TestResult:
-    """Check the inputs, build the scene, load it to failure and summarise."""
+             solver_options, max_strain, progress, failure_drop, extra_options, smooth=None,
+             derivatives=False) -> TestResult:
+    """Check the inputs, build the scene, load it to failure and summarise.
+
+    ``smooth``: None for the hard model, else the surrogates' relative width (``coatjax.smooth``).
+    Traced binder fields, ``rn`` or ``rb`` (inside ``jax.grad``/``jit``) need ``smooth`` and give a
+    result whose summary figures are differentiable JAX scalars (``coatjax.gradients``).
+    ``derivatives``: with ``smooth``, also put the Jacobian of the summary figures in
+    ``info["jacobian"]``.
+    """
     t_start = time.perf_counter()
+    width = smooth_lib.check_width(smooth)
     x, radii, box = check_packing(packing)
     if not isinstance(binder, Binder):
         raise ValueError(f"binder must be a coatjax.Binder, got {type(binder).__name__}")
@@ -82,22 +93,44 @@ def run_test(name, make_setup, packing, binder, *, rn, rb, C, contact, compressi
     _validate.positive("failure_drop", failure_drop, upper=0.99)
     if max_strain is not None:
         _validate.positive("max_strain", max_strain, upper=10.0)
+    if width is not None:
+        if compression != "bridge":
+            raise ValueError("smooth requires compression='bridge' (the literal law has no smooth surrogate)")
+        if solver != "quasistatic":
+            raise ValueError("smooth requires solver='quasistatic'")
+        if gradients.is_traced(binder.A, binder.B, binder.stf, rn, rb):
+            rerun = lambda b, rn_, rb_, derivatives_: run_test(
+                name, make_setup, packing, b, rn=rn_, rb=rb_, C=C, contact=contact, compression=compression,
+                strain=strain, solver=solver, solver_options=solver_options, max_strain=max_strain, progress=progress,
+                failure_drop=failure_drop, extra_options=extra_options, smooth=width, derivatives=derivatives_)
+            return gradients.traced_result(name, rerun, binder, rn, rb)
+    elif gradients.is_traced(binder.A, binder.B, binder.stf, rn, rb):
+        raise ValueError("differentiating the hard model gives zero or undefined gradients: pass smooth= "
+                         "(a relative width, e.g. 0.05) to tension/bending under jax.grad or jit")
     r_mean = float(radii.mean())
     area = np.pi * (float(rb) * r_mean) ** 2
+    contact_factor = CONTACT_FACTOR if C is None else None
     if C is None:
         C = CONTACT_FACTOR * float(binder.A) * float(binder.B) * area
     _validate.positive("C", C, upper=1e15)
 
     setup = make_setup(x, radii, box)
-    structure = scene_lib.Structure(dim=x.shape[1], contact=bool(contact), compression=compression, strain=strain)
+    structure = scene_lib.Structure(dim=x.shape[1], contact=bool(contact), compression=compression, strain=strain,
+                                    smooth=width is not None)
     scene = scene_lib.build_scene(packing, binder, rn=float(rn), rb=float(rb), C=C, prescribed=setup.prescribed,
-                                  drive=setup.drive, support=setup.support, structure=structure)
+                                  drive=setup.drive, support=setup.support, structure=structure, width=width or 0.0)
     if scene.bond_i.shape[0] == 0:
         raise ValueError(f"rn={rn} bonds no pair of this packing; rn must exceed the smallest gap "
                          f"({_smallest_gap(x, radii, box) / r_mean:.3g} mean radii)")
     u_max = None if max_strain is None else max_strain / setup.strain_per_u
     label = f"{name} {x.shape[1]}D"
-    if solver == "quasistatic":
+    jacobian = None
+    if width is not None:
+        options = solver_options or quasistatic.QuasiStatic()
+        theta = (float(binder.A), float(binder.B), float(binder.stf), float(rn), float(rb))
+        path = sensitivity.run(scene, theta, options, contact_factor=contact_factor, derivatives=derivatives,
+                               u_max=u_max, failure_drop=failure_drop, progress=progress, label=label)
+    elif solver == "quasistatic":
         options = solver_options or quasistatic.QuasiStatic()
         path = quasistatic.run(scene, options, u_max=u_max, failure_drop=failure_drop, progress=progress, label=label)
     else:
@@ -108,23 +141,39 @@ def run_test(name, make_setup, packing, binder, *, rn, rb, C, contact, compressi
 
     strain_curve = path.u * setup.strain_per_u
     stress_curve = path.load * setup.stress_per_load
-    fail_strain, failed = summary.strain_at_failure(strain_curve, stress_curve, failure_drop)
+    modulus = float(path.tangent * setup.stress_per_load / setup.strain_per_u)
+    if width is None:
+        peak = summary.max_stress(stress_curve)
+        fail_strain, failed = summary.strain_at_failure(strain_curve, stress_curve, failure_drop)
+    else:
+        (peak, fail_strain), dfigures = summary.smooth_figures(
+            strain_curve, stress_curve, path.du * setup.strain_per_u, path.dload * setup.stress_per_load, width,
+            failure_drop)
+        failed = bool(path.stats["failed"])
+        if derivatives:
+            dmodulus = path.dtangent * setup.stress_per_load / setup.strain_per_u
+            jacobian = dict(zip(summary.FIGURES, (dict(zip(sensitivity.PARAMS, map(float, row)))
+                                                  for row in (dmodulus, *dfigures))))
     balance = _balance_error(path)
     _check_overlaps(scene, path, contact, fail_strain / setup.strain_per_u if failed else np.inf)
+    alive = path.alive if width is None else path.weights * np.asarray(
+        smooth_lib.survival(path.kappa, float(binder.stf), width))
+    broken = int(path.broken[-1]) if width is None else int(np.sum((alive <= 0) & (path.weights > 0)))
     info = dict(particles=int(x.shape[0]), bonds=int(scene.bond_i.shape[0]),
                 bonds_per_particle=2.0 * scene.bond_i.shape[0] / x.shape[0],
-                contact_pairs=int(scene.contact_i.shape[0]), broken=int(path.broken[-1]),
+                contact_pairs=int(scene.contact_i.shape[0]), broken=broken,
                 force_balance_error=balance, C=float(C), geometry=setup.geometry, solver_stats=path.stats)
+    if jacobian is not None:
+        info["jacobian"] = jacobian
     used = dict(rn=float(rn), rb=float(rb), C=float(C), contact=bool(contact), compression=compression,
                 strain=strain, solver=solver, solver_options=dataclasses.asdict(options),
-                max_strain=max_strain, failure_drop=failure_drop, **extra_options)
+                max_strain=max_strain, failure_drop=failure_drop, smooth=width, **extra_options)
     return TestResult(
         test=name, strain=strain_curve, stress=stress_curve,
-        modulus=float(path.tangent * setup.stress_per_load / setup.strain_per_u),
-        max_stress=summary.max_stress(stress_curve), strain_at_failure=fail_strain, failed=failed,
+        modulus=modulus, max_stress=peak, strain_at_failure=fail_strain, failed=failed,
         options=used, run_time=time.perf_counter() - t_start, info=info,
         positions=path.x, reference_positions=x, radii=radii,
-        bonds=np.stack([np.asarray(scene.bond_i), np.asarray(scene.bond_j)], axis=1), alive=path.alive,
+        bonds=np.stack([np.asarray(scene.bond_i), np.asarray(scene.bond_j)], axis=1), alive=alive,
     )
 
 

@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from coatjax import bonds as bonds_lib
+from coatjax import smooth as smooth_lib
 
 COMPRESSION_LAWS = ("bridge", "literal")
 
@@ -33,6 +34,8 @@ class Structure:
       strain: ``"gap"`` or ``"center"``, see ``bonds.bond_strain``.
       coarse_cells: number of particle aggregates of the solver's coarse level (set by
         ``build_scene``; 0 turns the coarse level off).
+      smooth: bridges lose strength gradually with their history-maximum strain
+        (``smooth.damage_energy`` with ``Scene.kappa`` and ``Scene.width``) instead of breaking.
     """
 
     dim: int
@@ -40,6 +43,7 @@ class Structure:
     compression: str = "bridge"
     strain: str = "gap"
     coarse_cells: int = 0
+    smooth: bool = False
 
 
 def _arrays(cls):
@@ -66,6 +70,8 @@ class Scene:
       aggregate: (N,) int, the coarse cell of each particle (for the solver's preconditioner).
       A, B, stf: binder (MPa, -, fraction). area: bridge cross-section ``pi Rb^2``.
       C: contact (or literal compression) stiffness, MPa * length^2. r_mean: mean radius.
+      kappa: (M,) each bond's history-maximum strain, width: the surrogates' relative width
+        (both used only where ``structure.smooth``).
       structure: the static ``Structure``.
     """
 
@@ -87,6 +93,8 @@ class Scene:
     area: jax.Array
     C: jax.Array
     r_mean: jax.Array
+    kappa: jax.Array
+    width: jax.Array
     structure: Structure
 
     @property
@@ -113,10 +121,12 @@ def aggregates(x0, target: int = 400):
 
 
 def build_scene(packing, binder, *, rn, rb, C, prescribed, drive, support, structure: Structure,
-                contact_skin: float = 0.5) -> Scene:
+                contact_skin: float = 0.5, width: float = 0.0) -> Scene:
     """Find the bonds (and contact candidates) of ``packing`` and assemble a ``Scene``.
 
-    ``rn``, ``rb`` and ``contact_skin`` are multiples of the mean radius as simulated. Contact
+    ``rn``, ``rb`` and ``contact_skin`` are multiples of the mean radius as simulated. With
+    ``structure.smooth`` the bond list reaches out to ``rn (1 + width)``, the end of the smooth
+    criterion's ramp (``smooth.bond_weight`` then weighs each bond). Contact
     candidates are the pairs with gap below ``max(rn, contact_skin)`` mean radii at set-up: a
     fixed list, valid while no particle moves more than about half the skin relative to its
     neighbours (solvers check this and warn).
@@ -125,12 +135,13 @@ def build_scene(packing, binder, *, rn, rb, C, prescribed, drive, support, struc
     x0 = np.asarray(packing.positions, dtype=float)
     r_mean = float(radii.mean())
     # One neighbour search serves both lists: bonds are the near pairs within rn.
-    i, j, h = bonds_lib.pairs_within_gap(x0, radii, packing.box, max(rn, contact_skin if structure.contact else 0) * r_mean)
+    reach = rn * (1.0 + width) if structure.smooth else rn
+    i, j, h = bonds_lib.pairs_within_gap(x0, radii, packing.box, max(reach, contact_skin if structure.contact else 0) * r_mean)
     if h.size and h.min() <= 0:
         k = int(np.argmin(h))
         raise ValueError(f"packing particles {i[k]} and {j[k]} overlap (surface gap {h[k]:.3g}); every initial "
                          "gap must be > 0, since a bridge's strain is measured on it")
-    bonded = h < rn * r_mean
+    bonded = h < reach * r_mean
     table = bonds_lib.BondTable(i=i[bonded], j=j[bonded], h0=h[bonded])
     # Bonded pairs first: the candidate list then starts with the bond list (see ``Scene``).
     order = np.argsort(~bonded, kind="stable")
@@ -144,7 +155,8 @@ def build_scene(packing, binder, *, rn, rb, C, prescribed, drive, support, struc
         contact_i=f(ci), contact_j=f(cj), prescribed=f(prescribed), drive=f(drive), support=f(support),
         aggregate=f(aggregate), A=f(binder.A, dtype=float), B=f(binder.B, dtype=float), stf=f(binder.stf, dtype=float),
         area=math.pi * (rb * r_mean) ** 2 * jnp.ones((), dtype=float), C=f(C, dtype=float),
-        r_mean=f(r_mean), structure=structure,
+        r_mean=f(r_mean), kappa=jnp.zeros(table.i.shape, dtype=float), width=f(width, dtype=float),
+        structure=structure,
     )
 
 
@@ -168,6 +180,9 @@ def bond_pair_energy(d, alive, scene: Scene):
     h = d - scene.radii[scene.bond_i] - scene.radii[scene.bond_j]
     eps = bonds_lib.bond_strain(d, h, scene.h0, scene.d0, scene.structure.strain)
     L0 = scene.rest_length
+    if scene.structure.smooth:
+        return alive * smooth_lib.damage_energy(eps, scene.kappa, L0, scene.A, scene.B, scene.stf, scene.area,
+                                                scene.width)
     if scene.structure.compression == "literal":
         # The paper's F = C eps applies to every neighbour pair closer than its initial gap,
         # broken or not; only the tensile branch belongs to the (breakable) bridge.

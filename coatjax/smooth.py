@@ -19,8 +19,10 @@ model as ``w -> 0``:
   to ``kappa = stf/(1 + w)`` (so the modulus is the hard model's) and exactly 0 beyond
   ``stf/(1 - w)``. The intact annulus is taken to carry eq. (1) at the bridge's mean strain.
 - ``soft_max`` and ``soft_failure_strain``: the curve's peak as a softmax-weighted mean with
-  temperature ``w * peak``, and the failure strain as the integral of a soft indicator "some
-  later point is still above ``drop * peak``".
+  temperature ``w * peak / 20``, and the failure strain as the integral of a soft indicator "some
+  later point is still above ``drop * peak``" of the same width in stress. (A temperature of
+  ``w * peak`` itself would average over the whole sawtooth of a breaking network: 16 % low at
+  ``w = 0.1`` on a 2D 40x10 sample.)
 
 ``damage_energy`` is the energy of a bridge with survival: an incremental potential at fixed
 history ``kappa`` whose derivative is the force ``s(max(kappa, eps)) F(eps)`` (eq. 1 times the
@@ -31,7 +33,6 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.scipy.special import exp1
 
 from coatjax import bonds as bonds_lib
 
@@ -59,9 +60,31 @@ def survival(kappa, stf, width):
     return 1.0 - jnp.clip((1.0 + width - stf / safe) / (2.0 * width), 0.0, 1.0)
 
 
+@jax.custom_jvp
 def _ein(z):
-    """``Ein(z) = integral_0^z (1 - exp(-t)) / t dt = E1(z) + ln z + gamma`` for ``z > 0``."""
-    return exp1(z) + jnp.log(z) + _EULER_GAMMA
+    """``Ein(z) = integral_0^z (1 - exp(-t)) / t dt`` for ``z > 0``.
+
+    Its power series ``sum_k (-1)^(k+1) z^k / (k k!)`` for ``z <= 2``; beyond, ``gamma + ln z +
+    E1(z)`` with ``E1`` from its continued fraction ``exp(-z) / (z + 1 - 1/(z + 3 - 4/(z + 5 -
+    ...)))`` (60 levels: round-off accuracy for ``z >= 2``). The derivative is exact (custom JVP).
+    """
+    small = jnp.minimum(z, 2.0)
+    term, series = small, small
+    for k in range(2, 40):
+        term = -term * small * (k - 1) / (k * k)
+        series = series + term
+    large = jnp.maximum(z, 2.0)
+    fraction = large + 121.0
+    for k in range(60, 0, -1):
+        fraction = large + 2.0 * k - 1.0 - k * k / fraction
+    e1 = jnp.exp(-large) / fraction
+    return jnp.where(z <= 2.0, series, _EULER_GAMMA + jnp.log(large) + e1)
+
+
+@_ein.defjvp
+def _ein_jvp(primals, tangents):
+    (z,), (dz,) = primals, tangents
+    return _ein(z), -jnp.expm1(-z) / z * dz
 
 
 def _damage_primitive(e, A, B, stf, width):
@@ -89,27 +112,33 @@ def damage_energy(eps, kappa, L0, A, B, stf, area, width):
     ``G`` the primitive of ``s f``: ``dU/dh = s(max(eps, kappa)) F(eps)``, continuous at
     ``eps = kappa``. ``kappa >= 0`` (a history maximum that starts at 0).
     """
-    intact = bonds_lib.bond_energy(jnp.minimum(eps, kappa), 1.0, A, B, 1.0)
-    on_top = jnp.where(eps > kappa, _damage_primitive(jnp.maximum(eps, kappa), A, B, stf, width)
+    # where, not minimum/maximum: at eps == kappa (every bond at the start, kappa = 0) those
+    # split the derivative between the branches and would quarter the initial stiffness.
+    loading = eps > kappa
+    intact = bonds_lib.bond_energy(jnp.where(loading, kappa, eps), 1.0, A, B, 1.0)
+    on_top = jnp.where(loading, _damage_primitive(jnp.where(loading, eps, kappa), A, B, stf, width)
                        - _damage_primitive(kappa, A, B, stf, width), 0.0)
     return L0 * area * (survival(kappa, stf, width) * intact + on_top)
 
 
+FIGURE_SOFTNESS = 1.0 / 20.0  # temperature of the soft summary figures, in units of width * peak
+
+
 def soft_max(values, width):
-    """Softmax-weighted mean of ``values`` with temperature ``width * max|values|``: below the
-    maximum by at most about that temperature, and the maximum as ``width -> 0``."""
-    scale = width * jnp.max(jnp.abs(values)) + 1e-300
+    """Softmax-weighted mean of ``values`` with temperature ``width * max|values| / 20``: below
+    the maximum by at most about that temperature, and the maximum as ``width -> 0``."""
+    scale = FIGURE_SOFTNESS * width * jnp.max(jnp.abs(values)) + 1e-300
     p = jax.nn.softmax(values / scale)
     return jnp.sum(p * values)
 
 
 def soft_failure_strain(strain, stress, drop, width):
     """``sum_k chi_k (strain_{k+1} - strain_k)`` with ``chi_k = 1 - prod_{j >= k} (1 - S_j)`` and
-    ``S_j = sigmoid((stress_j - drop * peak) / (width * peak))``: the soft version of "the
+    ``S_j = sigmoid((stress_j - drop * peak) / (width * peak / 20))``: the soft version of "the
     first point after the last one above ``drop * peak``", which on a curve that falls through
     ``drop * peak`` once after its peak is ``summary.strain_at_failure``."""
     peak = soft_max(stress, width)
-    t = (stress - drop * peak) / (width * peak)
+    t = (stress - drop * peak) / (FIGURE_SOFTNESS * width * peak)
     # prod_{j >= k} (1 - S_j) in log space (log(1 - sigmoid(t)) = log_sigmoid(-t), stable),
     # accumulated from the end of the curve.
     log_none_later = jnp.cumsum(jax.nn.log_sigmoid(-t)[::-1])[::-1]

@@ -29,3 +29,28 @@ def strain_at_failure(strain, stress, failure_drop: float = 0.5):
     if below.size == 0:
         return float(strain[-1]), False
     return float(strain[peak_at + below[0]]), True
+
+
+FIGURES = ("modulus", "max_stress", "strain_at_failure")
+
+
+def smooth_figures(strain, stress, dstrain, dstress, width, failure_drop=0.5):
+    """The smooth model's peak stress and failure strain (``smooth.soft_max``,
+    ``smooth.soft_failure_strain``) and their derivatives.
+
+    ``dstrain``, ``dstress``: (K, P) derivatives of the curve's points to ``P`` parameters.
+    Returns ``((max_stress, strain_at_failure), (2, P) derivatives)``.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from coatjax import smooth
+
+    def figures(e, s):
+        return jnp.stack([smooth.soft_max(s, width), smooth.soft_failure_strain(e, s, failure_drop, width)])
+
+    e, s = jnp.asarray(strain, dtype=float), jnp.asarray(stress, dtype=float)
+    jvp = lambda de, ds: jax.jvp(figures, (e, s), (de, ds))[1]
+    derivative = jax.vmap(jvp, in_axes=1, out_axes=1)(jnp.asarray(dstrain, dtype=float), jnp.asarray(dstress, dtype=float))
+    value = figures(e, s)
+    return (float(value[0]), float(value[1])), np.asarray(derivative)

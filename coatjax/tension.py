@@ -40,7 +40,7 @@ def tension_setup(x, radii, box, grip: float) -> Setup:
 
 def tension(packing, binder, rn=1.0, rb=1.0, *, grip=5.0, C=None, contact=True, compression="bridge",
             strain="gap", solver="quasistatic", solver_options=None, max_strain=None, failure_drop=0.5,
-            progress=False):
+            progress=False, smooth=None):
     """Uniaxial tension test of a coating layer to failure.
 
     Args:
@@ -63,6 +63,10 @@ def tension(packing, binder, rn=1.0, rb=1.0, *, grip=5.0, C=None, contact=True, 
         predicted by the initial tangent).
       failure_drop: the sample has failed once stress falls to this fraction of the peak.
       progress: show a progress bar.
+      smooth: None (default) for the hard model; a relative width in (0, 0.5] for the smooth
+        surrogate model (``coatjax.smooth``: bond weight, bridge survival, soft peak and failure
+        strain), which ``jax.grad`` differentiates with respect to the ``Binder``'s fields, ``rn``
+        and ``rb`` passed as JAX values (``coatjax.gradients``).
 
     Returns:
       ``TestResult`` with ``strain``, ``stress`` (MPa), ``modulus`` (MPa, the exact initial tangent),
@@ -71,4 +75,4 @@ def tension(packing, binder, rn=1.0, rb=1.0, *, grip=5.0, C=None, contact=True, 
     return run_test("tension", lambda x, r, box: tension_setup(x, r, box, grip), packing, binder, rn=rn, rb=rb,
                     C=C, contact=contact, compression=compression, strain=strain, solver=solver,
                     solver_options=solver_options, max_strain=max_strain, progress=progress,
-                    failure_drop=failure_drop, extra_options=dict(grip=float(grip)))
+                    failure_drop=failure_drop, extra_options=dict(grip=float(grip)), smooth=smooth)

@@ -53,14 +53,14 @@ class PairHessian(NamedTuple):
         return jnp.zeros_like(v).at[self.j].add(hw).at[self.i].add(-hw)
 
     def blocks(self, positive=False):
-        """(P, dim, dim) pair blocks; ``positive`` takes the transverse term in absolute value
-        (a positive definite stand-in for preconditioners)."""
+        """(P, dim, dim) pair blocks; ``positive`` takes both terms in absolute value (a positive
+        semi-definite stand-in for preconditioners: a softening bridge has ``k < 0``)."""
         nn = self.n[:, :, None] * self.n[:, None, :]
-        f_over_d = jnp.abs(self.f_over_d) if positive else self.f_over_d
-        return self.k[:, None, None] * nn + f_over_d[:, None, None] * (jnp.eye(self.n.shape[1]) - nn)
+        k, f_over_d = (jnp.abs(self.k), jnp.abs(self.f_over_d)) if positive else (self.k, self.f_over_d)
+        return k[:, None, None] * nn + f_over_d[:, None, None] * (jnp.eye(self.n.shape[1]) - nn)
 
     def diagonal(self, n_particles):
-        """Positive approximation of the Hessian's diagonal (transverse term in absolute value)."""
+        """Positive approximation of the Hessian's diagonal (both terms in absolute value)."""
         d = jnp.diagonal(self.blocks(positive=True), axis1=1, axis2=2)
         return jnp.zeros((n_particles, self.n.shape[1]), d.dtype).at[self.i].add(d).at[self.j].add(d)
 
@@ -205,14 +205,18 @@ def minimise(x, free, alive, scene, *, force_tol, max_newton=60, max_cg=4000, cg
 
         def ls_cond(c):
             a, e_try = c
-            return (e_try > e + 1e-4 * a * slope + slack) & (a > 1e-8)
+            # A trial point whose energy is not finite is rejected like one that is too high.
+            too_high = ~jnp.isfinite(e_try) | (e_try > e + 1e-4 * a * slope + slack)
+            return too_high & (a > 1e-8)
 
         def ls_body(c):
             a, _ = c
             return a * 0.5, energy(y + 0.5 * a * p)
 
         alpha, e_new = jax.lax.while_loop(ls_cond, ls_body, (jnp.ones((), y.dtype), energy(y + p)))
-        y_new = y + alpha * p
+        accept = jnp.isfinite(e_new)
+        y_new = jnp.where(accept, y + alpha * p, y)
+        e_new = jnp.where(accept, e_new, e)
         return it + 1, y_new, masked_grad(y_new), e_new, cg_total + k
 
     g0 = masked_grad(x)

@@ -96,14 +96,13 @@ def _equilibrium(x, free, alive, scene, force_tol, cg_rtol, max_newton=60, max_c
 
 
 @jax.jit
-def _initial_tangent(free, scene, probe):
-    """``(d load/du, d eps/du, dx/du, d grad/du)`` at the unloaded state, all bonds intact.
+def _initial_tangent(free, scene, probe, alive):
+    """``(d load/du, d eps/du, dx/du, d grad/du)`` at the unloaded state, bonds weighted ``alive``.
 
     ``probe`` is a vanishing displacement (~1e-10 radii) along the expected loading path: where
     the compressive and tensile stiffness of a bond differ (the literal law), it puts each bond
     on the branch that loading takes it to; elsewhere it changes nothing.
     """
-    alive = jnp.ones(scene.bond_i.shape, scene.x0.dtype)
     x = scene.x0 + probe
     v, _ = newton.linear_response(x, free, alive, scene, scene.drive)
     path = scene.drive + v
@@ -113,23 +112,25 @@ def _initial_tangent(free, scene, probe):
     return jnp.vdot(dg, scene.drive), deps, path, dg
 
 
-def initial_tangent(scene, free, held):
+def initial_tangent(scene, free, held, alive=None):
     """The exact tangent of the equilibrium path at zero load, with two active sets resolved:
     supports that the response would pull on let go, and (literal law) each bond takes the
-    stiffness of the side, tension or compression, that loading moves it to."""
+    stiffness of the side, tension or compression, that loading moves it to. ``alive``: bond
+    weights (default all intact)."""
     free = free.copy()
+    alive = jnp.ones(scene.bond_i.shape, scene.x0.dtype) if alive is None else jnp.asarray(alive)
     probe = np.zeros(scene.x0.shape)
     if scene.structure.compression == "literal":
         # Start from the path of a bond law equally stiff both ways.
         smooth = dataclasses.replace(scene, structure=dataclasses.replace(scene.structure, compression="bridge"))
-        _, deps, path, _ = (np.asarray(a) for a in _initial_tangent(jnp.asarray(free), smooth, jnp.asarray(probe)))
+        _, deps, path, _ = (np.asarray(a) for a in _initial_tangent(jnp.asarray(free), smooth, jnp.asarray(probe), alive))
         probe = 1e-10 * float(scene.r_mean) * path / np.abs(path).max()
         signs = np.sign(deps)
     else:
         signs = None
     previous = np.inf
     for _ in range(50):
-        tangent, deps, path, dg = (np.asarray(a) for a in _initial_tangent(jnp.asarray(free), scene, jnp.asarray(probe)))
+        tangent, deps, path, dg = (np.asarray(a) for a in _initial_tangent(jnp.asarray(free), scene, jnp.asarray(probe), alive))
         release = held & (dg[:, 1] > 1e-9 * max(abs(float(tangent)), 1e-300))
         held = held & ~release
         free[release, 1] = 1.0
@@ -150,6 +151,65 @@ def load_axis(scene) -> int:
     return int(np.argmax(np.abs(np.asarray(scene.drive)).sum(axis=0)))
 
 
+class Constraints:
+    """A loading run's constraints: prescribed displacements and the supports' active set.
+
+    ``equilibrate`` brings the free particles to equilibrium for the given bonds at load ``u``
+    and resolves which supported particles stay held; ``counters`` collects solver statistics.
+    """
+
+    def __init__(self, scene, options: QuasiStatic, counters: dict):
+        self.x0 = np.asarray(scene.x0)
+        self.prescribed = np.asarray(scene.prescribed)
+        self.drive = np.asarray(scene.drive)
+        self.support = np.asarray(scene.support)
+        self.held = self.support.copy()
+        self.axis = load_axis(scene)
+        self.options, self.counters = options, counters
+        # Forces cannot be resolved below the round-off of positions times the stiffest pair.
+        resolution = (16 * np.finfo(self.x0.dtype).eps * float(scene_lib.bond_stiffness_bound(scene))
+                      * float(np.abs(self.x0).max()))
+        self.force_tol = max(options.force_tol * float(scene.A * scene.area), resolution)
+
+    def free_mask(self):
+        free = (~self.prescribed).astype(float)
+        free[self.held, 1] = 0.0
+        return free
+
+    def place(self, x, u):
+        x = np.where(self.prescribed, self.x0 + u * self.drive, x)
+        x[self.held, 1] = self.x0[self.held, 1]
+        return x
+
+    def equilibrate(self, scene, x, alive, u):
+        """``(x, eps, load, counter, grad)`` at equilibrium, supports' active set resolved."""
+        counters, x0, support = self.counters, self.x0, self.support
+        for _ in range(50):
+            x, g, eps, min_gap, info = _equilibrium(jnp.asarray(x), jnp.asarray(self.free_mask()), jnp.asarray(alive),
+                                                    scene, self.force_tol, self.options.cg_rtol)
+            x, g, eps = np.array(x), np.asarray(g), np.asarray(eps)
+            if float(min_gap) < 0 and counters.get("first_overlap_u") is None:
+                counters["first_overlap_u"] = u
+            counters["minimisations"] += 1
+            counters["newton_steps"] += int(info.newton_steps)
+            counters["cg_steps"] += int(info.cg_steps)
+            counters["unconverged"] += int(not bool(info.converged))
+            counters["max_residual"] = max(counters["max_residual"], float(info.residual))
+            if not support.any():
+                break
+            release = self.held & (g[:, 1] > self.force_tol)
+            rehold = support & ~self.held & (x[:, 1] > x0[:, 1] + 1e-12)
+            if not (release.any() or rehold.any()):
+                break
+            self.held = (self.held & ~release) | rehold
+            x = self.place(x, u)
+        axis, drive = self.axis, self.drive
+        constrained = self.prescribed[:, axis] | (self.held if axis == 1 else np.zeros_like(self.held))
+        load = float(np.sum(g * drive))
+        counter = float(np.sum(np.where(constrained & (drive[:, axis] == 0), g[:, axis], 0.0)))
+        return x, eps, load, counter, g
+
+
 def run(scene, options: QuasiStatic = QuasiStatic(), *, u_max=None, failure_drop=0.5, progress=False,
         label="") -> LoadPath:
     """Load ``scene`` quasi-statically until it fails (or ``u_max`` / ``max_steps``).
@@ -160,57 +220,14 @@ def run(scene, options: QuasiStatic = QuasiStatic(), *, u_max=None, failure_drop
     """
     t_start = time.perf_counter()
     x0 = np.asarray(scene.x0)
-    prescribed = np.asarray(scene.prescribed)
-    drive = np.asarray(scene.drive)
-    support = np.asarray(scene.support)
     stf = float(scene.stf)
-    axis = load_axis(scene)
-    # Forces cannot be resolved below the round-off of positions times the stiffest pair.
-    resolution = 16 * np.finfo(x0.dtype).eps * float(scene_lib.bond_stiffness_bound(scene)) * float(np.abs(x0).max())
-    force_tol = max(options.force_tol * float(scene.A * scene.area), resolution)
-    held = support.copy()
-
-    def free_mask():
-        free = (~prescribed).astype(float)
-        free[held, 1] = 0.0
-        return free
-
-    def place(x, u):
-        x = np.where(prescribed, x0 + u * drive, x)
-        x[held, 1] = x0[held, 1]
-        return x
-
     counters = dict(first_overlap_u=None, minimisations=0, newton_steps=0, cg_steps=0, unconverged=0, max_residual=0.0, refinements=0)
-
-    def equilibrate(x, alive, u):
-        """Equilibrium for the current bonds, with the supports' active set resolved."""
-        nonlocal held
-        for _ in range(50):
-            x, g, eps, min_gap, info = _equilibrium(jnp.asarray(x), jnp.asarray(free_mask()), jnp.asarray(alive),
-                                                    scene, force_tol, options.cg_rtol)
-            x, g, eps = np.array(x), np.asarray(g), np.asarray(eps)
-            if float(min_gap) < 0 and counters["first_overlap_u"] is None:
-                counters["first_overlap_u"] = u
-            counters["minimisations"] += 1
-            counters["newton_steps"] += int(info.newton_steps)
-            counters["cg_steps"] += int(info.cg_steps)
-            counters["unconverged"] += int(not bool(info.converged))
-            counters["max_residual"] = max(counters["max_residual"], float(info.residual))
-            if not support.any():
-                break
-            release = held & (g[:, 1] > force_tol)
-            rehold = support & ~held & (x[:, 1] > x0[:, 1] + 1e-12)
-            if not (release.any() or rehold.any()):
-                break
-            held = (held & ~release) | rehold
-            x = place(x, u)
-        constrained = prescribed[:, axis] | (held if axis == 1 else np.zeros_like(held))
-        load = float(np.sum(g * drive))
-        counter = float(np.sum(np.where(constrained & (drive[:, axis] == 0), g[:, axis], 0.0)))
-        return x, eps, load, counter
+    constraints = Constraints(scene, options, counters)
+    free_mask, place = constraints.free_mask, constraints.place
+    equilibrate = lambda x, alive, u: constraints.equilibrate(scene, x, alive, u)[:4]
 
     t0 = time.perf_counter()
-    tangent, deps_du, path, held = initial_tangent(scene, free_mask(), held)
+    tangent, deps_du, path, constraints.held = initial_tangent(scene, free_mask(), constraints.held)
     t_tangent = time.perf_counter() - t0
     rate = float(np.max(np.abs(deps_du))) if deps_du.size else 0.0
     if rate <= 0:
@@ -289,7 +306,7 @@ def run(scene, options: QuasiStatic = QuasiStatic(), *, u_max=None, failure_drop
         warnings.warn(f"{counters['unconverged']} of {counters['minimisations']} minimisations stopped above the force "
                       "tolerance", RuntimeWarning, stacklevel=3)
     stats = dict(counters, steps=steps, failed=ended, tangent_seconds=t_tangent,
-                 seconds=time.perf_counter() - t_start, force_tol=force_tol)
+                 seconds=time.perf_counter() - t_start, force_tol=constraints.force_tol)
     return LoadPath(u=np.array(rec["u"]), load=np.array(rec["load"]), counter=np.array(rec["counter"]),
                     broken=np.array(rec["broken"]), tangent=tangent, x=x, alive=alive, stats=stats,
                     x_failure=x_failed)

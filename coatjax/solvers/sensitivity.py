@@ -1,0 +1,274 @@
+"""Quasi-static loading of the smooth model, with the curve's derivatives to the parameters.
+
+The smooth model (``coatjax.smooth``) replaces breakage by a survival factor on each bridge's
+history-maximum strain ``kappa``, and the bond criterion by a weight. Loading then needs no
+cascade: at load step ``k`` the free particles minimise the incremental energy
+``E(x; kappa_{k-1}, theta)`` at the prescribed displacement ``u_k`` (one minimisation; a bridge
+stretched past its history within the step softens inside it), and ``kappa_k = max(kappa_{k-1},
+eps(x_k))``.
+
+Derivatives are forward sensitivities by implicit differentiation at each equilibrium: with
+``g`` the free components of ``dE/dx``, ``g(x_k, kappa_{k-1}, theta, u_k) = 0`` gives, per
+parameter ``p``,
+
+    H_ff dx_k/dp = -(dg/dtheta_p + dg/dkappa . dkappa_{k-1}/dp + dg/du . du_k/dp),
+
+one conjugate-gradient solve with the Hessian the minimiser already uses, and ``dkappa_k/dp``
+follows ``deps/dx . dx_k/dp`` where the bridge is at its history maximum. Nothing of the
+minimiser's iterations is stored: the memory is ``P`` tangents of the bond history (``P x M``)
+and one number per parameter and load step. The load steps are uniform, ``u_k = k du`` with
+``du = step stf / rate min(1, 1 / (B stf))`` (``rate`` the largest bond strain rate of the
+unweighted initial tangent, which depends on no parameter), so the grid itself is a smooth
+function of ``stf`` and ``B`` and enters the derivatives.
+
+The modulus is the initial tangent ``T = w^T H w`` at ``w`` the tangent path; by the envelope
+theorem ``dT/dtheta = w^T (dH/dtheta) w``: one Hessian-vector product, no solve.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+import warnings
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from coatjax import scene as scene_lib
+from coatjax import smooth as smooth_lib
+from coatjax.solvers import newton
+from coatjax.solvers import quasistatic
+
+PARAMS = ("A", "B", "stf", "rn", "rb")
+# Onset events are placed this far (relative) below the survival ramp: on the stable branch,
+# where the equilibrium is a smooth function of the parameters (1e-6 was too close: the
+# finite-difference neighbours then differed from the sensitivities by 0.6 %).
+EVENT_MARGIN = 1e-3
+
+
+def scene_at(base, theta, contact_factor):
+    """``base`` with the parameters ``theta = (A, B, stf, rn, rb)`` (rn, rb in mean radii).
+
+    ``contact_factor``: if not None, the overlap stiffness follows the binder,
+    ``C = contact_factor * A * B * pi Rb^2`` (the default of ``tension``/``bending``).
+    """
+    A, B, stf, _, rb = theta
+    area = math.pi * (rb * base.r_mean) ** 2
+    C = base.C if contact_factor is None else contact_factor * A * B * area
+    return dataclasses.replace(base, A=A, B=B, stf=stf, area=area, C=C)
+
+
+def bond_weights(base, theta):
+    """(M,) smooth bond criterion of every listed pair at ``rn = theta[3]``."""
+    return smooth_lib.bond_weight(base.h0, theta[3] * base.r_mean, base.width)
+
+
+def load_step(theta, rate, step):
+    """The uniform load step ``du`` (length) as a smooth function of ``theta``."""
+    _, B, stf, _, _ = theta
+    return step * stf / rate * jnp.minimum(1.0, 1.0 / (B * stf))
+
+
+@partial(jax.jit, static_argnames=("contact_factor",))
+def _tangent_and_gradient(base, theta, free, path, contact_factor):
+    """Initial tangent ``w^T H w`` and its gradient in ``theta`` (envelope theorem)."""
+
+    def tangent(th):
+        sc = scene_at(base, th, contact_factor)
+        grad = lambda y: jax.grad(scene_lib.energy)(y, bond_weights(base, th), sc)
+        return jnp.vdot(path, jax.jvp(grad, (sc.x0,), (path,))[1])
+
+    return jax.value_and_grad(tangent)(theta)
+
+
+@partial(jax.jit, static_argnames=("contact_factor", "max_cg"))
+def _sensitivities(x, kappa_prev, dtheta, dkappa_prev, du, theta, free, base, contact_factor, rtol, max_cg=20000):
+    """Tangents of the equilibrium ``x`` at one load step, one row per direction.
+
+    A direction is ``(dtheta, dkappa_prev, du)``: a change of the parameters, of the bond history
+    the step started from, and of the load displacement. Returns ``(dkappa, dload)``: the change
+    of the history after the step (Q, M) and of the load (Q,).
+    """
+    drive = base.drive
+
+    def gradient(y, th, kap):
+        sc = dataclasses.replace(scene_at(base, th, contact_factor), kappa=kap)
+        return jax.grad(scene_lib.energy)(y, bond_weights(base, th), sc)
+
+    sc = dataclasses.replace(scene_at(base, theta, contact_factor), kappa=kappa_prev)
+    hessian = newton.pair_hessian(x, bond_weights(base, theta), sc)
+    hvp, precond = newton._masked_system(hessian, free, sc)
+
+    def one(e_p, dk_p, du_p):
+        dx_prescribed = du_p * drive
+        _, dg = jax.jvp(gradient, (x, theta, kappa_prev), (dx_prescribed, e_p, dk_p))
+        v, _ = newton._pcg(hvp, -dg * free, precond, rtol, max_cg)
+        dx = dx_prescribed + v * free
+        eps, deps = jax.jvp(lambda y: scene_lib.strains(y, sc), (x,), (dx,))
+        dk = jnp.where(eps > kappa_prev, deps, dk_p)
+        load = lambda y, th, kap: jnp.vdot(gradient(y, th, kap), drive)
+        return dk, jax.jvp(load, (x, theta, kappa_prev), (dx, e_p, dk_p))[1]
+
+    return jax.vmap(one)(dtheta, dkappa_prev, du)
+
+
+@dataclasses.dataclass(frozen=True)
+class SmoothPath:
+    """The smooth model's load path and its derivatives (NumPy; ``P = len(PARAMS)``).
+
+    u, load, counter: (K,) load displacement, reaction, counter-force (as ``quasistatic.LoadPath``);
+    du, dload: (K, P)
+    their derivatives. tangent, dtangent: ``d load/du`` at 0 and its (P,) gradient. x, kappa:
+    final positions and bond histories; weights: bond weights; stats: counters and timings.
+    """
+
+    u: np.ndarray
+    load: np.ndarray
+    counter: np.ndarray
+    du: np.ndarray
+    dload: np.ndarray
+    event: np.ndarray
+    tangent: float
+    dtangent: np.ndarray
+    x: np.ndarray
+    kappa: np.ndarray
+    weights: np.ndarray
+    stats: dict
+    x_failure: np.ndarray | None = None
+
+
+def run(base, theta, options=quasistatic.QuasiStatic(), *, contact_factor=None, derivatives=True, u_max=None,
+        failure_drop=0.5, progress=False, label="") -> SmoothPath:
+    """Load the smooth scene ``base`` at ``theta`` until its load has fallen to half of
+    ``failure_drop`` times the peak (or ``u_max`` / ``options.max_steps``).
+
+    ``base`` must be built with ``Structure(smooth=True)``; its A, B, stf, area, C are replaced
+    by ``theta`` (``scene_at``). With ``derivatives`` the sensitivities are tracked.
+    """
+    t_start = time.perf_counter()
+    theta = jnp.asarray(theta, dtype=float)
+    n_params = theta.shape[0]
+    scene = scene_at(base, theta, contact_factor)
+    weights = bond_weights(base, theta)
+    counters = dict(minimisations=0, newton_steps=0, cg_steps=0, unconverged=0, max_residual=0.0)
+    constraints = quasistatic.Constraints(scene, options, counters)
+    # The step's rate from the unweighted tangent: it then depends on no parameter.
+    _, deps_unit, _, _ = quasistatic.initial_tangent(scene, constraints.free_mask(), constraints.held.copy())
+    rate = float(np.max(np.abs(deps_unit)))
+    if rate <= 0:
+        raise ValueError("the load reaches no bond: no bonded path joins the loaded particles (check rn and grip)")
+    tangent, _, path, constraints.held = quasistatic.initial_tangent(scene, constraints.free_mask(),
+                                                                     constraints.held, alive=weights)
+    free0 = jnp.asarray(constraints.free_mask())
+    dtangent = np.zeros(n_params)
+    if derivatives:
+        _, dtangent = _tangent_and_gradient(base, theta, free0, jnp.asarray(path), contact_factor)
+        dtangent = np.asarray(dtangent)
+    du_fn = lambda th: load_step(th, rate, options.step)
+    du, ddu = float(du_fn(theta)), np.asarray(jax.grad(du_fn)(theta))
+    limit_chosen = u_max is not None
+    u_max = 100.0 * float(scene.stf) / rate if u_max is None else u_max
+    n_bonds = base.bond_i.shape[0]
+    eye = np.eye(n_params)
+    # Bridges start failing at stf/(1+w); just below it every step's equilibrium is still stable.
+    onset = float(scene.stf) / (1.0 + float(base.width)) * (1.0 - EVENT_MARGIN)
+    donset = eye[PARAMS.index("stf")] * onset / float(scene.stf)
+    state = dict(x=np.asarray(scene.x0).copy(), u=0.0, kappa=jnp.zeros(n_bonds), dkappa=jnp.zeros((n_params, n_bonds)),
+                 velocity=path)
+    rec = dict(u=[0.0], load=[0.0], counter=[0.0], du=[np.zeros(n_params)], dload=[np.zeros(n_params)], event=[False])
+    peak, ended, k = 0.0, False, 0
+
+    def solve(u):
+        """Equilibrium at ``u`` from the current state's history, extrapolated along its path."""
+        guess = constraints.place(state["x"] + (u - state["u"]) * state["velocity"], u)
+        step_scene = dataclasses.replace(scene, kappa=state["kappa"])
+        return constraints.equilibrate(step_scene, guess, weights, u)[:4]
+
+    def accept(u, x_new, eps, load, counter, du_dtheta, event=False):
+        """Record an equilibrium and move the state (history, tangents) to it."""
+        nonlocal peak
+        dload = np.zeros(n_params)
+        if du_dtheta is None:
+            du_dtheta = np.zeros(n_params)  # an event's, until the derivatives place it
+        if derivatives:
+            free = jnp.asarray(constraints.free_mask())
+            rows, dk_rows, du_rows = eye, state["dkappa"], du_dtheta
+            if event:  # one more direction: the load displacement alone
+                rows = np.vstack([eye, np.zeros(n_params)])
+                dk_rows = jnp.vstack([state["dkappa"], jnp.zeros((1, n_bonds))])
+                du_rows = np.append(np.zeros(n_params), 1.0)
+            dk, dl = _sensitivities(jnp.asarray(x_new), state["kappa"], jnp.asarray(rows), dk_rows, jnp.asarray(du_rows),
+                                    theta, free, base, contact_factor, 1e-10)
+            dk, dl = np.asarray(dk), np.asarray(dl)
+            if event:
+                # The event sits where the critical bridge reaches the onset: d eps*/dtheta = d onset/dtheta.
+                critical = int(np.argmax(np.where(np.asarray(state["kappa"]) < onset, eps, -np.inf)))
+                du_dtheta = (donset - dk[:n_params, critical]) / dk[n_params, critical]
+                dk = dk[:n_params] + np.outer(du_dtheta, dk[n_params])
+                dl = dl[:n_params] + du_dtheta * dl[n_params]
+            state["dkappa"], dload = jnp.asarray(dk), dl
+        state["velocity"] = (x_new - state["x"]) / max(u - state["u"], 1e-300)
+        state.update(x=x_new, u=u, kappa=jnp.maximum(state["kappa"], jnp.asarray(eps)))
+        for key, value in zip(rec, (u, load, counter, du_dtheta, dload, event)):
+            rec[key].append(value)
+        peak = max(peak, load)
+
+    def locate_onset(u_lo, u_hi, eps_hi):
+        """Regula falsi (Illinois) for the load at which the most strained intact bridge reaches
+        the onset of failure. Past the onset the network may snap to another branch, so the
+        bracket's lower side (still on the stable branch) is what is returned."""
+        intact = np.asarray(state["kappa"]) < onset
+        g = lambda e: float(np.max(np.where(intact, e, -np.inf))) - onset
+        g_lo, g_hi = g(np.asarray(scene_lib.strains(jnp.asarray(state["x"]), scene))), g(eps_hi)
+        lower, side = None, 0
+        for _ in range(80):
+            u_try = u_lo + (u_hi - u_lo) * g_lo / (g_lo - g_hi)
+            result = solve(u_try)
+            g_try = g(result[1])
+            if g_try <= 0:
+                u_lo, g_lo, lower = u_try, g_try, result
+                g_hi = g_hi / 2 if side == -1 else g_hi
+                side = -1
+            else:
+                u_hi, g_hi = u_try, g_try
+                g_lo = g_lo / 2 if side == 1 else g_lo
+                side = 1
+            if lower is not None and (g_lo >= -1e-9 * onset or u_hi - u_lo <= 1e-13 * u_hi):
+                break
+        if lower is None:
+            lower = solve(u_lo)
+        return u_lo, lower
+
+    bar = quasistatic._progress(progress, label)
+    while k < options.max_steps and (k + 1) * du <= u_max * (1 + 1e-12):
+        k += 1
+        u = k * du
+        x_new, eps, load, counter = solve(u)
+        kappa_now = np.asarray(state["kappa"])
+        settled = not np.any((kappa_now > onset) & (np.asarray(smooth_lib.survival(kappa_now, float(scene.stf), float(base.width))) > 0))
+        if settled and np.any((kappa_now < onset) & (eps > onset)):
+            # A bridge starts to fail within this step: put an equilibrium exactly at the onset,
+            # so that the peak and the drop after it move smoothly with the parameters.
+            u_event, (x_e, eps_e, load_e, counter_e) = locate_onset(state["u"], u, eps)
+            accept(u_event, x_e, eps_e, load_e, counter_e, None, event=True)
+            x_new, eps, load, counter = solve(u)
+        accept(u, x_new, eps, load, counter, k * ddu)
+        bar.update(1)
+        bar.set_postfix(u=f"{u:.3g}", load=f"{load:.3g}")
+        if load < 0.5 * failure_drop * peak:
+            ended = True
+            break
+    bar.close()
+    if not ended and not limit_chosen:
+        warnings.warn(f"{label or 'the run'} stopped at u={k * du:.4g} after {k} steps before the sample failed",
+                      RuntimeWarning, stacklevel=3)
+    if counters["unconverged"]:
+        warnings.warn(f"{counters['unconverged']} of {counters['minimisations']} minimisations stopped above the force "
+                      "tolerance", RuntimeWarning, stacklevel=3)
+    stats = dict(counters, steps=k, failed=ended, seconds=time.perf_counter() - t_start,
+                 force_tol=constraints.force_tol)
+    return SmoothPath(u=np.array(rec["u"]), load=np.array(rec["load"]), counter=np.array(rec["counter"]),
+                      du=np.array(rec["du"]), dload=np.array(rec["dload"]), event=np.array(rec["event"]), tangent=float(tangent), dtangent=dtangent,
+                      x=state["x"], kappa=np.asarray(state["kappa"]), weights=np.asarray(weights), stats=stats)

@@ -1,0 +1,159 @@
+"""``calibrate``: fit A, B and rn of the smooth model to measured coating properties.
+
+The default optimiser is Levenberg-Marquardt on the weighted residuals: every simulation returns
+its exact Jacobian (forward sensitivities), so a Gauss-Newton step uses all of it and a fit needs
+a handful of simulations. Any optax ``GradientTransformation`` can be passed instead; it then
+steps on the loss gradient ``J^T r`` in the unconstrained coordinates (``parameters.Space``).
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from fitting import loss as loss_lib
+from fitting.parameters import NAMES, Space, rn_range as packing_rn_range
+
+
+@dataclasses.dataclass(frozen=True)
+class Fit:
+    """The outcome of ``calibrate``.
+
+    Attributes:
+      params: fitted ``{"A": MPa, "B": -, "rn": mean radii}``.
+      loss_history: loss ``sum r^2 / 2`` after every accepted step (the start first).
+      uncertainty: one standard deviation of each parameter from the Gauss-Newton covariance
+        ``(J^T J)^-1`` at the optimum (residuals weighted by the targets' sigmas).
+      covariance: that 3 x 3 matrix, in the order of ``parameters.NAMES``.
+      identifiable: per fitted parameter, whether the targets determine it (relative standard
+        deviation below 1 and the normal matrix well conditioned); fixed ones have zero
+        uncertainty and no entry.
+      simulations: full forward simulations run (each with its sensitivities).
+      residuals: weighted residuals at the optimum. params_history: parameters per step.
+    """
+
+    params: dict
+    loss_history: list
+    uncertainty: dict
+    covariance: np.ndarray
+    identifiable: dict
+    simulations: int
+    residuals: np.ndarray
+    params_history: list
+
+
+def calibrate(targets, packing, *, stf, init, steps=20, optimizer=None, smooth=0.05, rn_range=None, fixed=(),
+              progress=True, save=None, resume=False, tol=1e-6, **options) -> Fit:
+    """Fit ``A``, ``B`` and ``rn`` so that the smooth model reproduces ``targets``.
+
+    Args:
+      targets: a list of ``Target``.
+      packing: the ``Packing`` to simulate on.
+      stf: the binder's strain to failure (fraction), held fixed.
+      init: start, ``{"A": MPa, "B": -, "rn": mean radii}``.
+      steps: optimiser iterations at most.
+      optimizer: None (Levenberg-Marquardt) or an optax ``GradientTransformation``.
+      smooth: the surrogate width of the simulations (``cj.tension(smooth=)``).
+      rn_range: ``(lo, hi)`` range of rn; default ``parameters.rn_range(packing)``.
+      fixed: names of parameters held at their ``init`` value (e.g. ``("rn",)``).
+      progress: show loss and parameters while it runs.
+      save: a JSON file to write the state to after every step; with ``resume`` the fit goes on
+        from what that file holds.
+      tol: stop when an accepted step lowers the loss by less than this fraction, or once the
+        residuals are all below ``1e-6`` sigma.
+      options: passed to ``cj.tension``/``cj.bending`` (``rb``, ``max_strain``, ...).
+    """
+    if not targets:
+        raise ValueError("targets must hold at least one Target")
+    unknown = set(fixed) - set(NAMES)
+    if unknown:
+        raise ValueError(f"fixed must name parameters among {NAMES}, got {sorted(unknown)}")
+    free = np.array([n not in fixed for n in NAMES], dtype=float)
+    space = Space(tuple(rn_range) if rn_range is not None else packing_rn_range(packing))
+    evaluate = lambda z: loss_lib.residuals(targets, packing, space.to_params(z), stf=stf, smooth=smooth, **options)
+    state = dict(z=space.to_z(init).tolist(), lam=1e-2, loss=[], params=[], simulations=0, opt_state=None)
+    if resume and save is not None and Path(save).exists():
+        state.update(json.loads(Path(save).read_text()))
+    z = np.array(state["z"])
+
+    def run(z):
+        r, J, n = evaluate(z)
+        state["simulations"] += n
+        return r, J * (space.jacobian(z) * free)[None, :]  # fixed parameters get no step
+
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=steps, desc="calibrate", disable=not progress)
+    r, Jz = run(z)
+    if not state["loss"]:
+        state["loss"].append(0.5 * float(r @ r))
+        state["params"].append(space.to_params(z))
+    opt, opt_state = (None, None) if optimizer is None else (optimizer, optimizer.init(z))
+    for _ in range(steps):
+        current = 0.5 * float(r @ r)
+        if optimizer is None:
+            z_new, r_new, Jz_new, accepted = _levenberg_marquardt_step(z, r, Jz, state, run)
+        else:
+            import optax
+
+            updates, opt_state = opt.update(Jz.T @ r, opt_state, z)
+            z_new = np.asarray(optax.apply_updates(z, updates))
+            r_new, Jz_new = run(z_new)
+            accepted = True
+        if accepted:
+            z, r, Jz = z_new, r_new, Jz_new
+            state["loss"].append(0.5 * float(r @ r))
+            state["params"].append(space.to_params(z))
+        state["z"] = z.tolist()
+        if save is not None:
+            Path(save).write_text(json.dumps({k: v for k, v in state.items() if k != "opt_state"}, indent=1))
+        bar.update(1)
+        bar.set_postfix(loss=f"{state['loss'][-1]:.4g}", **{k: f"{v:.4g}" for k, v in space.to_params(z).items()})
+        if accepted and (abs(current - state["loss"][-1]) <= tol * max(current, 1e-300)
+                         or np.abs(r).max() < 1e-6):
+            break
+        if state["lam"] > 1e12:
+            break
+    bar.close()
+    return _summarise(space, z, r, Jz, state, free)
+
+
+def _levenberg_marquardt_step(z, r, Jz, state, run):
+    """One damped Gauss-Newton step: ``(J^T J + lam diag(J^T J)) dz = -J^T r``; the damping
+    shrinks after a step that lowers the loss and grows (with a retry) after one that does not."""
+    normal = Jz.T @ Jz
+    scale = np.diag(normal) + 1e-12 * np.trace(normal) + 1e-300
+    current = float(r @ r)
+    for _ in range(8):
+        dz = np.linalg.solve(normal + state["lam"] * np.diag(scale), -Jz.T @ r)
+        # A step longer than e (a factor ~3 in A or B) is not trusted.
+        dz *= min(1.0, 1.0 / max(np.abs(dz).max(), 1e-300))
+        z_try = z + dz
+        r_try, J_try = run(z_try)
+        if float(r_try @ r_try) < current:
+            state["lam"] = max(state["lam"] / 3.0, 1e-9)
+            return z_try, r_try, J_try, True
+        state["lam"] *= 4.0
+    return z, r, Jz, False
+
+
+def _summarise(space, z, r, Jz, state, free) -> Fit:
+    params = space.to_params(z)
+    fit = free > 0
+    J = Jz[:, fit] / space.jacobian(z)[None, fit]  # back to (A, B, rn), fitted ones only
+    covariance = np.zeros((len(NAMES), len(NAMES)))
+    covariance[np.ix_(fit, fit)] = np.linalg.pinv(J.T @ J, rcond=1e-12)
+    std = np.sqrt(np.maximum(np.diag(covariance), 0.0))
+    eig = np.linalg.eigvalsh(Jz[:, fit].T @ Jz[:, fit])
+    conditioned = eig.min() > 1e-8 * max(eig.max(), 1e-300)
+    identifiable = {n: bool(conditioned and std[i] < abs(params[n])) for i, n in enumerate(NAMES) if fit[i]}
+    poor = [n for n, ok in identifiable.items() if not ok]
+    if poor:
+        warnings.warn(f"the targets do not determine {', '.join(poor)}: add targets (another test or quantity) "
+                      "or fix those parameters", RuntimeWarning, stacklevel=3)
+    return Fit(params=params, loss_history=list(state["loss"]), uncertainty=dict(zip(NAMES, map(float, std))),
+               covariance=covariance, identifiable=identifiable, simulations=int(state["simulations"]),
+               residuals=np.asarray(r), params_history=list(state["params"]))

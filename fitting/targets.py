@@ -1,0 +1,60 @@
+"""Measured coating properties to fit: one ``Target`` per measurement, readable from CSV."""
+from __future__ import annotations
+
+import csv
+import dataclasses
+import math
+from pathlib import Path
+
+TESTS = ("tension", "bending")
+QUANTITIES = ("modulus", "max_stress", "strain_at_failure")
+CSV_COLUMNS = ("test", "quantity", "value", "sigma", "source")
+
+
+@dataclasses.dataclass(frozen=True)
+class Target:
+    """One measured property of a coating.
+
+    Attributes:
+      test: "tension" or "bending".
+      quantity: "modulus" (MPa), "max_stress" (MPa) or "strain_at_failure" (fraction).
+      value: the measured value, in those units. sigma: its standard uncertainty (> 0), same units.
+      source: where the number comes from (paper and table or figure); free text.
+    """
+
+    test: str
+    quantity: str
+    value: float
+    sigma: float
+    source: str = ""
+
+    def __post_init__(self):
+        if self.test not in TESTS:
+            raise ValueError(f"Target.test must be one of {TESTS}, got {self.test!r}")
+        if self.quantity not in QUANTITIES:
+            raise ValueError(f"Target.quantity must be one of {QUANTITIES}, got {self.quantity!r}")
+        if not math.isfinite(float(self.value)):
+            raise ValueError(f"Target.value must be finite, got {self.value!r}")
+        if not (math.isfinite(float(self.sigma)) and float(self.sigma) > 0):
+            raise ValueError(f"Target.sigma must be finite and > 0, got {self.sigma!r}")
+
+
+def read_targets(path: Path | str) -> list[Target]:
+    """Targets from a CSV with columns ``test, quantity, value, sigma, source`` (one row per
+    measurement; lines starting with ``#`` are comments)."""
+    with open(path, newline="") as fh:
+        rows = list(csv.DictReader(line for line in fh if not line.startswith("#")))
+    missing = [c for c in CSV_COLUMNS if rows and c not in rows[0]]
+    if missing:
+        raise ValueError(f"{path}: missing columns {missing}; expected {CSV_COLUMNS}")
+    return [Target(test=r["test"], quantity=r["quantity"], value=float(r["value"]), sigma=float(r["sigma"]),
+                   source=r["source"]) for r in rows]
+
+
+def write_targets(targets, path: Path | str) -> None:
+    """Write ``targets`` in the format ``read_targets`` reads."""
+    with open(path, "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=CSV_COLUMNS)
+        writer.writeheader()
+        for t in targets:
+            writer.writerow({c: getattr(t, c) for c in CSV_COLUMNS})

@@ -1,0 +1,81 @@
+"""The fitting package: targets, parameter space, the film fit and a twin calibration."""
+import json
+
+import numpy as np
+import pytest
+
+import coatjax as cj
+from fitting import Space, Target, calibrate, film_figures, fit_film, read_targets, write_targets
+from fitting.loss import simulate
+
+
+def test_target_checks_its_fields():
+    with pytest.raises(ValueError, match="test"):
+        Target("shear", "modulus", 1.0, 0.1)
+    with pytest.raises(ValueError, match="quantity"):
+        Target("tension", "toughness", 1.0, 0.1)
+    with pytest.raises(ValueError, match="sigma"):
+        Target("tension", "modulus", 1.0, 0.0)
+
+
+def test_targets_round_trip_through_csv(tmp_path):
+    targets = [Target("tension", "modulus", 350.0, 20.0, "a paper, Table 2"),
+               Target("bending", "strain_at_failure", 0.012, 0.002, "a paper, Fig. 5")]
+    write_targets(targets, tmp_path / "t.csv")
+    assert read_targets(tmp_path / "t.csv") == targets
+
+
+def test_parameter_space_round_trip_and_bounds():
+    space = Space((0.05, 2.0))
+    params = dict(A=12.0, B=3.5, rn=1.3)
+    back = space.to_params(space.to_z(params))
+    assert all(abs(back[k] - v) < 1e-12 * v for k, v in params.items())
+    # Any z maps inside the valid ranges: nothing is clipped.
+    for z in (np.array([-50.0, 50.0, -40.0]), np.array([30.0, -30.0, 40.0])):
+        p = space.to_params(z)
+        assert p["A"] > 0 and p["B"] > 0 and 0.05 <= p["rn"] <= 2.0
+    with pytest.raises(ValueError, match="rn"):
+        space.to_z(dict(A=1.0, B=1.0, rn=3.0))
+    z = space.to_z(params)
+    h = 1e-6
+    fd = [(space.to_params(z + h * e)[n] - space.to_params(z - h * e)[n]) / (2 * h) for e, n in zip(np.eye(3), "A B rn".split())]
+    np.testing.assert_allclose(space.jacobian(z), fd, rtol=1e-7)
+
+
+def test_film_fit_recovers_table_1():
+    """Eq. (1) fitted to each film's modulus and maximum stress: Table 1's A is the maximum
+    stress and B = E/A, which is the fit wherever the curve saturates before the film breaks."""
+    for row in cj.binder_table():
+        A, B, stf = row["A_MPa"], row["B"], row["stf_pct"] / 100
+        # The film as eq. (1) describes it, then the fit from its two figures:
+        modulus, peak = film_figures(A, B, stf)
+        A_fit, B_fit = fit_film(modulus, peak, stf)
+        assert abs(A_fit / A - 1) < 1e-10 and abs(B_fit / B - 1) < 1e-10
+        # Table 1's own numbers (E, max stress = A): the fit equals (A, E/A) to within the part of
+        # eq. (1) still unsaturated at stf.
+        A_tab, B_tab = fit_film(row["E_MPa"], A, stf)
+        unsaturated = np.exp(-B * stf)
+        assert abs(A_tab / A - 1) <= 2 * unsaturated + 0.01 and abs(B_tab * A_tab / row["E_MPa"] - 1) < 1e-9
+
+
+def test_twin_calibration_recovers_A_and_B(tmp_path):
+    """Targets made by the smooth model at known A, B; the fit starts a factor ~2 away."""
+    packing = cj.pack(2, (24, 8), seed=0)
+    options = dict(smooth=0.1, max_strain=0.004)
+    true = dict(A=15.5, B=29.0, rn=1.0)
+    figures, _ = simulate("tension", packing, true, stf=0.41, **options)
+    targets = [Target("tension", q, float(v), 0.01 * abs(float(v))) for q, v in zip(("modulus", "max_stress"), figures)]
+    save = tmp_path / "fit.json"
+    fit = calibrate(targets, packing, stf=0.41, init=dict(A=8.0, B=15.0, rn=1.0), fixed=("rn",), steps=3,
+                    progress=False, save=save, **options)
+    assert len(fit.loss_history) >= 2 and fit.loss_history[-1] < fit.loss_history[0]
+    state = json.loads(save.read_text())
+    assert state["simulations"] == fit.simulations
+    # Resume from the saved state and finish.
+    fit = calibrate(targets, packing, stf=0.41, init=dict(A=8.0, B=15.0, rn=1.0), fixed=("rn",), steps=20,
+                    progress=False, save=save, resume=True, **options)
+    assert fit.simulations > state["simulations"]
+    assert abs(fit.params["A"] / true["A"] - 1) < 0.05 and abs(fit.params["B"] / true["B"] - 1) < 0.05
+    assert fit.params["rn"] == 1.0 and fit.uncertainty["rn"] == 0.0
+    assert fit.loss_history[-1] < 1e-6 * fit.loss_history[0]
+    assert all(np.isfinite(list(fit.uncertainty.values()))) and fit.identifiable == {"A": True, "B": True}

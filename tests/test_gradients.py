@@ -1,0 +1,193 @@
+"""The smooth surrogate model and its derivatives (coatjax.smooth, solvers.sensitivity, gradients)."""
+import dataclasses
+import importlib
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import coatjax as cj
+from coatjax import scene as scene_lib
+from coatjax import smooth, summary
+from coatjax.solvers import quasistatic, sensitivity
+
+tension_lib = importlib.import_module("coatjax.tension")
+
+WIDTH = 0.3
+TIGHT = quasistatic.QuasiStatic(force_tol=1e-9)  # finite differences need equilibria far below their step
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    return cj.pack(2, (24, 8), seed=0)
+
+
+@pytest.fixture(scope="module")
+def binder():
+    return cj.binder_from_table("zhu", 58)
+
+
+# --- the surrogates -------------------------------------------------------------------------------------------
+
+def test_surrogates_become_the_hard_model():
+    kappa = jnp.array([0.0, 0.5, 0.99, 1.01, 1.5])
+    for w in (0.1, 0.01, 0.001):
+        s = smooth.survival(kappa, 1.0, w)
+        np.testing.assert_array_equal(np.asarray(s[:2]), 1.0)   # intact well below stf
+        np.testing.assert_array_equal(np.asarray(s[-1]), 0.0)   # gone well above
+    np.testing.assert_array_equal(np.asarray(smooth.survival(kappa, 1.0, 0.001)), [1, 1, 1, 0, 0])
+    h0 = jnp.array([0.5, 0.99, 1.01, 1.5])
+    np.testing.assert_array_equal(np.asarray(smooth.bond_weight(h0, 1.0, 0.001)), [1, 1, 0, 0])
+    stress = jnp.array([0.0, 3.0, 5.0, 4.0, 1.0, 0.5])
+    strain = jnp.arange(6.0)
+    assert abs(float(smooth.soft_max(stress, 1e-3)) - 5.0) < 1e-9
+    hard, _ = summary.strain_at_failure(np.asarray(strain), np.asarray(stress), 0.5)
+    assert abs(float(smooth.soft_failure_strain(strain, stress, 0.5, 1e-3)) - hard) < 1e-9
+
+
+def test_survival_is_the_failed_area_of_a_parabolic_strain_profile():
+    """Monte Carlo over the bridge's cross-section: the failed area fraction where the local
+    strain eps (1 + w - 2 w rho^2) exceeds stf."""
+    rng = np.random.default_rng(0)
+    rho2 = rng.random(200_000)  # rho^2 is uniform over a disc's area
+    w, stf = 0.3, 0.5
+    for kappa in (0.4, 0.45, 0.5, 0.6, 0.7):
+        failed = np.mean(kappa * (1 + w - 2 * w * rho2) > stf)
+        assert abs(float(smooth.survival(kappa, stf, w)) - (1 - failed)) < 5e-3
+
+
+@pytest.mark.parametrize("kappa", [0.0, 0.2, 0.35, 0.45, 0.7])
+def test_damage_energy_gives_the_surviving_bridge_force(kappa):
+    A, B, stf, w = 15.5, 29.0, 0.41, 0.3
+    eps = jnp.linspace(-0.2, 0.8, 41)
+    force = jax.vmap(jax.grad(lambda e: smooth.damage_energy(e, kappa, 1.0, A, B, stf, 1.0, w)))(eps)
+    intact = A * np.where(eps > 0, -np.expm1(-B * np.maximum(eps, 0)), B * eps)
+    expected = np.asarray(smooth.survival(jnp.maximum(eps, kappa), stf, w)) * intact
+    np.testing.assert_allclose(np.asarray(force), expected, rtol=1e-10, atol=1e-10 * A)
+
+
+def test_ein_against_quadrature():
+    z = np.array([1e-6, 0.3, 1.999, 2.0, 2.001, 7.0, 40.0, 300.0])
+    t = np.linspace(0, 1, 200_001)
+    for zi, got in zip(z, np.asarray(smooth._ein(jnp.asarray(z)))):
+        s = t * zi
+        integrand = np.where(s > 0, -np.expm1(-s) / np.where(s > 0, s, 1.0), 1.0)
+        expected = np.trapezoid(integrand, s) if zi < 50 else np.euler_gamma + np.log(zi)
+        assert abs(got - expected) <= 1e-9 * max(expected, 1e-6)
+
+
+# --- derivatives against finite differences ------------------------------------------------------------------
+
+def _smooth_scene(packing, binder, rn):
+    x, r, box = (np.asarray(a) for a in (packing.positions, packing.radii, packing.box))
+    setup = tension_lib.tension_setup(x, r, box, 5.0)
+    structure = scene_lib.Structure(dim=2, contact=True, smooth=True)
+    area = np.pi * r.mean() ** 2
+    return scene_lib.build_scene(packing, binder, rn=rn, rb=1.0, C=1e3 * binder.A * binder.B * area,
+                                 prescribed=setup.prescribed, drive=setup.drive, support=setup.support,
+                                 structure=structure, width=WIDTH)
+
+
+@pytest.fixture(scope="module")
+def paths(tiny, binder):
+    """The smooth path with sensitivities, and the paths at theta +- h for every parameter, up to
+    the first onset of failure and the first equilibrium after it (past that, which branch a
+    snapping network lands on depends on round-off: see README)."""
+    theta = np.array([binder.A, binder.B, binder.stf, 1.0, 1.0])
+    run = lambda th, d, options=TIGHT: sensitivity.run(_smooth_scene(tiny, binder, th[3]), th, options,
+                                                       contact_factor=1e3, derivatives=d, u_max=u_max)
+    u_max = None
+    with warnings.catch_warnings():  # it stops on purpose before the sample fails
+        warnings.simplefilter("ignore", RuntimeWarning)
+        first = run(theta, False, dataclasses.replace(TIGHT, max_steps=40))
+    # 1 % past the first grid point after the onset, so that the +-h runs (whose grids shift with
+    # B and stf by 0.1 %) hold the same points.
+    u_max = 1.01 * float(first.u[int(np.argmax(first.event)) + 1])
+    base = run(theta, True)
+    shifted = {}
+    for p, name in enumerate(sensitivity.PARAMS):
+        h = 1e-3 * theta[p]  # large enough to rise above the equilibria's tolerance
+        plus, minus = theta.copy(), theta.copy()
+        plus[p] += h
+        minus[p] -= h
+        shifted[name] = (run(plus, False), run(minus, False), h)
+    return base, shifted
+
+
+@pytest.mark.parametrize("name", sensitivity.PARAMS)
+def test_load_path_sensitivities_match_finite_differences(paths, name):
+    base, shifted = paths
+    plus, minus, h = shifted[name]
+    p = sensitivity.PARAMS.index(name)
+    # Points are matched by kind: the n-th grid point, the n-th onset event (a parameter can move
+    # an onset into the neighbouring grid interval).
+    keys = lambda path: [(bool(e), int(n)) for e, n in zip(path.event, _rank_within_kind(path.event))]
+    common = set(keys(plus)) & set(keys(minus))
+    pick = lambda path: np.array([i for i, key in enumerate(keys(path)) if key in common])
+    assert base.event.any() and np.any(np.diff(base.load) < 0)  # the path reaches a failure onset and a drop
+    common &= set(keys(base))
+    assert len(common) >= len(base.load) - 2
+    fd = (plus.load[pick(plus)] - minus.load[pick(minus)]) / (2 * h)
+    sens = base.dload[pick(base), p]
+    assert np.all(np.isfinite(sens))
+    # Within 1e-4 of the largest derivative along the path.
+    np.testing.assert_allclose(sens, fd, atol=1e-4 * np.abs(fd).max())
+    tangent_fd = (plus.tangent - minus.tangent) / (2 * h)
+    if name == "stf":  # the initial tangent does not depend on stf
+        assert base.dtangent[p] == 0.0 and tangent_fd == 0.0
+    else:
+        assert abs(base.dtangent[p] - tangent_fd) <= 1e-4 * abs(tangent_fd)
+
+
+def _rank_within_kind(event):
+    """For each point, its index among the points of its own kind (grid or event)."""
+    event = np.asarray(event, bool)
+    return np.where(event, np.cumsum(event) - 1, np.cumsum(~event) - 1)
+
+
+def test_jax_grad_through_tension(tiny, binder, paths):
+    """The public contract: jax.grad through cj.tension(..., smooth=) in each parameter, against
+    central differences of the same smooth model, on a run to just past the first onset of
+    failure (the peak). The failure strain's gradient is checked for finiteness only (README)."""
+    base, _ = paths
+    max_strain = 1.01 * float(base.u[-1]) * _strain_per_u(tiny)  # the same points for the +-h runs
+
+    def figures(A, B, stf, rn, rb):
+        res = cj.tension(tiny, cj.Binder(A, B, stf), rn=rn, rb=rb, smooth=WIDTH, max_strain=max_strain,
+                         solver_options=TIGHT)
+        return jnp.stack([res.modulus, res.max_stress, res.strain_at_failure])
+
+    values = (binder.A, binder.B, binder.stf, 1.0, 1.0)
+    args = tuple(jnp.float64(v) for v in values)
+    jac = np.stack([np.asarray(g) for g in jax.jacfwd(figures, argnums=(0, 1, 2, 3, 4))(*args)], axis=1)
+    grad_peak = jax.grad(lambda *a: figures(*a)[1], argnums=(0, 1, 2, 3, 4))(*args)
+    assert np.all(np.isfinite(jac))
+    np.testing.assert_allclose([float(g) for g in grad_peak], jac[1], rtol=1e-12)
+    for p in range(5):
+        h = 1e-3 * values[p]
+        plus, minus = list(values), list(values)
+        plus[p] += h
+        minus[p] -= h
+        fd = (np.asarray(figures(*plus)) - np.asarray(figures(*minus))) / (2 * h)
+        figures_checked = [1] if p == 2 else [0, 1]  # the modulus does not depend on stf
+        np.testing.assert_allclose(jac[figures_checked, p], fd[figures_checked], rtol=1e-4)
+        assert np.all(jac[figures_checked, p] != 0.0)
+
+
+def _strain_per_u(packing):
+    """Sample strain per unit load displacement of the tension set-up (1 / gauge length)."""
+    x, r, box = (np.asarray(a) for a in (packing.positions, packing.radii, packing.box))
+    return tension_lib.tension_setup(x, r, box, 5.0).strain_per_u
+
+
+def test_hard_model_refuses_tracers(tiny, binder):
+    with pytest.raises(ValueError, match="smooth="):
+        jax.grad(lambda A: cj.tension(tiny, cj.Binder(A, binder.B, binder.stf)).modulus)(jnp.float64(binder.A))
+
+
+@pytest.mark.parametrize("bad", [0.0, -0.1, 0.6, float("nan")])
+def test_smooth_width_is_checked(tiny, binder, bad):
+    with pytest.raises(ValueError, match="smooth"):
+        cj.tension(tiny, binder, smooth=bad)
