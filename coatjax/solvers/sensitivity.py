@@ -205,7 +205,13 @@ def run(base, theta, options=quasistatic.QuasiStatic(), *, contact_factor=None, 
             if event:
                 # The event sits where the critical bridge reaches the onset: d eps*/dtheta = d onset/dtheta.
                 critical = int(np.argmax(np.where(np.asarray(state["kappa"]) < onset, eps, -np.inf)))
-                du_dtheta = (donset - dk[:n_params, critical]) / dk[n_params, critical]
+                rate_u = dk[n_params, critical]
+                if eps[critical] >= onset * (1.0 - 1e-6) and rate_u > 0:
+                    du_dtheta = (donset - dk[:n_params, critical]) / rate_u
+                else:
+                    # The stable branch ended before any bridge reached the onset (a snap of another
+                    # kind): the point stays where the search stopped.
+                    du_dtheta = np.zeros(n_params)
                 dk = dk[:n_params] + np.outer(du_dtheta, dk[n_params])
                 dl = dl[:n_params] + du_dtheta * dl[n_params]
             state["dkappa"], dload = jnp.asarray(dk), dl
