@@ -22,9 +22,10 @@ def is_traced(*values) -> bool:
 
 
 def _figures_fn(host):
-    """``theta -> figures`` as a JAX function, from ``host(theta, derivatives) -> (figures, jac)``."""
-    out_shape = jax.ShapeDtypeStruct((len(FIGURES),), jnp.float64)
-    jac_shape = jax.ShapeDtypeStruct((len(FIGURES), len(PARAMS)), jnp.float64)
+    """``theta -> (figures..., failed)`` as a JAX function, from ``host(theta, derivatives) ->
+    (values, jac)``; ``failed`` (1.0 or 0.0) has a zero derivative."""
+    out_shape = jax.ShapeDtypeStruct((len(FIGURES) + 1,), jnp.float64)
+    jac_shape = jax.ShapeDtypeStruct((len(FIGURES) + 1, len(PARAMS)), jnp.float64)
 
     @jax.custom_jvp
     def figures(theta):
@@ -43,8 +44,9 @@ def _figures_fn(host):
 def traced_result(name, rerun, binder, rn, rb):
     """A ``TestResult`` whose summary figures are JAX values of the traced inputs.
 
-    ``rerun(binder, rn, rb, derivatives)`` runs the smooth test at concrete values. The curve,
-    positions and diagnostics are left empty: they are not functions JAX can trace.
+    ``rerun(binder, rn, rb, derivatives)`` runs the smooth test at concrete values. ``failed`` is
+    a JAX value too (1.0 if the sample failed within the run, else 0.0). The curve, positions and
+    diagnostics are left empty: they are not functions JAX can trace.
     """
     from coatjax.binder import Binder
     from coatjax.result import TestResult
@@ -52,15 +54,15 @@ def traced_result(name, rerun, binder, rn, rb):
     def host(theta, derivatives):
         t = [float(v) for v in np.asarray(theta, dtype=float)]
         res = rerun(Binder(A=t[0], B=t[1], stf=t[2]), t[3], t[4], derivatives)
-        value = np.array([getattr(res, q) for q in FIGURES], dtype=np.float64)
-        jac = np.zeros((len(FIGURES), len(PARAMS)))
+        value = np.array([getattr(res, q) for q in FIGURES] + [float(res.failed)], dtype=np.float64)
+        jac = np.zeros((len(FIGURES) + 1, len(PARAMS)))
         if derivatives:
-            jac = np.array([[res.info["jacobian"][q][p] for p in PARAMS] for q in FIGURES], dtype=np.float64)
+            jac[:-1] = [[res.info["jacobian"][q][p] for p in PARAMS] for q in FIGURES]
         return value, jac
 
     theta = jnp.stack([jnp.asarray(v, dtype=jnp.float64) for v in (binder.A, binder.B, binder.stf, rn, rb)])
-    modulus, max_stress, strain_at_failure = _figures_fn(host)(theta)
+    modulus, max_stress, strain_at_failure, failed = _figures_fn(host)(theta)
     empty = np.zeros(0)
     return TestResult(test=name, strain=empty, stress=empty, modulus=modulus, max_stress=max_stress,
-                      strain_at_failure=strain_at_failure, failed=False, options={}, run_time=0.0, info={},
+                      strain_at_failure=strain_at_failure, failed=failed, options={}, run_time=0.0, info={},
                       positions=empty, reference_positions=empty, radii=empty, bonds=empty, alive=empty)

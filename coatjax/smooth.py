@@ -56,7 +56,8 @@ def bond_weight(h0, rn_gap, width):
 
 def survival(kappa, stf, width):
     """Intact area fraction of a bridge strained at most to ``kappa`` (module docstring)."""
-    safe = jnp.maximum(kappa, stf / (1.0 + width))
+    onset = stf / (1.0 + width)
+    safe = jnp.where(kappa > onset, kappa, onset)  # where, not maximum: no split derivative at a tie
     return 1.0 - jnp.clip((1.0 + width - stf / safe) / (2.0 * width), 0.0, 1.0)
 
 
@@ -84,7 +85,8 @@ def _ein(z):
 @_ein.defjvp
 def _ein_jvp(primals, tangents):
     (z,), (dz,) = primals, tangents
-    return _ein(z), -jnp.expm1(-z) / z * dz
+    safe = jnp.where(z > 0, z, 1.0)
+    return _ein(z), jnp.where(z > 0, -jnp.expm1(-safe) / safe, 1.0) * dz
 
 
 def _damage_primitive(e, A, B, stf, width):
@@ -98,7 +100,7 @@ def _damage_primitive(e, A, B, stf, width):
     """
     a, b = stf / (1.0 + width), stf / (1.0 - width)
     psi = lambda t: bonds_lib._tension_potential(B * t) / B
-    below = A * psi(jnp.minimum(e, a))
+    below = A * psi(jnp.where(e < a, e, a))  # where, not minimum: no split derivative at a tie
     ramp_end = jnp.clip(e, a, b)
     ramp = (A / (2.0 * width)) * (stf * (_ein(B * ramp_end) - _ein(B * a)) - (1.0 - width) * (psi(ramp_end) - psi(a)))
     return below + jnp.where(e > a, ramp, 0.0)
@@ -125,9 +127,11 @@ FIGURE_SOFTNESS = 1.0 / 20.0  # temperature of the soft summary figures, in unit
 
 
 def soft_max(values, width):
-    """Softmax-weighted mean of ``values`` with temperature ``width * max|values| / 20``: below
-    the maximum by at most about that temperature, and the maximum as ``width -> 0``."""
-    scale = FIGURE_SOFTNESS * width * jnp.max(jnp.abs(values)) + 1e-300
+    """Softmax-weighted mean of ``values`` with temperature ``T = width * max|values| / 20``:
+    below the maximum by at most ``T log N`` for ``N`` points (in practice by about ``T``, since
+    few points lie near the peak), and the maximum as ``width -> 0``. A curve of zeros gives 0."""
+    top = jnp.max(jnp.abs(values))
+    scale = FIGURE_SOFTNESS * width * jnp.where(top > 0, top, 1.0)
     p = jax.nn.softmax(values / scale)
     return jnp.sum(p * values)
 
@@ -138,7 +142,8 @@ def soft_failure_strain(strain, stress, drop, width):
     first point after the last one above ``drop * peak``", which on a curve that falls through
     ``drop * peak`` once after its peak is ``summary.strain_at_failure``."""
     peak = soft_max(stress, width)
-    t = (stress - drop * peak) / (FIGURE_SOFTNESS * width * peak)
+    scale = FIGURE_SOFTNESS * width * jnp.where(peak > 0, peak, 1.0)  # a curve that never pulls: no NaN
+    t = (stress - drop * peak) / scale
     # prod_{j >= k} (1 - S_j) in log space (log(1 - sigmoid(t)) = log_sigmoid(-t), stable),
     # accumulated from the end of the curve.
     log_none_later = jnp.cumsum(jax.nn.log_sigmoid(-t)[::-1])[::-1]

@@ -74,9 +74,21 @@ def calibrate(targets, packing, *, stf, init, steps=20, optimizer=None, smooth=0
     free = np.array([n not in fixed for n in NAMES], dtype=float)
     space = Space(tuple(rn_range) if rn_range is not None else packing_rn_range(packing))
     evaluate = lambda z: loss_lib.residuals(targets, packing, space.to_params(z), stf=stf, smooth=smooth, **options)
-    state = dict(z=space.to_z(init).tolist(), lam=1e-2, loss=[], params=[], simulations=0, opt_state=None)
+    # What a saved state must match to be resumed: the problem, not the iteration.
+    setup = dict(targets=[dataclasses.astuple(t) for t in targets], fixed=sorted(fixed), rn_range=list(space.rn_range),
+                 stf=float(stf), smooth=smooth, optimizer=None if optimizer is None else repr(type(optimizer)),
+                 options={k: repr(v) for k, v in sorted(options.items())})
+    setup = json.loads(json.dumps(setup))
+    state = dict(z=space.to_z(init).tolist(), lam=1e-2, loss=[], params=[], simulations=0, setup=setup)
     if resume and save is not None and Path(save).exists():
-        state.update(json.loads(Path(save).read_text()))
+        saved = json.loads(Path(save).read_text())
+        if saved.get("setup") != setup:
+            raise ValueError(f"{save} holds a fit of other targets or settings (targets, fixed, rn_range, stf, smooth, "
+                             "optimizer, options must match to resume); pass resume=False or another file")
+        state.update(saved)
+        if optimizer is not None:
+            warnings.warn("resuming with an optax optimizer restarts its internal state (moments)", RuntimeWarning,
+                          stacklevel=2)
     z = np.array(state["z"])
 
     def run(z):
@@ -102,18 +114,18 @@ def calibrate(targets, packing, *, stf, init, steps=20, optimizer=None, smooth=0
             updates, opt_state = opt.update(Jz.T @ r, opt_state, z)
             z_new = np.asarray(optax.apply_updates(z, updates))
             r_new, Jz_new = run(z_new)
-            accepted = True
+            accepted = True  # a first-order step is taken whatever it does to the loss
         if accepted:
             z, r, Jz = z_new, r_new, Jz_new
             state["loss"].append(0.5 * float(r @ r))
             state["params"].append(space.to_params(z))
         state["z"] = z.tolist()
         if save is not None:
-            Path(save).write_text(json.dumps({k: v for k, v in state.items() if k != "opt_state"}, indent=1))
+            Path(save).write_text(json.dumps(state, indent=1))
         bar.update(1)
         bar.set_postfix(loss=f"{state['loss'][-1]:.4g}", **{k: f"{v:.4g}" for k, v in space.to_params(z).items()})
-        if accepted and (abs(current - state["loss"][-1]) <= tol * max(current, 1e-300)
-                         or np.abs(r).max() < 1e-6):
+        decrease = current - state["loss"][-1]
+        if accepted and ((0 <= decrease <= tol * max(current, 1e-300)) or np.abs(r).max() < 1e-6):
             break
         if state["lam"] > 1e12:
             break

@@ -6,6 +6,8 @@ same run (``jax.jacfwd`` through ``coatjax.gradients``: one simulation per test 
 """
 from __future__ import annotations
 
+import warnings
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -16,18 +18,19 @@ from fitting.targets import QUANTITIES
 
 
 def simulate(test, packing, params, *, stf, rb=1.0, smooth=0.05, **options):
-    """``(figures, jacobian)`` of one virtual test: figures (3,) in the order of
-    ``targets.QUANTITIES``, jacobian (3, 3) to ``(A, B, rn)``."""
+    """``(figures, jacobian, failed)`` of one virtual test: figures (3,) in the order of
+    ``targets.QUANTITIES``, jacobian (3, 3) to ``(A, B, rn)``, and whether the sample failed
+    within the run."""
     run = cj.tension if test == "tension" else cj.bending
 
     def figures(A, B, rn):
         res = run(packing, cj.Binder(A, B, stf), rn=rn, rb=rb, smooth=smooth, **options)
         out = jnp.stack([getattr(res, q) for q in QUANTITIES])
-        return out, out
+        return out, (out, res.failed)
 
     args = tuple(jnp.float64(params[n]) for n in NAMES)
-    jac, value = jax.jacfwd(figures, argnums=(0, 1, 2), has_aux=True)(*args)
-    return np.asarray(value), np.stack([np.asarray(j) for j in jac], axis=1)
+    jac, (value, failed) = jax.jacfwd(figures, argnums=(0, 1, 2), has_aux=True)(*args)
+    return np.asarray(value), np.stack([np.asarray(j) for j in jac], axis=1), bool(failed)
 
 
 def residuals(targets, packing, params, *, stf, **options):
@@ -36,6 +39,9 @@ def residuals(targets, packing, params, *, stf, **options):
     by_test = {}
     for test in sorted({t.test for t in targets}):
         by_test[test] = simulate(test, packing, params, stf=stf, **options)
+        if not by_test[test][2] and any(t.test == test and t.quantity == "strain_at_failure" for t in targets):
+            warnings.warn(f"the {test} run at {params} did not fail: its strain_at_failure is only where loading "
+                          "stopped (raise max_strain)", RuntimeWarning, stacklevel=3)
     r = np.array([(by_test[t.test][0][QUANTITIES.index(t.quantity)] - t.value) / t.sigma for t in targets])
     J = np.array([by_test[t.test][1][QUANTITIES.index(t.quantity)] / t.sigma for t in targets])
     return r, J, len(by_test)

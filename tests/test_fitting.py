@@ -63,7 +63,7 @@ def test_twin_calibration_recovers_A_and_B(tmp_path):
     packing = cj.pack(2, (24, 8), seed=0)
     options = dict(smooth=0.1, max_strain=0.004)
     true = dict(A=15.5, B=29.0, rn=1.0)
-    figures, _ = simulate("tension", packing, true, stf=0.41, **options)
+    figures, _, _ = simulate("tension", packing, true, stf=0.41, **options)
     targets = [Target("tension", q, float(v), 0.01 * abs(float(v))) for q, v in zip(("modulus", "max_stress"), figures)]
     save = tmp_path / "fit.json"
     fit = calibrate(targets, packing, stf=0.41, init=dict(A=8.0, B=15.0, rn=1.0), fixed=("rn",), steps=3,

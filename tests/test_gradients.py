@@ -191,3 +191,35 @@ def test_hard_model_refuses_tracers(tiny, binder):
 def test_smooth_width_is_checked(tiny, binder, bad):
     with pytest.raises(ValueError, match="smooth"):
         cj.tension(tiny, binder, smooth=bad)
+
+
+def test_jit_and_vmap_through_tension(tiny, binder):
+    """Traced under jit and batched under vmap: each element equals its own concrete run."""
+    max_strain = 5e-4  # a few load steps: this checks the plumbing, not the physics
+
+    def modulus(A):
+        return cj.tension(tiny, cj.Binder(A, binder.B, binder.stf), smooth=WIDTH, max_strain=max_strain).modulus
+
+    A = jnp.array([binder.A, 2.0 * binder.A])
+    batched = np.asarray(jax.jit(jax.vmap(modulus))(A))
+    single = [cj.tension(tiny, cj.Binder(float(a), binder.B, binder.stf), smooth=WIDTH, max_strain=max_strain).modulus
+              for a in A]
+    np.testing.assert_allclose(batched, single, rtol=1e-12)
+    assert abs(batched[1] / batched[0] - 2.0) < 1e-7  # the modulus is linear in A (to the tangent solve)
+
+
+@pytest.mark.parametrize("case", ["stiffest binder", "stf 0.01", "stf 3.55", "C 1e6"])
+def test_gradients_finite_on_extreme_cases(tiny, case):
+    binder = dict(A=32.0, B=36.0, stf=0.13) if case == "stiffest binder" else dict(A=15.5, B=29.0, stf=0.41)
+    if case.startswith("stf"):
+        binder["stf"] = float(case.split()[1])
+    C = 1e6 if case == "C 1e6" else None
+
+    def figures(A, B, stf, rn, rb):
+        res = cj.tension(tiny, cj.Binder(A, B, stf), rn=rn, rb=rb, C=C, smooth=WIDTH, max_strain=1e-3)
+        return jnp.stack([res.modulus, res.max_stress, res.strain_at_failure])
+
+    args = tuple(jnp.float64(v) for v in (binder["A"], binder["B"], binder["stf"], 1.0, 1.0))
+    jac = np.stack([np.asarray(g) for g in jax.jacfwd(figures, argnums=(0, 1, 2, 3, 4))(*args)], axis=1)
+    assert np.all(np.isfinite(jac))
+    assert np.all(jac[0, [0, 1, 3, 4]] > 0)  # a stiffer binder, more bonds, wider bridges: stiffer coating

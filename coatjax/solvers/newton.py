@@ -189,11 +189,11 @@ def minimise(x, free, alive, scene, *, force_tol, max_newton=60, max_cg=4000, cg
         return grad(y) * free
 
     def cond(s):
-        it, _, g, _, _ = s
-        return (it < max_newton) & (jnp.max(jnp.abs(g)) > force_tol)
+        it, _, g, _, _, stalled = s
+        return (it < max_newton) & (jnp.max(jnp.abs(g)) > force_tol) & ~stalled
 
     def body(s):
-        it, y, g, e, cg_total = s
+        it, y, g, e, cg_total, _ = s
         hvp, precond = _masked_system(pair_hessian(y, alive, scene), free, scene)
         p, k = _pcg(hvp, -g, precond, cg_rtol, max_cg)
         # A loose fragment pushed by a contact has (almost) no stiffness along its escape, so
@@ -217,11 +217,12 @@ def minimise(x, free, alive, scene, *, force_tol, max_newton=60, max_cg=4000, cg
         accept = jnp.isfinite(e_new)
         y_new = jnp.where(accept, y + alpha * p, y)
         e_new = jnp.where(accept, e_new, e)
-        return it + 1, y_new, masked_grad(y_new), e_new, cg_total + k
+        # A rejected step leaves y as it was, and the next iteration would repeat it exactly.
+        return it + 1, y_new, masked_grad(y_new), e_new, cg_total + k, ~accept
 
     g0 = masked_grad(x)
-    init = (jnp.zeros((), jnp.int32), x, g0, energy(x), jnp.zeros((), jnp.int32))
-    it, x, g, _, cg_total = jax.lax.while_loop(cond, body, init)
+    init = (jnp.zeros((), jnp.int32), x, g0, energy(x), jnp.zeros((), jnp.int32), jnp.zeros((), bool))
+    it, x, g, _, cg_total, _ = jax.lax.while_loop(cond, body, init)
     residual = jnp.max(jnp.abs(g))
     return x, MinimiseInfo(it, cg_total, residual, residual <= force_tol)
 

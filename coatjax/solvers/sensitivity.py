@@ -18,8 +18,17 @@ follows ``deps/dx . dx_k/dp`` where the bridge is at its history maximum. Nothin
 minimiser's iterations is stored: the memory is ``P`` tangents of the bond history (``P x M``)
 and one number per parameter and load step. The load steps are uniform, ``u_k = k du`` with
 ``du = step stf / rate min(1, 1 / (B stf))`` (``rate`` the largest bond strain rate of the
-unweighted initial tangent, which depends on no parameter), so the grid itself is a smooth
-function of ``stf`` and ``B`` and enters the derivatives.
+unweighted initial tangent: it depends on rn only through which pairs are listed, i.e. it jumps
+where a gap crosses ``rn (1 + w)``), so the grid itself is a smooth function of ``stf`` and ``B``
+and enters the derivatives.
+
+Onset events. A softening bridge in a stiff network fails at once (the path snaps), so on a fixed
+grid the peak would sit on a grid point and not move with ``stf``. Whenever a step would take an
+intact bridge past the onset of failure ``stf/(1+w)`` (less ``EVENT_MARGIN``) while no bridge is
+part-failed (later onsets, in a network with part-failed bridges, stay on the grid), the load ``u_e`` at which the most strained one reaches it is found by regula falsi
+and an equilibrium is recorded there, with ``du_e/dp = (d onset/dp - deps*/dp) / (deps*/du)`` from
+one extra tangent along ``u``. That point carries the peak and moves smoothly with every
+parameter. Past a snap, which branch the minimiser lands on can depend on round-off.
 
 The modulus is the initial tangent ``T = w^T H w`` at ``w`` the tangent path; by the envelope
 theorem ``dT/dtheta = w^T (dH/dtheta) w``: one Hessian-vector product, no solve.
@@ -88,8 +97,9 @@ def _sensitivities(x, kappa_prev, dtheta, dkappa_prev, du, theta, free, base, co
     """Tangents of the equilibrium ``x`` at one load step, one row per direction.
 
     A direction is ``(dtheta, dkappa_prev, du)``: a change of the parameters, of the bond history
-    the step started from, and of the load displacement. Returns ``(dkappa, dload)``: the change
-    of the history after the step (Q, M) and of the load (Q,).
+    the step started from, and of the load displacement. Returns ``(dkappa, dload, residual)``:
+    the change of the history after the step (Q, M), of the load (Q,), and the relative residual
+    of each tangent solve (Q,).
     """
     drive = base.drive
 
@@ -105,11 +115,13 @@ def _sensitivities(x, kappa_prev, dtheta, dkappa_prev, du, theta, free, base, co
         dx_prescribed = du_p * drive
         _, dg = jax.jvp(gradient, (x, theta, kappa_prev), (dx_prescribed, e_p, dk_p))
         v, _ = newton._pcg(hvp, -dg * free, precond, rtol, max_cg)
+        # CG may stop early (iteration cap, negative curvature): measure what it left.
+        residual = jnp.linalg.norm(hvp(v * free) + dg * free) / jnp.maximum(jnp.linalg.norm(dg * free), 1e-300)
         dx = dx_prescribed + v * free
         eps, deps = jax.jvp(lambda y: scene_lib.strains(y, sc), (x,), (dx,))
         dk = jnp.where(eps > kappa_prev, deps, dk_p)
         load = lambda y, th, kap: jnp.vdot(gradient(y, th, kap), drive)
-        return dk, jax.jvp(load, (x, theta, kappa_prev), (dx, e_p, dk_p))[1]
+        return dk, jax.jvp(load, (x, theta, kappa_prev), (dx, e_p, dk_p))[1], residual
 
     return jax.vmap(one)(dtheta, dkappa_prev, du)
 
@@ -141,7 +153,7 @@ class SmoothPath:
 
 def run(base, theta, options=quasistatic.QuasiStatic(), *, contact_factor=None, derivatives=True, u_max=None,
         failure_drop=0.5, progress=False, label="") -> SmoothPath:
-    """Load the smooth scene ``base`` at ``theta`` until its load has fallen to half of
+    """Load the smooth scene ``base`` at ``theta`` until its load has fallen well below
     ``failure_drop`` times the peak (or ``u_max`` / ``options.max_steps``).
 
     ``base`` must be built with ``Structure(smooth=True)``; its A, B, stf, area, C are replaced
@@ -152,9 +164,10 @@ def run(base, theta, options=quasistatic.QuasiStatic(), *, contact_factor=None, 
     n_params = theta.shape[0]
     scene = scene_at(base, theta, contact_factor)
     weights = bond_weights(base, theta)
-    counters = dict(minimisations=0, newton_steps=0, cg_steps=0, unconverged=0, max_residual=0.0)
+    counters = dict(minimisations=0, newton_steps=0, cg_steps=0, unconverged=0, max_residual=0.0, inexact_tangents=0)
     constraints = quasistatic.Constraints(scene, options, counters)
-    # The step's rate from the unweighted tangent: it then depends on no parameter.
+    # The step's rate from the unweighted tangent: it then depends on no parameter value (only on
+    # which pairs rn lists).
     _, deps_unit, _, _ = quasistatic.initial_tangent(scene, constraints.free_mask(), constraints.held.copy())
     rate = float(np.max(np.abs(deps_unit)))
     if rate <= 0:
@@ -199,9 +212,10 @@ def run(base, theta, options=quasistatic.QuasiStatic(), *, contact_factor=None, 
                 rows = np.vstack([eye, np.zeros(n_params)])
                 dk_rows = jnp.vstack([state["dkappa"], jnp.zeros((1, n_bonds))])
                 du_rows = np.append(np.zeros(n_params), 1.0)
-            dk, dl = _sensitivities(jnp.asarray(x_new), state["kappa"], jnp.asarray(rows), dk_rows, jnp.asarray(du_rows),
-                                    theta, free, base, contact_factor, 1e-10)
+            dk, dl, residual = _sensitivities(jnp.asarray(x_new), state["kappa"], jnp.asarray(rows), dk_rows,
+                                              jnp.asarray(du_rows), theta, free, base, contact_factor, 1e-10)
             dk, dl = np.asarray(dk), np.asarray(dl)
+            counters["inexact_tangents"] += int(np.sum(np.asarray(residual) > 1e-6))
             if event:
                 # The event sits where the critical bridge reaches the onset: d eps*/dtheta = d onset/dtheta.
                 critical = int(np.argmax(np.where(np.asarray(state["kappa"]) < onset, eps, -np.inf)))
@@ -228,20 +242,21 @@ def run(base, theta, options=quasistatic.QuasiStatic(), *, contact_factor=None, 
         intact = np.asarray(state["kappa"]) < onset
         g = lambda e: float(np.max(np.where(intact, e, -np.inf))) - onset
         g_lo, g_hi = g(np.asarray(scene_lib.strains(jnp.asarray(state["x"]), scene))), g(eps_hi)
-        lower, side = None, 0
+        lower, g_lower, side = None, -np.inf, 0
         for _ in range(80):
             u_try = u_lo + (u_hi - u_lo) * g_lo / (g_lo - g_hi)
             result = solve(u_try)
             g_try = g(result[1])
             if g_try <= 0:
-                u_lo, g_lo, lower = u_try, g_try, result
+                u_lo, g_lo, lower, g_lower = u_try, g_try, result, g_try
                 g_hi = g_hi / 2 if side == -1 else g_hi
                 side = -1
             else:
                 u_hi, g_hi = u_try, g_try
-                g_lo = g_lo / 2 if side == 1 else g_lo
+                g_lo = g_lo / 2 if side == 1 else g_lo  # Illinois: only the secant's weight
                 side = 1
-            if lower is not None and (g_lo >= -1e-9 * onset or u_hi - u_lo <= 1e-13 * u_hi):
+            # The stop looks at the lower point's own residual, not at the halved weight.
+            if lower is not None and (g_lower >= -1e-9 * onset or u_hi - u_lo <= 1e-13 * u_hi):
                 break
         if lower is None:
             lower = solve(u_lo)
@@ -263,7 +278,9 @@ def run(base, theta, options=quasistatic.QuasiStatic(), *, contact_factor=None, 
         accept(u, x_new, eps, load, counter, k * ddu)
         bar.update(1)
         bar.set_postfix(u=f"{u:.3g}", load=f"{load:.3g}")
-        if load < 0.5 * failure_drop * peak:
+        # Far enough below the failure level that the soft failure strain no longer sees the
+        # points to come (its sigmoid argument below -30), or nearly unloaded.
+        if load < max(failure_drop - 30 * smooth_lib.FIGURE_SOFTNESS * float(base.width), options.stop_fraction) * peak:
             ended = True
             break
     bar.close()
@@ -273,6 +290,10 @@ def run(base, theta, options=quasistatic.QuasiStatic(), *, contact_factor=None, 
     if counters["unconverged"]:
         warnings.warn(f"{counters['unconverged']} of {counters['minimisations']} minimisations stopped above the force "
                       "tolerance", RuntimeWarning, stacklevel=3)
+    if counters["inexact_tangents"]:
+        warnings.warn(f"{counters['inexact_tangents']} sensitivity solves left a relative residual above 1e-6 (the "
+                      "Hessian was indefinite or CG hit its cap): derivatives there are approximate",
+                      RuntimeWarning, stacklevel=3)
     stats = dict(counters, steps=k, failed=ended, seconds=time.perf_counter() - t_start,
                  force_tol=constraints.force_tol)
     return SmoothPath(u=np.array(rec["u"]), load=np.array(rec["load"]), counter=np.array(rec["counter"]),
