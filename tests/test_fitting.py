@@ -79,3 +79,20 @@ def test_twin_calibration_recovers_A_and_B(tmp_path):
     assert fit.params["rn"] == 1.0 and fit.uncertainty["rn"] == 0.0
     assert fit.loss_history[-1] < 1e-6 * fit.loss_history[0]
     assert all(np.isfinite(list(fit.uncertainty.values()))) and fit.identifiable == {"A": True, "B": True}
+
+
+def test_calibrate_takes_an_optax_optimizer_and_checks_resume(tmp_path):
+    import optax
+
+    packing = cj.pack(2, (24, 8), seed=0)
+    options = dict(smooth=0.1, max_strain=0.004)
+    figures, _, _ = simulate("tension", packing, dict(A=15.5, B=29.0, rn=1.0), stf=0.41, **options)
+    targets = [Target("tension", "modulus", float(figures[0]), 0.01 * float(figures[0]))]
+    save = tmp_path / "adam.json"
+    fit = calibrate(targets, packing, stf=0.41, init=dict(A=12.0, B=29.0, rn=1.0), fixed=("B", "rn"), steps=3,
+                    optimizer=optax.adam(0.1), progress=False, save=save, **options)
+    assert fit.simulations == 4 and len(fit.loss_history) == 4  # the start and one per step
+    assert fit.loss_history[-1] < fit.loss_history[0]
+    with pytest.raises(ValueError, match="other targets or settings"):
+        calibrate(targets, packing, stf=0.5, init=dict(A=12.0, B=29.0, rn=1.0), fixed=("B", "rn"), steps=1,
+                  optimizer=optax.adam(0.1), progress=False, save=save, resume=True, **options)
