@@ -128,6 +128,8 @@ def build_parser() -> argparse.ArgumentParser:
                            help="width of the pull-up zone, radii (default: library's, 20)")
         p.add_argument("--solver", choices=("quasistatic", "dynamics"), default="quasistatic",
                        help="quasistatic (default) or dynamics")
+        p.add_argument("--smooth", type=float, default=None,
+                       help="run the smooth surrogate model with this relative width in (0, 0.5] (default: the hard model)")
         p.set_defaults(func=_cmd_test, test=name)
 
     p = sub.add_parser("pack", help="make a packing and write its report",
@@ -217,6 +219,7 @@ def run_one(test, binder_spec, *, dim, size, pvc, seed, out, rn=1.0, rb=1.0, C=N
 def _cmd_test(args):
     _check_size(args)
     options = dict(grip=args.grip) if args.test == "tension" else dict(support=args.support, zone=args.zone)
+    options["smooth"] = args.smooth
     run_one(args.test, args.binder, dim=args.dim, size=args.size, pvc=args.pvc, seed=args.seed, out=args.out,
             rn=args.rn, rb=args.rb, C=args.C, solver=args.solver, test_options=options)
     return 0

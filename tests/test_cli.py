@@ -54,6 +54,8 @@ def test_tension_writes_curve_summary_and_figure(tmp_path, capsys):
     (["tension", "--solver", "euler"], "--solver"),
     (["tension", "--size", "2x10"], "size"),
     (["tension", "--grip", "30"], "grip"),
+    (["tension", "--smooth", "0.7"], "smooth"),
+    (["bending", "--smooth", "x"], "--smooth"),
 ])
 def test_bad_input_exits_2_with_one_line(args, names, tmp_path, capsys):
     argv = list(args)
@@ -166,3 +168,12 @@ def test_paper_reproduce_reduced(tmp_path, monkeypatch):
     assert (tmp_path / "paper.png").read_bytes().startswith(PNG_MAGIC)
     timing = json.loads((tmp_path / "timing.json").read_text())
     assert timing["runs"] == 4 and timing["errors"] == 0 and timing["total_wall_time_s"] > 0
+
+
+def test_tension_with_the_smooth_model(tmp_path, capsys):
+    out = tmp_path / "smooth"
+    assert cli.main(["tension", "--binder", "zhu-58", "--dim", "2", "--size", "24x8", "--smooth", "0.1",
+                     "--out", str(out)]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["options"]["smooth"] == 0.1 and summary["modulus"] > 0 and summary["max_stress"] > 0
+    assert (out / "curve.png").stat().st_size > 0
