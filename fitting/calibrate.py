@@ -62,8 +62,9 @@ def calibrate(targets, packing, *, stf, init, steps=20, optimizer=None, smooth=0
       progress: show loss and parameters while it runs.
       save: a JSON file to write the state to after every step; with ``resume`` the fit goes on
         from what that file holds.
-      tol: stop when an accepted step lowers the loss by less than this fraction, or once the
-        residuals are all below ``1e-6`` sigma.
+      tol: stop when an accepted step lowers the loss by less than this fraction, once every
+        residual is below 1 % of its sigma (further agreement means nothing against the data), or
+        when no damping finds a lower loss (the model's floor).
       options: passed to ``cj.tension``/``cj.bending`` (``rb``, ``max_strain``, ...).
     """
     if not targets:
@@ -125,9 +126,9 @@ def calibrate(targets, packing, *, stf, init, steps=20, optimizer=None, smooth=0
         bar.update(1)
         bar.set_postfix(loss=f"{state['loss'][-1]:.4g}", **{k: f"{v:.4g}" for k, v in space.to_params(z).items()})
         decrease = current - state["loss"][-1]
-        if accepted and ((0 <= decrease <= tol * max(current, 1e-300)) or np.abs(r).max() < 1e-6):
+        if accepted and ((0 <= decrease <= tol * max(current, 1e-300)) or np.abs(r).max() < 1e-2):
             break
-        if state["lam"] > 1e12:
+        if not accepted:  # no damping found a lower loss: the (slightly noisy) model's floor
             break
     bar.close()
     return _summarise(space, z, r, Jz, state, free)
@@ -139,7 +140,7 @@ def _levenberg_marquardt_step(z, r, Jz, state, run):
     normal = Jz.T @ Jz
     scale = np.diag(normal) + 1e-12 * np.trace(normal) + 1e-300
     current = float(r @ r)
-    for _ in range(8):
+    for _ in range(5):
         dz = np.linalg.solve(normal + state["lam"] * np.diag(scale), -Jz.T @ r)
         # A step longer than e (a factor ~3 in A or B) is not trusted.
         dz *= min(1.0, 1.0 / max(np.abs(dz).max(), 1e-300))
