@@ -14,7 +14,7 @@ from pathlib import Path
 import coatjax as cj
 from fitting import Target, calibrate
 
-FIGURES = ("modulus", "max_stress", "strain_at_failure")
+from coatjax.summary import FIGURES
 
 
 def main():

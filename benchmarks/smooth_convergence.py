@@ -11,7 +11,7 @@ from pathlib import Path
 
 import coatjax as cj
 
-FIGURES = ("modulus", "max_stress", "strain_at_failure")
+from coatjax.summary import FIGURES
 
 
 def main():

@@ -26,6 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
+from coatjax import summary
+
 PVC = 0.63
 SIZES = {2: (300.0, 30.0), 3: (100.0, 10.0, 10.0)}
 # Quick (CI) sizes: the smallest boxes on which the library's default bending zones fit (the
@@ -39,7 +41,7 @@ RESULT_COLUMNS = ("source", "latex", "dim", "test", "rn", "rb", "seed", "size", 
                   "broken", "modulus", "max_stress", "strain_at_failure", "failed", "run_time",
                   "binder_A", "binder_B", "binder_E", "binder_stf", "warnings", "error")
 GROUP_KEYS = ("source", "latex", "dim", "test", "rn")
-QUANTITIES = ("modulus", "max_stress", "strain_at_failure")
+QUANTITIES = summary.FIGURES
 
 
 def _binders(binders):

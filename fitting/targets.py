@@ -6,8 +6,9 @@ import dataclasses
 import math
 from pathlib import Path
 
+from coatjax.summary import FIGURES as QUANTITIES
+
 TESTS = ("tension", "bending")
-QUANTITIES = ("modulus", "max_stress", "strain_at_failure")
 CSV_COLUMNS = ("test", "quantity", "value", "sigma", "source")
 
 
