@@ -147,6 +147,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="small samples and one seed (smoke test)")
     p.add_argument("--binders", nargs="+", default=None, help="restrict to these binders, e.g. zhu-77 najafi-40")
     p.add_argument("--dims", type=int, nargs="+", choices=(2, 3), default=[2, 3], help="dimensions (default 2 3)")
+    p.add_argument("--resume", action="store_true", help="keep the runs already in DIR/results.csv and do the rest")
     p.set_defaults(func=_cmd_paper)
 
     p = sub.add_parser("example", help="built-in example: zhu-77, 2D 60x12, tension and bending",
@@ -250,7 +251,8 @@ def _cmd_paper(args):
     from coatjax import paper
 
     seeds = tuple(dict.fromkeys(args.seeds))
-    paper.reproduce(args.out, seeds=seeds, quick=args.quick, binders=args.binders, dims=tuple(args.dims))
+    paper.reproduce(args.out, seeds=seeds, quick=args.quick, binders=args.binders, dims=tuple(args.dims),
+                    resume=args.resume)
     return 0
 
 

@@ -86,7 +86,7 @@ def plan(seeds=(0, 1, 2), quick=False, binders=None, dims=(2, 3)):
     return runs
 
 
-def reproduce(out, seeds=(0, 1, 2), quick=False, progress=True, binders=None, dims=(2, 3)) -> list:
+def reproduce(out, seeds=(0, 1, 2), quick=False, progress=True, binders=None, dims=(2, 3), resume=False) -> list:
     """Run the paper's study and write ``results.csv``, ``summary.csv``, ``paper.png``, ``timing.json``.
 
     Args:
@@ -97,6 +97,8 @@ def reproduce(out, seeds=(0, 1, 2), quick=False, progress=True, binders=None, di
       binders: restrict to these Table 1 binders (``"zhu-77"`` strings or ``(source, latex)``);
         default all eight.
       dims: restrict to these dimensions (default both).
+      resume: keep the rows of an existing ``out/results.csv`` that ran without error and skip
+        their runs (a study of many hours can be stopped and picked up again).
 
     Returns:
       The per-run rows (dicts, as in ``results.csv``). A run that raises is recorded with its
@@ -110,6 +112,14 @@ def reproduce(out, seeds=(0, 1, 2), quick=False, progress=True, binders=None, di
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     runs = plan(seeds, quick, binders, dims)
+    rows = []
+    if resume and (out / "results.csv").exists():
+        done = {_run_key(r): r for r in read_csv(out / "results.csv") if not r["error"]}
+        rows = [done[k] for k in (_run_key(dict(dim=d, seed=s, source=so, latex=la, test=t, rn=rn))
+                                  for d, s, _, so, la, _, t, rn in runs) if k in done]
+        kept = {_run_key(r) for r in rows}
+        runs = [r for r in runs if _run_key(dict(dim=r[0], seed=r[1], source=r[3], latex=r[4], test=r[6], rn=r[7]))
+                not in kept]
     bar = None
     if progress:
         from tqdm.auto import tqdm
@@ -117,7 +127,7 @@ def reproduce(out, seeds=(0, 1, 2), quick=False, progress=True, binders=None, di
         bar = tqdm(total=len(runs), desc="paper", unit="run")
     say = (bar.write if bar is not None else print) if progress else (lambda *a, **k: None)
 
-    packings, pack_times, rows = {}, {}, []
+    packings, pack_times = {}, {}
     for dim, seed, size, source, latex, binder, test, rn in runs:
         key = (dim, seed)
         if key not in packings:
@@ -188,6 +198,10 @@ def reproduce(out, seeds=(0, 1, 2), quick=False, progress=True, binders=None, di
     say(f"paper: {len(rows)} runs in {total:.1f} s; wrote {out / 'results.csv'}, {out / 'summary.csv'}, "
         f"{out / 'paper.png'}, {out / 'timing.json'}")
     return rows
+
+
+def _run_key(row) -> tuple:
+    return (int(row["dim"]), int(row["seed"]), row["source"], float(row["latex"]), row["test"], float(row["rn"]))
 
 
 def _run_line(row) -> str:

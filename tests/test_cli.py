@@ -169,6 +169,15 @@ def test_paper_reproduce_reduced(tmp_path, monkeypatch):
     timing = json.loads((tmp_path / "timing.json").read_text())
     assert timing["runs"] == 4 and timing["errors"] == 0 and timing["total_wall_time_s"] > 0
 
+    # Resume: drop the last row from results.csv; only that run is done again.
+    lines = (tmp_path / "results.csv").read_text().splitlines(keepends=True)
+    (tmp_path / "results.csv").write_text("".join(lines[:-1]))
+    resumed = paper.reproduce(tmp_path, quick=True, progress=False, binders=binders, dims=(2,), resume=True)
+    assert [paper._run_key(r) for r in resumed] == [paper._run_key(r) for r in rows]
+    assert [r["run_time"] for r in resumed[:3]] == [float(w["run_time"]) for w in written[:3]]  # kept, not rerun
+    assert resumed[3]["run_time"] != float(written[3]["run_time"])
+    assert resumed[3]["modulus"] == pytest.approx(rows[3]["modulus"], rel=1e-9)
+
 
 def test_tension_with_the_smooth_model(tmp_path, capsys):
     out = tmp_path / "smooth"
