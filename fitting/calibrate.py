@@ -1,5 +1,9 @@
 """``calibrate``: fit A, B and rn of the smooth model to measured coating properties.
 
+Targets of several binder blends (``Target.blend``) are fitted at once with one A and B per
+blend and one rn shared by all: rn describes the pigment packing and how far binder bridges
+reach, which the coating recipe does not change from blend to blend.
+
 The default optimiser is Levenberg-Marquardt on the weighted residuals: every simulation returns
 its exact Jacobian (forward sensitivities), so a Gauss-Newton step uses all of it and a fit needs
 a handful of simulations. Any optax ``GradientTransformation`` can be passed instead; it then
@@ -23,16 +27,19 @@ class Fit:
     """The outcome of ``calibrate``.
 
     Attributes:
-      params: fitted ``{"A": MPa, "B": -, "rn": mean radii}``.
+      params: fitted ``{"A": MPa, "B": -, "rn": mean radii}``; with several blends ``A`` and
+        ``B`` are mappings from blend to value (``params["A"]["zhu-77"]``).
       loss_history: loss ``sum r^2 / 2`` after every accepted step (the start first).
       uncertainty: one standard deviation of each parameter from the Gauss-Newton covariance
-        ``(J^T J)^-1`` at the optimum (residuals weighted by the targets' sigmas).
-      covariance: that 3 x 3 matrix, in the order of ``parameters.NAMES``.
+        ``(J^T J)^-1`` at the optimum (residuals weighted by the targets' sigmas), arranged like
+        ``params``.
+      covariance: that matrix, in the order of ``labels``.
       identifiable: per fitted parameter, whether the targets determine it (relative standard
         deviation below 1 and the normal matrix well conditioned); fixed ones have zero
         uncertainty and no entry.
       simulations: full forward simulations run (each with its sensitivities).
       residuals: weighted residuals at the optimum. params_history: parameters per step.
+      labels: the fitted coordinates, ``("A", "B", "rn")`` or ``("A[blend]", "B[blend]", ..., "rn")``.
     """
 
     params: dict
@@ -43,6 +50,7 @@ class Fit:
     simulations: int
     residuals: np.ndarray
     params_history: list
+    labels: tuple
 
 
 def calibrate(targets, packing, *, stf, init, steps=20, optimizer=None, smooth=0.05, rn_range=None, fixed=(),
@@ -50,15 +58,18 @@ def calibrate(targets, packing, *, stf, init, steps=20, optimizer=None, smooth=0
     """Fit ``A``, ``B`` and ``rn`` so that the smooth model reproduces ``targets``.
 
     Args:
-      targets: a list of ``Target``.
+      targets: a list of ``Target``; targets of several ``blend``s make a multi-blend fit.
       packing: the ``Packing`` to simulate on.
-      stf: the binder's strain to failure (fraction), held fixed.
-      init: start, ``{"A": MPa, "B": -, "rn": mean radii}``.
+      stf: the binder's strain to failure (fraction), held fixed; with several blends a mapping
+        from blend to value (e.g. from Table 1).
+      init: start, ``{"A": MPa, "B": -, "rn": mean radii}``; with several blends ``A`` and ``B``
+        may be one start for all or mappings from blend to start.
       steps: optimiser iterations at most.
       optimizer: None (Levenberg-Marquardt) or an optax ``GradientTransformation``.
       smooth: the surrogate width of the simulations (``cj.tension(smooth=)``).
       rn_range: ``(lo, hi)`` range of rn; default ``parameters.rn_range(packing)``.
-      fixed: names of parameters held at their ``init`` value (e.g. ``("rn",)``).
+      fixed: names of parameters held at their ``init`` value (e.g. ``("rn",)``; ``"A"`` holds
+        every blend's A).
       progress: show loss and parameters while it runs.
       save: a JSON file to write the state to after every step; with ``resume`` the fit goes on
         from what that file holds.
@@ -72,12 +83,14 @@ def calibrate(targets, packing, *, stf, init, steps=20, optimizer=None, smooth=0
     unknown = set(fixed) - set(NAMES)
     if unknown:
         raise ValueError(f"fixed must name parameters among {NAMES}, got {sorted(unknown)}")
-    free = np.array([n not in fixed for n in NAMES], dtype=float)
-    space = Space(tuple(rn_range) if rn_range is not None else packing_rn_range(packing))
-    evaluate = lambda z: loss_lib.residuals(targets, packing, space.to_params(z), stf=stf, smooth=smooth, **options)
+    blends = tuple(dict.fromkeys(t.blend for t in targets))
+    space = Space(tuple(rn_range) if rn_range is not None else packing_rn_range(packing), blends)
+    free = np.array([n not in fixed for n in space.names()], dtype=float)
+    stf = _per_blend("stf", stf, blends)
+    evaluate = lambda z: loss_lib.residuals(targets, packing, space, z, stf=stf, smooth=smooth, **options)
     # What a saved state must match to be resumed: the problem, not the iteration.
     setup = dict(targets=[dataclasses.astuple(t) for t in targets], fixed=sorted(fixed), rn_range=list(space.rn_range),
-                 stf=float(stf), smooth=smooth, optimizer=None if optimizer is None else repr(type(optimizer)),
+                 stf=stf, smooth=smooth, optimizer=None if optimizer is None else repr(type(optimizer)),
                  options={k: repr(v) for k, v in sorted(options.items())})
     setup = json.loads(json.dumps(setup))
     state = dict(z=space.to_z(init).tolist(), lam=1e-2, loss=[], params=[], simulations=0, setup=setup)
@@ -124,7 +137,7 @@ def calibrate(targets, packing, *, stf, init, steps=20, optimizer=None, smooth=0
         if save is not None:
             Path(save).write_text(json.dumps(state, indent=1))
         bar.update(1)
-        bar.set_postfix(loss=f"{state['loss'][-1]:.4g}", **{k: f"{v:.4g}" for k, v in space.to_params(z).items()})
+        bar.set_postfix(loss=f"{state['loss'][-1]:.4g}", **{k: f"{v:.4g}" for k, v in zip(space.labels, _values(space, z))})
         decrease = current - state["loss"][-1]
         if accepted and ((0 <= decrease <= tol * max(current, 1e-300)) or np.abs(r).max() < 1e-2):
             break
@@ -132,6 +145,23 @@ def calibrate(targets, packing, *, stf, init, steps=20, optimizer=None, smooth=0
             break
     bar.close()
     return _summarise(space, z, r, Jz, state, free)
+
+
+def _values(space, z) -> np.ndarray:
+    """The parameter of each coordinate of ``z``, in the order of ``space.labels``."""
+    return np.concatenate([np.exp(z[:-1]), [space.blend_params(z, space.blends[0])["rn"]]])
+
+
+def _per_blend(name, value, blends) -> dict:
+    """``value`` (one float, or a mapping from blend to float) as a mapping over ``blends``."""
+    if isinstance(value, dict):
+        missing = [b for b in blends if b not in value]
+        if missing:
+            raise ValueError(f"{name} gives no value for blends {missing} (targets name blends {list(blends)})")
+        return {b: float(value[b]) for b in blends}
+    if len(blends) > 1:
+        raise ValueError(f"targets name {len(blends)} blends {list(blends)}: {name} must map each blend to its value")
+    return {blends[0]: float(value)}
 
 
 def _levenberg_marquardt_step(z, r, Jz, state, run):
@@ -154,19 +184,28 @@ def _levenberg_marquardt_step(z, r, Jz, state, run):
 
 
 def _summarise(space, z, r, Jz, state, free) -> Fit:
-    params = space.to_params(z)
     fit = free > 0
-    J = Jz[:, fit] / space.jacobian(z)[None, fit]  # back to (A, B, rn), fitted ones only
-    covariance = np.zeros((len(NAMES), len(NAMES)))
+    scale = space.jacobian(z)
+    J = Jz[:, fit] / scale[None, fit]  # back to the parameters, fitted ones only
+    covariance = np.zeros((z.size, z.size))
     covariance[np.ix_(fit, fit)] = np.linalg.pinv(J.T @ J, rcond=1e-12)
     std = np.sqrt(np.maximum(np.diag(covariance), 0.0))
     eig = np.linalg.eigvalsh(Jz[:, fit].T @ Jz[:, fit])
     conditioned = eig.min() > 1e-8 * max(eig.max(), 1e-300)
-    identifiable = {n: bool(conditioned and std[i] < abs(params[n])) for i, n in enumerate(NAMES) if fit[i]}
-    poor = [n for n, ok in identifiable.items() if not ok]
+    values = _values(space, z)
+    flags = {label: bool(conditioned and std[k] < abs(values[k])) for k, label in enumerate(space.labels) if fit[k]}
+    poor = [label for label, ok in flags.items() if not ok]
     if poor:
         warnings.warn(f"the targets do not determine {', '.join(poor)}: add targets (another test or quantity) "
                       "or fix those parameters", RuntimeWarning, stacklevel=3)
-    return Fit(params=params, loss_history=list(state["loss"]), uncertainty=dict(zip(NAMES, map(float, std))),
-               covariance=covariance, identifiable=identifiable, simulations=int(state["simulations"]),
-               residuals=np.asarray(r), params_history=list(state["params"]))
+    if space.single:
+        identifiable = flags
+    else:  # arranged like params, fitted ones only
+        nested = space.nest([flags.get(label) for label in space.labels])
+        identifiable = {n: ({b: f for b, f in v.items() if f is not None} if isinstance(v, dict) else v)
+                        for n, v in nested.items() if (any(f is not None for f in v.values())
+                                                       if isinstance(v, dict) else v is not None)}
+    return Fit(params=space.to_params(z), loss_history=list(state["loss"]),
+               uncertainty=space.nest(map(float, std)), covariance=covariance, identifiable=identifiable,
+               simulations=int(state["simulations"]), residuals=np.asarray(r), params_history=list(state["params"]),
+               labels=space.labels)

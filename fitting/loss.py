@@ -33,15 +33,23 @@ def simulate(test, packing, params, *, stf, rb=1.0, smooth=0.05, **options):
     return np.asarray(value), np.stack([np.asarray(j) for j in jac], axis=1), bool(failed)
 
 
-def residuals(targets, packing, params, *, stf, **options):
-    """``(r, J)``: weighted residuals (T,) and their Jacobian (T, 3) to ``(A, B, rn)``; also the
-    number of simulations run."""
-    by_test = {}
-    for test in sorted({t.test for t in targets}):
-        by_test[test] = simulate(test, packing, params, stf=stf, **options)
-        if not by_test[test][2] and any(t.test == test and t.quantity == "strain_at_failure" for t in targets):
-            warnings.warn(f"the {test} run at {params} did not fail: its strain_at_failure is only where loading "
-                          "stopped (raise max_strain)", RuntimeWarning, stacklevel=3)
-    r = np.array([(by_test[t.test][0][QUANTITIES.index(t.quantity)] - t.value) / t.sigma for t in targets])
-    J = np.array([by_test[t.test][1][QUANTITIES.index(t.quantity)] / t.sigma for t in targets])
-    return r, J, len(by_test)
+def residuals(targets, packing, space, z, *, stf, **options):
+    """``(r, J, n)``: weighted residuals (T,), their Jacobian (T, len(z)) to the parameters (not
+    to ``z``) and the number of simulations run: one per blend and test.
+
+    ``space`` is the ``parameters.Space``, ``stf`` a mapping from blend to strain to failure.
+    """
+    r, J = np.zeros(len(targets)), np.zeros((len(targets), len(z)))
+    runs = sorted({(t.blend, t.test) for t in targets})
+    for blend, test in runs:
+        params = space.blend_params(z, blend)
+        value, jac, failed = simulate(test, packing, params, stf=stf[blend], **options)
+        mine = [k for k, t in enumerate(targets) if (t.blend, t.test) == (blend, test)]
+        if not failed and any(targets[k].quantity == "strain_at_failure" for k in mine):
+            warnings.warn(f"the {test} run of {blend or 'the blend'} at {params} did not fail: its strain_at_failure "
+                          "is only where loading stopped (raise max_strain)", RuntimeWarning, stacklevel=3)
+        for k in mine:
+            q = QUANTITIES.index(targets[k].quantity)
+            r[k] = (value[q] - targets[k].value) / targets[k].sigma
+            J[k, space.columns(blend)] = jac[q] / targets[k].sigma
+    return r, J, len(runs)

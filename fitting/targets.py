@@ -9,7 +9,8 @@ from pathlib import Path
 from coatjax.summary import FIGURES as QUANTITIES
 
 TESTS = ("tension", "bending")
-CSV_COLUMNS = ("test", "quantity", "value", "sigma", "source")
+CSV_COLUMNS = ("test", "quantity", "value", "sigma", "source", "blend")
+REQUIRED_COLUMNS = CSV_COLUMNS[:5]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -21,6 +22,8 @@ class Target:
       quantity: "modulus" (MPa), "max_stress" (MPa) or "strain_at_failure" (fraction).
       value: the measured value, in those units. sigma: its standard uncertainty (> 0), same units.
       source: where the number comes from (paper and table or figure); free text.
+      blend: which binder blend the coating was made with (free text, e.g. ``"zhu-77"``); a fit
+        over several blends gives each its own A and B and shares rn. Empty for a one-blend fit.
     """
 
     test: str
@@ -28,6 +31,7 @@ class Target:
     value: float
     sigma: float
     source: str = ""
+    blend: str = ""
 
     def __post_init__(self):
         if self.test not in TESTS:
@@ -41,15 +45,15 @@ class Target:
 
 
 def read_targets(path: Path | str) -> list[Target]:
-    """Targets from a CSV with columns ``test, quantity, value, sigma, source`` (one row per
-    measurement; lines starting with ``#`` are comments)."""
+    """Targets from a CSV with columns ``test, quantity, value, sigma, source`` and optionally
+    ``blend`` (one row per measurement; lines starting with ``#`` are comments)."""
     with open(path, newline="") as fh:
         rows = list(csv.DictReader(line for line in fh if not line.startswith("#")))
-    missing = [c for c in CSV_COLUMNS if rows and c not in rows[0]]
+    missing = [c for c in REQUIRED_COLUMNS if rows and c not in rows[0]]
     if missing:
-        raise ValueError(f"{path}: missing columns {missing}; expected {CSV_COLUMNS}")
+        raise ValueError(f"{path}: missing columns {missing}; expected {CSV_COLUMNS} (blend optional)")
     return [Target(test=r["test"], quantity=r["quantity"], value=float(r["value"]), sigma=float(r["sigma"]),
-                   source=r["source"]) for r in rows]
+                   source=r["source"], blend=r.get("blend") or "") for r in rows]
 
 
 def write_targets(targets, path: Path | str) -> None:

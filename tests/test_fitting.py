@@ -96,3 +96,58 @@ def test_calibrate_takes_an_optax_optimizer_and_checks_resume(tmp_path):
     with pytest.raises(ValueError, match="other targets or settings"):
         calibrate(targets, packing, stf=0.5, init=dict(A=12.0, B=29.0, rn=1.0), fixed=("B", "rn"), steps=1,
                   optimizer=optax.adam(0.1), progress=False, save=save, resume=True, **options)
+
+
+def test_multi_blend_calibration_shares_rn_and_fits_each_blend(tmp_path):
+    """Two blends at once: each gets its own A and B, rn is one coordinate for both."""
+    packing = cj.pack(2, (24, 8), seed=0)
+    options = dict(smooth=0.1, max_strain=0.004)
+    true = {"zhu-58": (15.5, 29.0, 0.41), "najafi-80": (4.9, 15.0, 0.8)}
+    targets = []
+    for blend, (A, B, stf) in true.items():
+        figures, _, _ = simulate("tension", packing, dict(A=A, B=B, rn=1.0), stf=stf, **options)
+        targets += [Target("tension", q, float(v), 0.01 * abs(float(v)), blend=blend)
+                    for q, v in zip(("modulus", "max_stress"), figures)]
+    write_targets(targets, tmp_path / "blends.csv")
+    assert read_targets(tmp_path / "blends.csv") == targets
+    stf = {b: v[2] for b, v in true.items()}
+    with pytest.raises(ValueError, match="stf must map each blend"):
+        calibrate(targets, packing, stf=0.41, init=dict(A=8.0, B=20.0, rn=1.0), fixed=("rn",), progress=False)
+    with pytest.raises(ValueError, match="A gives no value for blend"):
+        calibrate(targets, packing, stf=stf, init=dict(A={"zhu-58": 8.0}, B=20.0, rn=1.0), progress=False)
+    fit = calibrate(targets, packing, stf=stf, init=dict(A={"zhu-58": 8.0, "najafi-80": 9.0}, B=20.0, rn=1.0),
+                    fixed=("rn",), steps=30, progress=False, **options)
+    assert fit.labels == ("A[zhu-58]", "B[zhu-58]", "A[najafi-80]", "B[najafi-80]", "rn")
+    for blend, (A, B, _) in true.items():
+        assert abs(fit.params["A"][blend] / A - 1) < 0.01 and abs(fit.params["B"][blend] / B - 1) < 0.01
+        assert 0 < fit.uncertainty["A"][blend] < A and fit.identifiable["B"][blend]
+    assert fit.params["rn"] == 1.0 and fit.uncertainty["rn"] == 0.0 and "rn" not in fit.identifiable
+    assert fit.covariance.shape == (5, 5) and fit.simulations % 2 == 0  # one run per blend and evaluation
+
+
+def test_multi_blend_jacobian_puts_each_blend_in_its_columns(monkeypatch):
+    """The residual Jacobian: a blend's A, B columns hold its own sensitivities, the shared rn
+    column every blend's; checked against a stand-in simulation with known derivatives."""
+    from fitting import loss
+    from fitting.parameters import Space
+
+    def fake(test, packing, params, *, stf, **options):
+        A, B, rn = params["A"], params["B"], params["rn"]
+        value = np.array([A * B * rn, A * rn**2 * stf, stf / rn])
+        jac = np.array([[B * rn, A * rn, A * B], [rn**2 * stf, 0.0, 2 * A * rn * stf], [0.0, 0.0, -stf / rn**2]])
+        return value, jac, True
+
+    monkeypatch.setattr(loss, "simulate", fake)
+    targets = [Target("tension", "modulus", 1.0, 0.5, blend="a"), Target("tension", "max_stress", 1.0, 2.0, blend="b"),
+               Target("tension", "strain_at_failure", 0.1, 0.1, blend="b")]
+    space = Space((0.1, 2.0), ("a", "b"))
+    z = space.to_z(dict(A={"a": 2.0, "b": 3.0}, B={"a": 5.0, "b": 7.0}, rn=1.2))
+    stf = {"a": 0.3, "b": 0.6}
+    r, J, n = loss.residuals(targets, None, space, z, stf=stf)
+    assert n == 2
+    # Chain rule through z, against central differences of the residuals.
+    h = 1e-6
+    fd = np.stack([(loss.residuals(targets, None, space, z + h * e, stf=stf)[0]
+                    - loss.residuals(targets, None, space, z - h * e, stf=stf)[0]) / (2 * h) for e in np.eye(z.size)], 1)
+    np.testing.assert_allclose(J * space.jacobian(z)[None, :], fd, rtol=1e-7, atol=1e-9)
+    assert J[0, 2] == 0 and J[1, 0] == 0 and J[0, 4] != 0 and J[2, 4] != 0
