@@ -1,4 +1,4 @@
-"""Command line: ``coatjax tension|bending|pack|paper|example``.
+"""Command line: ``coatjax tension|bending|pack|paper|bench|example``.
 
 Examples::
 
@@ -7,6 +7,7 @@ Examples::
     coatjax bending --binder najafi-40 --dim 2 --size 300x30 --seed 1 --out runs/najafi40-bend
     coatjax pack --dim 3 --size 100x10x10 --seed 0 --out runs/pack
     coatjax paper --out runs/paper --seeds 0 1 2
+    coatjax bench --out runs/bench
 
 Units: stresses in MPa, strains as fractions, lengths (sizes, grips, zones) in particle radii.
 Bad input ends the command with ``coatjax: error: ...`` on stderr and exit status 2.
@@ -150,6 +151,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="keep the runs already in DIR/results.csv and do the rest")
     p.set_defaults(func=_cmd_paper)
 
+    p = sub.add_parser("bench", help="error against run time of every accuracy knob (the Pareto front)",
+                       description="For tension and bending in 2D and 3D: each solver knob (quasi-static step and "
+                       "tolerance, dynamics rate, sample size) against a tightly converged reference. Writes "
+                       "bench.csv and bench.png. About an hour at full size; --quick for a smoke run.")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
+    p.add_argument("--quick", action="store_true", help="small samples and fewer knob values (smoke test)")
+    p.add_argument("--repeats", type=int, default=3, help="timed runs per point, median reported (default 3)")
+    p.add_argument("--dims", type=int, nargs="+", choices=(2, 3), default=[2, 3], help="dimensions (default 2 3)")
+    p.add_argument("--tests", nargs="+", choices=("tension", "bending"), default=["tension", "bending"])
+    p.set_defaults(func=_cmd_bench)
+
     p = sub.add_parser("example", help="built-in example: zhu-77, 2D 60x12, tension and bending",
                        description="Run the built-in example end to end: Table 1 binder zhu-77 on a 2D 60x12 "
                        "sample in tension and in bending; writes OUT/tension/ and OUT/bending/.")
@@ -253,6 +265,15 @@ def _cmd_paper(args):
     seeds = tuple(dict.fromkeys(args.seeds))
     paper.reproduce(args.out, seeds=seeds, quick=args.quick, binders=args.binders, dims=tuple(args.dims),
                     resume=args.resume)
+    return 0
+
+
+def _cmd_bench(args):
+    from coatjax import bench
+
+    if not 1 <= args.repeats <= 100:
+        fail(f"--repeats must be an integer in [1, 100], got {args.repeats}")
+    bench.run(args.out, quick=args.quick, repeats=args.repeats, dims=tuple(args.dims), tests=tuple(args.tests))
     return 0
 
 

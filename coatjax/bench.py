@@ -1,0 +1,211 @@
+"""Error against run time: how much accuracy each second of a virtual test buys.
+
+For tension and bending in 2D and 3D, every *knob* that trades accuracy for time is turned over
+a range while the others stay at their defaults, and each run's modulus, peak stress and failure
+strain are compared with a tightly converged *reference* of the same scene:
+
+- quasi-static ``step`` (largest strain increment of a bond per load step, in units of stf),
+- quasi-static ``force_tol`` (equilibrium tolerance) and ``break_tol`` (how closely the first
+  failure of a step is located),
+- ``dynamics`` against quasi-static, over the dynamics solver's loading ``rate``,
+- sample ``size``: the default run on samples of 0.7 and 1 times the length against a reference
+  on a sample twice as long (the finite-size error; the other knobs' references share their scene).
+
+The reference is the quasi-static solver with ``step = 0.02``, ``break_tol = 5e-4`` and
+``force_tol = 1e-9``. The error of a run is the largest relative error of its three figures.
+Times are wall-clock seconds of the run after compilation (each scene is run once first to
+compile; that run's extra time is reported as ``compile_seconds``), medians of ``repeats``.
+
+Writes ``bench.csv`` (one row per run) and ``bench.png`` (error against time per scene, the
+Pareto front drawn and the default marked), and prints the default's error and whether it sits
+on the front. ``coatjax bench --out runs/bench`` (``--quick`` for a smoke run).
+"""
+from __future__ import annotations
+
+import csv
+import dataclasses
+import statistics
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from coatjax.summary import FIGURES
+
+# Bending needs a sample at least two pull-up zones (40 radii) long, also at the size knob's 0.7.
+SIZES = {2: (60.0, 12.0), 3: (60.0, 6.0, 6.0)}
+QUICK_SIZES = {2: (44.0, 8.0), 3: (44.0, 5.0, 5.0)}
+BINDER = "zhu-58"
+REFERENCE = dict(step=0.02, break_tol=5e-4, force_tol=1e-9)
+COLUMNS = ("dim", "test", "size", "knob", "value", "default", "seconds", "compile_seconds", "runs",
+           *(f"error_{q}" for q in FIGURES), "error", "on_front", *FIGURES)
+
+
+@dataclasses.dataclass(frozen=True)
+class Variant:
+    """One point of a knob's range: ``solver`` and its options, on a sample ``scale`` times the
+    default length (reference: ``reference_scale``)."""
+
+    knob: str
+    value: float
+    solver: str = "quasistatic"
+    options: tuple = ()
+    scale: float = 1.0
+    reference_scale: float = 1.0
+
+
+def variants(quick=False) -> list[Variant]:
+    """The runs of the benchmark: each knob over its range, the others at their defaults."""
+    from coatjax.solvers.dynamics import Dynamics
+    from coatjax.solvers.quasistatic import QuasiStatic
+
+    qs, dyn = QuasiStatic(), Dynamics()
+    steps = (0.4, 0.2, qs.step) if quick else (0.4, 0.2, qs.step, 0.05)
+    tols = (1e-4, qs.force_tol) if quick else (1e-3, 1e-4, 1e-5, qs.force_tol, 1e-8)
+    breaks = (0.02, qs.break_tol) if quick else (0.02, 0.01, 0.005, qs.break_tol, 1e-3)
+    rates = (0.02, dyn.rate) if quick else (0.02, 0.01, 0.005, dyn.rate)
+    out = [Variant("step", s, options=(("step", s),)) for s in steps]
+    out += [Variant("force_tol", t, options=(("force_tol", t),)) for t in tols]
+    out += [Variant("break_tol", b, options=(("break_tol", b),)) for b in breaks]
+    out += [Variant("dynamics_rate", r, solver="dynamics", options=(("rate", r),)) for r in rates]
+    if not quick:
+        out += [Variant("size", s, scale=s, reference_scale=2.0) for s in (0.7, 1.0)]
+    return out
+
+
+def is_default(v: Variant) -> bool:
+    from coatjax.solvers.quasistatic import QuasiStatic
+
+    qs = QuasiStatic()
+    return v.solver == "quasistatic" and v.scale == 1.0 and all(getattr(qs, k) == x for k, x in v.options)
+
+
+def pareto(seconds, errors) -> np.ndarray:
+    """Mask of the points no other point beats in both time and error (ties kept)."""
+    seconds, errors = np.asarray(seconds, float), np.asarray(errors, float)
+    better = (seconds[None, :] <= seconds[:, None]) & (errors[None, :] <= errors[:, None])
+    strictly = (seconds[None, :] < seconds[:, None]) | (errors[None, :] < errors[:, None])
+    return ~np.any(better & strictly, axis=1)
+
+
+def relative_errors(result, reference) -> dict:
+    return {q: abs(getattr(result, q) / getattr(reference, q) - 1.0) for q in FIGURES}
+
+
+def _run(test, packing, binder, variant: Variant | None, repeats):
+    """``(result, median seconds, first-run seconds)`` of ``repeats`` identical runs (``variant``
+    None: the reference)."""
+    import coatjax as cj
+    from coatjax.solvers.dynamics import Dynamics
+    from coatjax.solvers.quasistatic import QuasiStatic
+
+    if variant is None:
+        solver, options = "quasistatic", QuasiStatic(**REFERENCE)
+    else:
+        make = QuasiStatic if variant.solver == "quasistatic" else Dynamics
+        solver, options = variant.solver, make(**dict(variant.options))
+    times = []
+    for _ in range(repeats):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            t0 = time.perf_counter()
+            result = getattr(cj, test)(packing, binder, solver=solver, solver_options=options)
+            times.append(time.perf_counter() - t0)
+    return result, statistics.median(times), times[0]
+
+
+def run(out, quick=False, repeats=3, dims=(2, 3), tests=("tension", "bending"), progress=True) -> list[dict]:
+    """Run the benchmark, write ``bench.csv`` and ``bench.png`` to ``out``; return the rows."""
+    import coatjax as cj
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    binder = cj.parse_binder(BINDER)
+    say = print if progress else (lambda *a, **k: None)
+    rows = []
+    for dim in dims:
+        base = (QUICK_SIZES if quick else SIZES)[dim]
+        packings = {}
+
+        def packing(scale):
+            if scale not in packings:
+                size = (base[0] * scale, *base[1:])
+                packings[scale] = (cj.pack(dim, size, pvc=0.63, seed=0), "x".join(f"{s:g}" for s in size))
+            return packings[scale]
+
+        for test in tests:
+            references, compiled = {}, set()
+            for variant in variants(quick):
+                for scale in {variant.scale, variant.reference_scale}:
+                    if scale not in references:
+                        references[scale] = _run(test, packing(scale)[0], binder, None, 1)[0]
+                p, size = packing(variant.scale)
+                key = (variant.solver, variant.scale)
+                first = None
+                if key not in compiled:  # compile outside the timed runs
+                    first = _run(test, p, binder, variant, 1)[1]
+                    compiled.add(key)
+                result, seconds, _ = _run(test, p, binder, variant, repeats)
+                errors = relative_errors(result, references[variant.reference_scale])
+                rows.append(dict(dim=dim, test=test, size=size, knob=variant.knob, value=variant.value,
+                                 default=is_default(variant), seconds=seconds,
+                                 compile_seconds=0.0 if first is None else max(first - seconds, 0.0),
+                                 runs=repeats, **{f"error_{q}": e for q, e in errors.items()},
+                                 error=max(errors.values()), on_front=False, **{q: getattr(result, q) for q in FIGURES}))
+                row = rows[-1]
+                say(f"{dim}D {test:<7} {variant.knob}={variant.value:g}: {seconds:.3g} s, error {row['error']:.2e}",
+                    flush=True)
+            scene = [r for r in rows if r["dim"] == dim and r["test"] == test]
+            for r, front in zip(scene, pareto([r["seconds"] for r in scene], [r["error"] for r in scene])):
+                r["on_front"] = bool(front)
+            default = next(r for r in scene if r["default"])
+            say(f"{dim}D {test}: default error {default['error']:.2e} in {default['seconds']:.3g} s; "
+                f"{'on' if default['on_front'] else 'not on'} the Pareto front", flush=True)
+    write_csv(rows, out / "bench.csv")
+    plot(rows, out / "bench.png")
+    say(f"wrote {out / 'bench.csv'} and {out / 'bench.png'}")
+    return rows
+
+
+def write_csv(rows, path) -> Path:
+    with open(path, "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=list(COLUMNS))
+        writer.writeheader()
+        writer.writerows(rows)
+    return Path(path)
+
+
+def plot(rows, path) -> Path:
+    """Error against run time, one panel per (dim, test): a marker per knob, the front as a line,
+    the default as a star."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    scenes = sorted({(r["dim"], r["test"]) for r in rows})
+    fig, axes = plt.subplots(1, len(scenes), figsize=(4.2 * len(scenes), 3.8), squeeze=False)
+    markers = dict(step="o", force_tol="s", break_tol="v", dynamics_rate="^", size="D")
+    for ax, (dim, test) in zip(axes[0], scenes):
+        scene = [r for r in rows if (r["dim"], r["test"]) == (dim, test)]
+        floor = 1e-8  # an error of exactly 0 (the reference's own settings) cannot sit on a log axis
+        for knob, marker in markers.items():
+            pts = [r for r in scene if r["knob"] == knob]
+            if pts:
+                ax.scatter([r["seconds"] for r in pts], [max(r["error"], floor) for r in pts], marker=marker,
+                           label=knob, alpha=0.8)
+        front = sorted((r for r in scene if r["on_front"]), key=lambda r: r["seconds"])
+        ax.step([r["seconds"] for r in front], [max(r["error"], floor) for r in front], where="post", color="k",
+                lw=0.8, label="Pareto front")
+        default = next(r for r in scene if r["default"])
+        ax.scatter([default["seconds"]], [max(default["error"], floor)], marker="*", s=220, facecolor="none",
+                   edgecolor="r", label="default")
+        ax.set(xscale="log", yscale="log", xlabel="run time after compilation (s)",
+               ylabel="largest relative error", title=f"{dim}D {test} ({scene[0]['size']})")
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0][0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return Path(path)

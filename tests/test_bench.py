@@ -1,0 +1,47 @@
+"""The error-against-run-time benchmark: its Pareto front and a reduced run end to end."""
+import csv
+
+import numpy as np
+
+from coatjax import bench, cli
+
+PNG_MAGIC = b"\x89PNG"
+
+
+def test_pareto_front_keeps_exactly_the_undominated_points():
+    seconds = np.array([1.0, 2.0, 3.0, 2.5, 0.5, 3.0])
+    errors = np.array([1e-2, 1e-3, 1e-4, 1e-2, 1e-1, 1e-4])
+    # 3 is beaten by 1 (faster and as accurate or better); 2 and 5 tie and both stay.
+    np.testing.assert_array_equal(bench.pareto(seconds, errors), [True, True, True, False, True, True])
+    rng = np.random.default_rng(0)
+    s, e = rng.random(50), rng.random(50)
+    front = bench.pareto(s, e)
+    for k in range(50):  # no point beats a front point; every other point is beaten by one
+        beaten = np.any((s <= s[k]) & (e <= e[k]) & ((s < s[k]) | (e < e[k])))
+        assert beaten != front[k]
+
+
+def test_default_variant_is_recognised():
+    marks = [bench.is_default(v) for v in bench.variants()]
+    assert sum(marks) == 4  # once in each quasi-static knob's range and once in the size range
+    assert all(v.solver == "quasistatic" and v.scale == 1.0 for v, m in zip(bench.variants(), marks) if m)
+
+
+def test_reduced_benchmark_writes_csv_and_plot(tmp_path, monkeypatch):
+    few = [bench.Variant("step", 0.4, options=(("step", 0.4),)), bench.Variant("step", 0.1, options=(("step", 0.1),)),
+           bench.Variant("force_tol", 1e-4, options=(("force_tol", 1e-4),))]
+    monkeypatch.setattr(bench, "variants", lambda quick=False: few)
+    monkeypatch.setitem(bench.QUICK_SIZES, 2, (24.0, 8.0))
+    assert cli.main(["bench", "--out", str(tmp_path), "--quick", "--repeats", "2", "--dims", "2",
+                     "--tests", "tension"]) == 0
+    with open(tmp_path / "bench.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert [(r["knob"], float(r["value"])) for r in rows] == [("step", 0.4), ("step", 0.1), ("force_tol", 1e-4)]
+    assert [r["default"] for r in rows] == ["False", "True", "False"]
+    for r in rows:
+        errors = [float(r[f"error_{q}"]) for q in ("modulus", "max_stress", "strain_at_failure")]
+        assert float(r["error"]) == max(errors) and 0 <= max(errors) < 0.05  # close to the reference
+        assert float(r["seconds"]) > 0 and r["runs"] == "2"
+    assert any(r["on_front"] == "True" for r in rows)
+    assert float(rows[0]["compile_seconds"]) > 0  # the first run of the scene compiles
+    assert (tmp_path / "bench.png").read_bytes().startswith(PNG_MAGIC)
