@@ -14,7 +14,8 @@ strain are compared with a tightly converged *reference* of the same scene:
 The reference is the quasi-static solver with ``step = 0.02``, ``break_tol = 5e-4`` and
 ``force_tol = 1e-9``. The error of a run is the largest relative error of its three figures.
 Times are wall-clock seconds of the run after compilation (each scene is run once first to
-compile; that run's extra time is reported as ``compile_seconds``), medians of ``repeats``.
+compile; that run's extra time is reported as ``compile_seconds``), medians of ``repeats``
+(one run for the dynamics solver, whose runs are long).
 
 Writes ``bench.csv`` (one row per run) and ``bench.png`` (error against time per scene, the
 Pareto front drawn and the default marked), and prints the default's error and whether it sits
@@ -55,8 +56,9 @@ class Variant:
     reference_scale: float = 1.0
 
 
-def variants(quick=False) -> list[Variant]:
-    """The runs of the benchmark: each knob over its range, the others at their defaults."""
+def variants(quick=False, dim=2) -> list[Variant]:
+    """The runs of the benchmark: each knob over its range, the others at their defaults. (In 3D
+    the slowest dynamics rate is left out: one run there takes about ten minutes.)"""
     from coatjax.solvers.dynamics import Dynamics
     from coatjax.solvers.quasistatic import QuasiStatic
 
@@ -64,7 +66,7 @@ def variants(quick=False) -> list[Variant]:
     steps = (0.4, 0.2, qs.step) if quick else (0.4, 0.2, qs.step, 0.05)
     tols = (1e-4, qs.force_tol) if quick else (1e-3, 1e-4, 1e-5, qs.force_tol, 1e-8)
     breaks = (0.02, qs.break_tol) if quick else (0.02, 0.01, 0.005, qs.break_tol, 1e-3)
-    rates = (0.02, dyn.rate) if quick else (0.02, 0.01, 0.005, dyn.rate)
+    rates = (0.02,) if quick else (0.02, 0.01, 0.005, dyn.rate)[:4 if dim == 2 else 3]
     out = [Variant("step", s, options=(("step", s),)) for s in steps]
     out += [Variant("force_tol", t, options=(("force_tol", t),)) for t in tols]
     out += [Variant("break_tol", b, options=(("break_tol", b),)) for b in breaks]
@@ -136,7 +138,7 @@ def run(out, quick=False, repeats=3, dims=(2, 3), tests=("tension", "bending"), 
 
         for test in tests:
             references, compiled = {}, set()
-            for variant in variants(quick):
+            for variant in variants(quick, dim):
                 for scale in {variant.scale, variant.reference_scale}:
                     if scale not in references:
                         references[scale] = _run(test, packing(scale)[0], binder, None, 1)[0]
@@ -146,12 +148,14 @@ def run(out, quick=False, repeats=3, dims=(2, 3), tests=("tension", "bending"), 
                 if key not in compiled:  # compile outside the timed runs
                     first = _run(test, p, binder, variant, 1)[1]
                     compiled.add(key)
-                result, seconds, _ = _run(test, p, binder, variant, repeats)
+                # Dynamics runs are long (and so less noisy): one timed run each.
+                n = repeats if variant.solver == "quasistatic" else 1
+                result, seconds, _ = _run(test, p, binder, variant, n)
                 errors = relative_errors(result, references[variant.reference_scale])
                 rows.append(dict(dim=dim, test=test, size=size, knob=variant.knob, value=variant.value,
                                  default=is_default(variant), seconds=seconds,
                                  compile_seconds=0.0 if first is None else max(first - seconds, 0.0),
-                                 runs=repeats, **{f"error_{q}": e for q, e in errors.items()},
+                                 runs=n, **{f"error_{q}": e for q, e in errors.items()},
                                  error=max(errors.values()), on_front=False, **{q: getattr(result, q) for q in FIGURES}))
                 row = rows[-1]
                 say(f"{dim}D {test:<7} {variant.knob}={variant.value:g}: {seconds:.3g} s, error {row['error']:.2e}",

@@ -30,7 +30,7 @@ def test_default_variant_is_recognised():
 def test_reduced_benchmark_writes_csv_and_plot(tmp_path, monkeypatch):
     few = [bench.Variant("step", 0.4, options=(("step", 0.4),)), bench.Variant("step", 0.1, options=(("step", 0.1),)),
            bench.Variant("force_tol", 1e-4, options=(("force_tol", 1e-4),))]
-    monkeypatch.setattr(bench, "variants", lambda quick=False: few)
+    monkeypatch.setattr(bench, "variants", lambda quick=False, dim=2: few)
     monkeypatch.setitem(bench.QUICK_SIZES, 2, (24.0, 8.0))
     assert cli.main(["bench", "--out", str(tmp_path), "--quick", "--repeats", "2", "--dims", "2",
                      "--tests", "tension"]) == 0

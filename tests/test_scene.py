@@ -5,6 +5,8 @@ import numpy as np
 import pytest
 
 import coatjax as cj
+from jax.extend.core import Literal
+
 from coatjax import scene as scene_lib
 
 
@@ -85,3 +87,29 @@ def test_literal_law_repels_broken_neighbours(small_2d):
     nothing = jnp.zeros(scene.bond_i.shape)
     assert float(scene_lib.energy(scene.x0 * 0.999, nothing, scene)) > 0.0
     assert float(scene_lib.energy(scene.x0 * 1.001, nothing, scene)) == 0.0
+
+
+def _unused_fields(fn, scene):
+    """Scene fields none of whose leaves the traced program of ``fn(scene)`` reads."""
+    closed = jax.make_jaxpr(fn)(scene)
+    used = {v for eqn in closed.jaxpr.eqns for v in eqn.invars if not isinstance(v, Literal)}
+    used |= {v for v in closed.jaxpr.outvars if not isinstance(v, Literal)}
+    names = [f.name for f in scene.__dataclass_fields__.values() if f.name != "structure"]
+    return {name for name, var in zip(names, closed.jaxpr.invars) if var not in used}
+
+
+def test_programs_leave_out_what_the_structure_does_not_have(small_2d):
+    """Specialised at trace time: without contact the energy, its gradient and the Hessian never
+    touch the contact arrays; without the smooth law no history strain (kappa) or width."""
+    from coatjax.solvers import newton
+
+    plain, with_contact = _scene(small_2d, contact=False), _scene(small_2d, contact=True)
+    alive = jnp.ones(plain.bond_i.shape)
+    programs = dict(energy=lambda s: scene_lib.energy(s.x0 * 1.01, alive, s),
+                    gradient=lambda s: jax.grad(scene_lib.energy)(s.x0 * 1.01, alive, s),
+                    hessian=lambda s: newton.pair_hessian(s.x0 * 1.01, alive, s).matvec(s.x0))
+    for name, fn in programs.items():
+        unused = _unused_fields(fn, plain)
+        assert {"contact_i", "contact_j", "kappa", "width"} <= unused, name
+        # The check can fail: with contact the candidates are read.
+        assert not {"contact_i", "contact_j"} & _unused_fields(fn, with_contact), name
