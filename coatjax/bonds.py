@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 
 import jax
 import jax.numpy as jnp
@@ -55,7 +56,9 @@ def pairs_within_gap(positions, radii, box, max_gap: float):
     if n < 2:
         empty = np.zeros(0, dtype=int)
         return empty, empty, np.zeros(0)
-    cutoff = 2.0 * float(radii.max()) + float(max_gap)
+    # Rounded up to a 2^(1/16) grid (at most 4.4 % further; the filter below is exact): nearby
+    # gaps, such as the rn of a fit, then share one compiled neighbour list.
+    cutoff = 2.0 ** (math.ceil(16.0 * math.log2(2.0 * float(radii.max()) + float(max_gap))) / 16.0)
     # The cell list needs a box that covers every centre: shift the (possibly deformed) sample
     # to the origin and pad it, so nothing wraps around. Rounding the box up to whole cells lets
     # calls on similar samples share one compiled neighbour list.

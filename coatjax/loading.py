@@ -119,7 +119,9 @@ def run_test(name, make_setup, packing, binder, *, rn, rb, C, contact, compressi
                                     smooth=width is not None)
     scene = scene_lib.build_scene(packing, binder, rn=float(rn), rb=float(rb), C=C, prescribed=setup.prescribed,
                                   drive=setup.drive, support=setup.support, structure=structure, width=width or 0.0)
-    if scene.bond_i.shape[0] == 0:
+    real = np.asarray(scene.bond_mask) > 0  # the bonds, not the padded slots (``scene.build_scene``)
+    n_bonds = int(real.sum())
+    if n_bonds == 0:
         raise ValueError(f"rn={rn} bonds no pair of this packing; rn must exceed the smallest gap "
                          f"({_smallest_gap(x, radii, box) / r_mean:.3g} mean radii)")
     u_max = None if max_strain is None else max_strain / setup.strain_per_u
@@ -159,9 +161,8 @@ def run_test(name, make_setup, packing, binder, *, rn, rb, C, contact, compressi
     alive = path.alive if width is None else path.weights * np.asarray(
         smooth_lib.survival(path.kappa, float(binder.stf), width))
     broken = int(path.broken[-1]) if width is None else int(np.sum((alive <= 0) & (path.weights > 0)))
-    info = dict(particles=int(x.shape[0]), bonds=int(scene.bond_i.shape[0]),
-                bonds_per_particle=2.0 * scene.bond_i.shape[0] / x.shape[0],
-                contact_pairs=int(scene.contact_i.shape[0]), broken=broken,
+    info = dict(particles=int(x.shape[0]), bonds=n_bonds, bonds_per_particle=2.0 * n_bonds / x.shape[0],
+                contact_pairs=int(np.sum(np.asarray(scene.contact_mask) > 0)), broken=broken,
                 force_balance_error=balance, C=float(C), geometry=setup.geometry, solver_stats=path.stats)
     if jacobian is not None:
         info["jacobian"] = jacobian
@@ -173,7 +174,7 @@ def run_test(name, make_setup, packing, binder, *, rn, rb, C, contact, compressi
         modulus=modulus, max_stress=peak, strain_at_failure=fail_strain, failed=failed,
         options=used, run_time=time.perf_counter() - t_start, info=info,
         positions=path.x, reference_positions=x, radii=radii,
-        bonds=np.stack([np.asarray(scene.bond_i), np.asarray(scene.bond_j)], axis=1), alive=alive,
+        bonds=np.stack([np.asarray(scene.bond_i), np.asarray(scene.bond_j)], axis=1)[real], alive=np.asarray(alive)[real],
     )
 
 
@@ -199,7 +200,7 @@ def _check_overlaps(scene, path, contact, u_failed):
         # At failure, not at the end: past failure, fragments fly apart and what overlaps no longer
         # changes a result.
         x = path.x if path.x_failure is None else path.x_failure
-        i, j, _ = bonds_lib.pairs_within_gap(x, np.asarray(scene.radii), np.max(x, axis=0) + 1.0, 0.0)
+        i, j = _overlapping_pairs(x, np.asarray(scene.radii))
         known = set(zip(np.asarray(scene.contact_i).tolist(), np.asarray(scene.contact_j).tolist()))
         if any(pair not in known for pair in zip(i.tolist(), j.tolist())):
             warnings.warn("surfaces overlap that were not contact candidates at set-up: particles moved "
@@ -209,3 +210,17 @@ def _check_overlaps(scene, path, contact, u_failed):
     if scene.structure.compression == "bridge" and first is not None and first <= u_failed:
         warnings.warn(f"bonded surfaces overlapped at u={first:.3g}, before the sample failed, in a scene "
                       "without contact repulsion: pass contact=True", RuntimeWarning, stacklevel=3)
+
+
+def _overlapping_pairs(x, radii):
+    """``(i, j)``, ``i < j``, of the pairs whose surfaces overlap at ``x`` (NumPy).
+
+    A k-d tree on the host, not ``bonds.pairs_within_gap``: a jax-md cell list sized to the final,
+    deformed sample would compile anew for nearly every run (its shapes follow the positions).
+    """
+    from scipy.spatial import cKDTree  # a dependency of jax
+
+    pairs = cKDTree(x).query_pairs(2.0 * float(radii.max()), output_type="ndarray")
+    i, j = pairs.min(axis=1), pairs.max(axis=1)
+    overlap = np.linalg.norm(x[j] - x[i], axis=1) < radii[i] + radii[j]
+    return i[overlap], j[overlap]

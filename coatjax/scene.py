@@ -5,6 +5,10 @@ dimension, whether overlap contacts exist, the compression law and the strain de
 scene that leaves contacts out compiles a program with no contact term at all. ``Scene``
 holds the arrays (a PyTree): reference positions, bond topology, prescribed displacements, and
 the binder parameters kept as arrays so that changing them never retraces.
+
+The pair arrays are padded to a capacity (``bucket``), so that their shapes, and with them the
+compiled programs, do not change with ``rn``: a padded slot holds the self-pair ``(0, 0)`` with
+mask 0 and contributes exactly nothing (see ``build_scene``).
 """
 from __future__ import annotations
 
@@ -61,9 +65,11 @@ class Scene:
       x0: (N, dim) reference positions.
       radii: (N,) radii as simulated.
       bond_i, bond_j: (M,) bonded pairs; h0, d0: their initial surface gap and centre distance.
+        ``M`` is the capacity: the real bonds first, then padding.
+      bond_mask: (M,) 1.0 for a real bond, 0.0 for a padded slot.
       contact_i, contact_j: (K,) candidate pairs for overlap repulsion (empty without contact);
-        the bonds come first (``contact_i[:M] == bond_i``), so a solver can hold one Hessian
-        block per pair.
+        the bond slots come first (``contact_i[:M] == bond_i``, padding included), so a solver
+        can hold one Hessian block per pair. contact_mask: (K,) as ``bond_mask``.
       prescribed: (N, dim) bool, displacement components set by the test (grips, pull-up zone).
       drive: (N, dim) displacement of each prescribed component per unit load displacement ``u``.
       support: (N,) bool, particles that a one-sided support keeps from moving up (+y).
@@ -81,8 +87,10 @@ class Scene:
     bond_j: jax.Array
     h0: jax.Array
     d0: jax.Array
+    bond_mask: jax.Array
     contact_i: jax.Array
     contact_j: jax.Array
+    contact_mask: jax.Array
     prescribed: jax.Array
     drive: jax.Array
     support: jax.Array
@@ -100,6 +108,11 @@ class Scene:
     @property
     def n(self) -> int:
         return self.x0.shape[0]
+
+    @property
+    def n_bonds(self) -> int:
+        """Number of real (unpadded) bonds (a host value: not for use under ``jit``)."""
+        return int(np.sum(np.asarray(self.bond_mask) > 0))
 
     @property
     def rest_length(self):
@@ -120,8 +133,36 @@ def aggregates(x0, target: int = 400):
     return compact, int(used.size)
 
 
+def _sizes():
+    """``2^k`` times 1, 1.25, 1.5 and 1.75, rounded up: 1, 2, 3, 4, 5, 6, 7, 8, 10, 12, 14, 16, 20,
+    ... (small ones repeat)."""
+    k = 0
+    while True:
+        for f in (1.0, 1.25, 1.5, 1.75):
+            yield math.ceil(f * 2**k)
+        k += 1
+
+
+def bucket(m: int) -> tuple[int, int]:
+    """``(size, below)``: the smallest of ``_sizes`` that is >= ``m`` (0 for ``m = 0``) and the
+    largest one below it. The size is at most 25 % above ``m``, and every count
+    in ``(below, size]`` gets the same one."""
+    below = 0
+    if m <= 0:
+        return 0, 0
+    for size in _sizes():
+        if size >= m:
+            return size, below
+        below = size
+
+
+def _padded(values, capacity, fill):
+    values = np.asarray(values)
+    return np.concatenate([values, np.full(capacity - values.shape[0], fill, dtype=values.dtype)])
+
+
 def build_scene(packing, binder, *, rn, rb, C, prescribed, drive, support, structure: Structure,
-                contact_skin: float = 0.5, width: float = 0.0) -> Scene:
+                contact_skin: float = 0.5, width: float = 0.0, capacity: int | None = None) -> Scene:
     """Find the bonds (and contact candidates) of ``packing`` and assemble a ``Scene``.
 
     ``rn``, ``rb`` and ``contact_skin`` are multiples of the mean radius as simulated. With
@@ -130,6 +171,20 @@ def build_scene(packing, binder, *, rn, rb, C, prescribed, drive, support, struc
     candidates are the pairs with gap below ``max(rn, contact_skin)`` mean radii at set-up: a
     fixed list, valid while no particle moves more than about half the skin relative to its
     neighbours (solvers check this and warn).
+
+    ``capacity``: length of the bond arrays, >= the number of bonds ``M``; None picks
+    ``bucket(M)`` (at most 25 % padding; nearby ``rn`` share it, and with it every compiled
+    program). The contact list holds the bond slots first, then the other candidates (gaps in
+    ``[reach, skin)``), padded to ``capacity + bucket(bound)`` with ``bound`` a count of those
+    that does not depend on ``rn`` within one bucket (see below).
+
+    A padded slot is the self-pair ``(0, 0)`` with mask 0, not a copy of a real pair: a copy's
+    terms would count twice wherever the mask is forgotten, whereas a self-pair has ``d = 0``
+    whatever the positions, so ``safe_norm`` gives it no force, no Hessian block (``n = 0``) and
+    no strain rate even before masking. Its overlap is ``2 r_0``, so the contact energy is masked
+    (``contact_pair_energy``), and the bond energy too (the literal law's compression term is not
+    weighted by ``alive``). Its ``h0 = d0 = r_mean`` are a harmless positive rest length, so no
+    strain or ``1/L0`` divides by zero; stiffness bounds skip padded slots.
     """
     radii = np.asarray(packing.radii, dtype=float)
     x0 = np.asarray(packing.positions, dtype=float)
@@ -143,19 +198,40 @@ def build_scene(packing, binder, *, rn, rb, C, prescribed, drive, support, struc
                          "gap must be > 0, since a bridge's strain is measured on it")
     bonded = h < reach * r_mean
     table = bonds_lib.BondTable(i=i[bonded], j=j[bonded], h0=h[bonded])
-    # Bonded pairs first: the candidate list then starts with the bond list (see ``Scene``).
-    order = np.argsort(~bonded, kind="stable")
-    ci, cj = (i[order], j[order]) if structure.contact else (np.zeros(0, dtype=int),) * 2
+    m = table.count
+    if capacity is None:
+        capacity, below = bucket(m)
+    else:
+        if isinstance(capacity, bool) or not isinstance(capacity, (int, np.integer)) or capacity < m:
+            raise ValueError(f"capacity must be an integer >= the number of bonds, {m} (rn={rn}), got {capacity!r}")
+        capacity, below = int(capacity), 0
+    bond_mask = _padded(np.ones(m), capacity, 0.0)
+    bi, bj = _padded(table.i, capacity, 0), _padded(table.j, capacity, 0)
     d0 = np.linalg.norm(x0[table.j] - x0[table.i], axis=1)
+    h0, d0 = _padded(table.h0, capacity, r_mean), _padded(d0, capacity, r_mean)
+    if structure.contact:
+        # Bond slots first: the candidate list then starts with the bond list (see ``Scene``).
+        other_i, other_j = i[~bonded], j[~bonded]
+        # Non-bonded candidates exist only if the skin reaches past the bonds; there are fewer
+        # than (all pairs within the skin) - (bonds), and there are more than ``below`` bonds: a
+        # bound that is the same for every rn of this bucket, so the contact list keeps its length.
+        bound = h.size - below if contact_skin * r_mean > reach * r_mean else 0
+        extra, _ = bucket(bound)
+        ci = np.concatenate([bi, _padded(other_i, extra, 0)])
+        cj = np.concatenate([bj, _padded(other_j, extra, 0)])
+        contact_mask = np.concatenate([bond_mask, _padded(np.ones(other_i.size), extra, 0.0)])
+    else:
+        ci, cj, contact_mask = np.zeros(0, dtype=int), np.zeros(0, dtype=int), np.zeros(0)
     aggregate, n_coarse = aggregates(x0)
     structure = dataclasses.replace(structure, coarse_cells=n_coarse if n_coarse > 1 else 0)
     f = jnp.asarray
     return Scene(
-        x0=f(x0), radii=f(radii), bond_i=f(table.i), bond_j=f(table.j), h0=f(table.h0), d0=f(d0),
-        contact_i=f(ci), contact_j=f(cj), prescribed=f(prescribed), drive=f(drive), support=f(support),
+        x0=f(x0), radii=f(radii), bond_i=f(bi), bond_j=f(bj), h0=f(h0), d0=f(d0), bond_mask=f(bond_mask),
+        contact_i=f(ci), contact_j=f(cj), contact_mask=f(contact_mask), prescribed=f(prescribed), drive=f(drive),
+        support=f(support),
         aggregate=f(aggregate), A=f(binder.A, dtype=float), B=f(binder.B, dtype=float), stf=f(binder.stf, dtype=float),
         area=math.pi * (rb * r_mean) ** 2 * jnp.ones((), dtype=float), C=f(C, dtype=float),
-        r_mean=f(r_mean), kappa=jnp.zeros(table.i.shape, dtype=float), width=f(width, dtype=float),
+        r_mean=f(r_mean), kappa=jnp.zeros(capacity, dtype=float), width=f(width, dtype=float),
         structure=structure,
     )
 
@@ -167,35 +243,37 @@ def pair_geometry(x, scene: Scene, i, j):
 
 
 def strains(x, scene: Scene):
-    """(M,) local strain of every bond at positions ``x``."""
+    """(M,) local strain of every bond at positions ``x`` (0 in padded slots)."""
     d, h = pair_geometry(x, scene, scene.bond_i, scene.bond_j)
-    return bonds_lib.bond_strain(d, h, scene.h0, scene.d0, scene.structure.strain)
+    return scene.bond_mask * bonds_lib.bond_strain(d, h, scene.h0, scene.d0, scene.structure.strain)
 
 
 def bond_pair_energy(d, alive, scene: Scene):
     """(M,) energy of each bond as a function of its centre distance ``d`` (MPa * length^3).
 
     ``alive`` (M,) weights each bond (1 intact, 0 broken; fractional values are allowed).
+    Padded slots give 0 whatever ``alive`` says (``bond_mask``).
     """
     h = d - scene.radii[scene.bond_i] - scene.radii[scene.bond_j]
     eps = bonds_lib.bond_strain(d, h, scene.h0, scene.d0, scene.structure.strain)
     L0 = scene.rest_length
     if scene.structure.smooth:
-        return alive * smooth_lib.damage_energy(eps, scene.kappa, L0, scene.A, scene.B, scene.stf, scene.area,
-                                                scene.width)
+        return scene.bond_mask * alive * smooth_lib.damage_energy(eps, scene.kappa, L0, scene.A, scene.B, scene.stf,
+                                                                  scene.area, scene.width)
     if scene.structure.compression == "literal":
         # The paper's F = C eps applies to every neighbour pair closer than its initial gap,
         # broken or not; only the tensile branch belongs to the (breakable) bridge.
         stretched = eps > 0
         tension = bonds_lib.bond_energy(jnp.where(stretched, eps, 0.0), L0, scene.A, scene.B, scene.area)
-        return alive * tension + 0.5 * scene.C * L0 * jnp.where(stretched, 0.0, eps) ** 2
-    return alive * bonds_lib.bond_energy(eps, L0, scene.A, scene.B, scene.area)
+        return scene.bond_mask * (alive * tension + 0.5 * scene.C * L0 * jnp.where(stretched, 0.0, eps) ** 2)
+    return scene.bond_mask * alive * bonds_lib.bond_energy(eps, L0, scene.A, scene.B, scene.area)
 
 
 def contact_pair_energy(d, scene: Scene):
-    """(K,) overlap repulsion of each contact candidate as a function of its centre distance."""
+    """(K,) overlap repulsion of each contact candidate as a function of its centre distance
+    (0 in padded slots, whose self-pair "overlaps" by a diameter)."""
     h = d - scene.radii[scene.contact_i] - scene.radii[scene.contact_j]
-    return bonds_lib.contact_energy(h, scene.C, scene.r_mean)
+    return scene.contact_mask * bonds_lib.contact_energy(h, scene.C, scene.r_mean)
 
 
 def pair_distances(x, scene: Scene):
@@ -219,12 +297,13 @@ def bond_stiffness_bound(scene: Scene):
     """Upper bound of any pair's axial stiffness ``dF/dh`` (MPa * length): for the time step
     and for scaling tolerances. The bridge law is stiffest at ``eps <= 0``: ``A B area / L0``
     (``L0`` the rest length its strain is measured on); the literal law's ``C / L0``; overlap
-    contacts ``C / r_mean``."""
+    contacts ``C / r_mean``. Padded slots are left out."""
     k = jnp.zeros((), scene.x0.dtype)
     if scene.bond_i.shape[0]:
-        k = jnp.max(scene.A * scene.B * scene.area / scene.rest_length)
+        real = scene.bond_mask > 0
+        k = jnp.max(jnp.where(real, scene.A * scene.B * scene.area / scene.rest_length, 0.0))
         if scene.structure.compression == "literal":
-            k = jnp.maximum(k, jnp.max(scene.C / scene.rest_length))
+            k = jnp.maximum(k, jnp.max(jnp.where(real, scene.C / scene.rest_length, 0.0)))
     if scene.structure.contact:
         k = jnp.maximum(k, scene.C / scene.r_mean)
     return k

@@ -196,6 +196,7 @@ def _pair_stiffness_bound(scene):
     radii = np.asarray(scene.radii)
     A, B, area, C = (float(np.asarray(a)) for a in (scene.A, scene.B, scene.area, scene.C))
     total = np.zeros(n)
+    # Padded slots (mask 0) add nothing: their self-pair has no stiffness at all.
     bi, bj = np.asarray(scene.bond_i), np.asarray(scene.bond_j)
     if bi.size:
         L0 = np.asarray(scene.rest_length)
@@ -204,12 +205,12 @@ def _pair_stiffness_bound(scene):
             axial = np.maximum(axial, C / L0)
         # Transverse |F|/d: |F| <= A B area (a bridge squeezed to contact) over d >= r_i + r_j.
         transverse = A * max(B, 1.0) * area / (radii[bi] + radii[bj])
-        k = axial + transverse
+        k = (axial + transverse) * np.asarray(scene.bond_mask)
         np.add.at(total, bi, k)
         np.add.at(total, bj, k)
     ci, cj = np.asarray(scene.contact_i), np.asarray(scene.contact_j)
     if scene.structure.contact and ci.size:
-        k = np.full(ci.shape, C / float(scene.r_mean))
+        k = C / float(scene.r_mean) * np.asarray(scene.contact_mask)
         np.add.at(total, ci, k)
         np.add.at(total, cj, k)
     return total
@@ -256,7 +257,7 @@ def _measure(state: _State, params: _Params, scene):
     # Supports push along y: they count when the load axis is y (bending).
     held = scene.support & (state.x[:, 1] >= scene.x0[:, 1]) & (e[1] > 0)
     counter = jnp.sum(jnp.where(constrained | held, g_axis, 0.0))
-    broken = jnp.sum(state.alive <= 0)
+    broken = jnp.sum((state.alive <= 0) & (scene.bond_mask > 0))
     return load, counter, broken
 
 
@@ -289,8 +290,8 @@ def _advance(state: _State, params: _Params, scene, limit, steps_per_record, n_r
 
 @jax.jit
 def _begin(x, v, params: _Params, scene):
-    """The state at ``x, v`` with every bond intact, and its ``_measure``."""
-    alive = jnp.ones(scene.bond_i.shape, x.dtype)
+    """The state at ``x, v`` with every bond intact (padded slots not alive), and its ``_measure``."""
+    alive = scene.bond_mask.astype(x.dtype)
     state = _State(x, v, _grad(x, alive, scene), alive, jnp.zeros((), jnp.int64))
     return state, _measure(state, params, scene)
 
@@ -303,7 +304,7 @@ def _kinetic_energy(state: _State, mass):
 def _start_deflection(free, scene, rhs, shift_mass):
     """Solve ``(K_ff + shift M) delta = rhs`` on the free components at the reference state
     (``shift_mass = shift * m``, (N,)) by Jacobi-preconditioned CG."""
-    alive = jnp.ones(scene.bond_i.shape, scene.x0.dtype)
+    alive = scene.bond_mask
     grad = lambda y: _grad(y, alive, scene)
     diag = newton.hessian_diagonal(scene.x0, alive, scene) * free + shift_mass[:, None]
     minv = free / jnp.where(free > 0, diag, 1.0)

@@ -92,7 +92,9 @@ def _equilibrium(x, free, alive, scene, force_tol, cg_rtol, max_newton=60, max_c
                               max_cg=max_cg)
     g = jax.grad(scene_lib.energy)(x, alive, scene)
     _, gaps = scene_lib.pair_geometry(x, scene, scene.bond_i, scene.bond_j)
-    return x, g, scene_lib.strains(x, scene), jnp.min(gaps), info
+    # A padded slot's self-pair has gap -2 r_0: it is no overlap.
+    gaps = jnp.where(scene.bond_mask > 0, gaps, jnp.inf)
+    return x, g, scene_lib.strains(x, scene), jnp.min(gaps, initial=jnp.inf), info
 
 
 @jax.jit
@@ -116,9 +118,9 @@ def initial_tangent(scene, free, held, alive=None):
     """The exact tangent of the equilibrium path at zero load, with two active sets resolved:
     supports that the response would pull on let go, and (literal law) each bond takes the
     stiffness of the side, tension or compression, that loading moves it to. ``alive``: bond
-    weights (default all intact)."""
+    weights (default all real bonds intact)."""
     free = free.copy()
-    alive = jnp.ones(scene.bond_i.shape, scene.x0.dtype) if alive is None else jnp.asarray(alive)
+    alive = scene.bond_mask if alive is None else jnp.asarray(alive)
     probe = np.zeros(scene.x0.shape)
     if scene.structure.compression == "literal":
         # Start from the path of a bond law equally stiff both ways.
@@ -238,7 +240,9 @@ def run(scene, options: QuasiStatic = QuasiStatic(), *, u_max=None, failure_drop
     limit_chosen = u_max is not None
     u_max = 100.0 * u_first_break if u_max is None else u_max
 
-    alive = np.ones(scene.bond_i.shape[0])
+    # Padded slots start (and stay) broken, and count neither as bonds nor as broken ones.
+    alive = np.array(scene.bond_mask, dtype=float)
+    n_bonds = float(alive.sum())
     x, eps_prev = x0.copy(), np.zeros_like(alive)
     u_current, peak, ended, u_failed, x_failed = 0.0, 0.0, False, None, None
     rec = dict(u=[0.0], load=[0.0], counter=[0.0], broken=[0])
@@ -246,7 +250,7 @@ def run(scene, options: QuasiStatic = QuasiStatic(), *, u_max=None, failure_drop
 
     def record(u, load, counter):
         rec["u"].append(u), rec["load"].append(load), rec["counter"].append(counter)
-        rec["broken"].append(int(alive.size - alive.sum()))
+        rec["broken"].append(int(n_bonds - alive.sum()))
 
     bar = _progress(progress, label)
     while steps < options.max_steps and u_current < u_max:
