@@ -174,7 +174,8 @@ def run_test(name, make_setup, packing, binder, *, rn, rb, C, contact, compressi
         modulus=modulus, max_stress=peak, strain_at_failure=fail_strain, failed=failed,
         options=used, run_time=time.perf_counter() - t_start, info=info,
         positions=path.x, reference_positions=x, radii=radii,
-        bonds=np.stack([np.asarray(scene.bond_i), np.asarray(scene.bond_j)], axis=1)[real], alive=np.asarray(alive)[real],
+        bonds=np.stack([np.asarray(scene.bond_i), np.asarray(scene.bond_j)], axis=1)[real],
+        alive=np.asarray(alive)[real],
     )
 
 

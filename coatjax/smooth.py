@@ -58,7 +58,9 @@ def survival(kappa, stf, width):
     """Intact area fraction of a bridge strained at most to ``kappa`` (module docstring)."""
     onset = stf / (1.0 + width)
     safe = jnp.where(kappa > onset, kappa, onset)  # where, not maximum: no split derivative at a tie
-    return 1.0 - jnp.clip((1.0 + width - stf / safe) / (2.0 * width), 0.0, 1.0)
+    # Exactly 1 below the onset: ``1 + w - stf / onset`` is 0 only up to round-off, which would make
+    # the modulus depend on stf by an ulp (and differently for arrays of other lengths).
+    return jnp.where(kappa > onset, 1.0 - jnp.clip((1.0 + width - stf / safe) / (2.0 * width), 0.0, 1.0), 1.0)
 
 
 @jax.custom_jvp
