@@ -43,5 +43,6 @@ def test_reduced_benchmark_writes_csv_and_plot(tmp_path, monkeypatch):
         assert float(r["error"]) == max(errors) and 0 <= max(errors) < 0.05  # close to the reference
         assert float(r["seconds"]) > 0 and r["runs"] == "2"
     assert any(r["on_front"] == "True" for r in rows)
-    assert float(rows[0]["compile_seconds"]) > 0  # the first run of the scene compiles
+    # Only the scene's first point carries a warm-up run (it compiles, unless an earlier test did).
+    assert float(rows[0]["compile_seconds"]) >= 0 and [float(r["compile_seconds"]) for r in rows[1:]] == [0.0, 0.0]
     assert (tmp_path / "bench.png").read_bytes().startswith(PNG_MAGIC)
