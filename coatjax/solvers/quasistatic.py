@@ -17,6 +17,7 @@ import dataclasses
 import time
 import warnings
 from functools import partial
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -212,117 +213,282 @@ class Constraints:
         return x, eps, load, counter, g
 
 
-def run(scene, options: QuasiStatic = QuasiStatic(), *, u_max=None, failure_drop=0.5, progress=False,
-        label="") -> LoadPath:
-    """Load ``scene`` quasi-statically until it fails (or ``u_max`` / ``max_steps``).
+class Lane(NamedTuple):
+    """What one loading run needs besides its scene and the static options (a PyTree: a batch of
+    runs stacks these along a leading axis).
 
-    The sample has failed once the load after a breakage cascade is at most ``failure_drop``
-    times the peak; loading goes on to ``tail`` times that displacement (to show the curve past
-    failure), or until the load falls below ``stop_fraction`` of the peak.
+    Attributes:
+      scene: the ``Scene``. path: (N, dim) equilibrium path ``dx/du`` at zero load (the first
+        step's predictor). held: (N,) supports holding after the initial tangent's active set.
+      du: first load step. u_max: largest load displacement. force_tol: equilibrium tolerance
+        (MPa * length^2).
     """
-    t_start = time.perf_counter()
-    x0 = np.asarray(scene.x0)
-    stf = float(scene.stf)
-    counters = dict(first_overlap_u=None, minimisations=0, newton_steps=0, cg_steps=0, unconverged=0, max_residual=0.0, refinements=0)
-    constraints = Constraints(scene, options, counters)
-    free_mask, place = constraints.free_mask, constraints.place
-    equilibrate = lambda x, alive, u: constraints.equilibrate(scene, x, alive, u)[:4]
 
-    t0 = time.perf_counter()
-    tangent, deps_du, path, constraints.held = initial_tangent(scene, free_mask(), constraints.held)
-    t_tangent = time.perf_counter() - t0
-    rate = float(np.max(np.abs(deps_du))) if deps_du.size else 0.0
-    if rate <= 0:
-        raise ValueError("the load reaches no bond: no bonded path joins the loaded particles (check rn and grip)")
-    u_first_break = stf / rate
-    # The first step: within both limits, on the initial tangent (d force/d eps = B at eps = 0).
-    du = options.step * u_first_break * min(1.0, 1.0 / (float(scene.B) * stf))
-    limit_chosen = u_max is not None
-    u_max = 100.0 * u_first_break if u_max is None else u_max
+    scene: scene_lib.Scene
+    path: jax.Array
+    held: jax.Array
+    du: jax.Array
+    u_max: jax.Array
+    force_tol: jax.Array
 
-    # Padded slots start (and stay) broken, and count neither as bonds nor as broken ones.
-    alive = np.array(scene.bond_mask, dtype=float)
-    n_bonds = float(alive.sum())
-    x, eps_prev = x0.copy(), np.zeros_like(alive)
-    u_current, peak, ended, u_failed, x_failed = 0.0, 0.0, False, None, None
-    rec = dict(u=[0.0], load=[0.0], counter=[0.0], broken=[0])
-    velocity, steps = path, 0
 
-    def record(u, load, counter):
-        rec["u"].append(u), rec["load"].append(load), rec["counter"].append(counter)
-        rec["broken"].append(int(n_bonds - alive.sum()))
+class _Loop(NamedTuple):
+    """The loading loop's state: one iteration is one equilibrium (a trial step, a cut-back
+    retrial or one round of a breakage cascade)."""
 
-    bar = _progress(progress, label)
-    while steps < options.max_steps and u_current < u_max:
-        du = min(du, u_max - u_current)
-        refinements = 0
-        while True:
-            u_try = u_current + du
-            x_new, eps, load, counter = equilibrate(place(x + du * velocity, u_try), alive, u_try)
-            over = (alive > 0) & (eps > stf * (1 + options.break_tol))
-            if over.any() and refinements < 12:
-                # Secant on each overshooting bond's strain: where would it have crossed stf?
-                target = stf * (1 + 0.5 * options.break_tol)
-                rise = np.maximum(eps - eps_prev, 1e-300)
-                t = np.min(np.where(over, (target - eps_prev) / rise, 1.0))
-                du *= float(np.clip(t, 0.02, 0.9))
-                refinements += 1
-                counters["refinements"] += 1
-                continue
-            break
-        steps += 1
-        u_current = u_try
-        record(u_try, load, counter)
-        peak = max(peak, load)
-        deps = np.max(np.where(alive > 0, eps - eps_prev, 0.0))
-        # Eq. (1) saturates within a strain of a few 1/B: where B*stf is large the force, not the
-        # strain, is what a step must resolve.
-        saturation = lambda e: -np.expm1(-float(scene.B) * np.maximum(e, 0.0))
-        dforce = np.max(np.where(alive > 0, saturation(eps) - saturation(eps_prev), 0.0))
-        failing = _most_strained(eps, alive, stf, options.break_tol)
-        if failing.any():
-            while failing.any():  # the cascade, at fixed u
-                alive[failing] = 0.0
-                x_new, eps, load, counter = equilibrate(x_new, alive, u_try)
-                failing = _most_strained(eps, alive, stf, options.break_tol)
-            record(u_try, load, counter)
-            velocity = path
-            if u_failed is None and load <= failure_drop * peak:
-                u_failed, x_failed = u_try, x_new.copy()
-            if load < options.stop_fraction * peak:
-                ended = True
-        else:
-            velocity = (x_new - x) / du
-        if u_failed is not None and u_try >= options.tail * u_failed:
-            ended = True
-        growth = min(options.step * stf / max(deps, 1e-300), options.step / max(dforce, 1e-300))
-        du_next = du * float(np.clip(growth, 0.5, 2.0))
-        x, eps_prev, du = x_new, eps, du_next
-        bar.update(1)
-        bar.set_postfix(u=f"{u_try:.3g}", load=f"{load:.3g}", broken=rec["broken"][-1])
-        if ended:
-            break
-    bar.close()
-    if not ended and not (limit_chosen and u_current >= u_max * (1 - 1e-12)):
-        warnings.warn(f"{label or 'the run'} stopped at u={u_current:.4g} after {steps} steps before the sample "
-                      "failed; raise max_steps or max_strain", RuntimeWarning, stacklevel=3)
-    if counters["unconverged"]:
-        warnings.warn(f"{counters['unconverged']} of {counters['minimisations']} minimisations stopped above the force "
-                      "tolerance", RuntimeWarning, stacklevel=3)
-    stats = dict(counters, steps=steps, failed=ended, tangent_seconds=t_tangent,
-                 seconds=time.perf_counter() - t_start, force_tol=constraints.force_tol)
-    return LoadPath(u=np.array(rec["u"]), load=np.array(rec["load"]), counter=np.array(rec["counter"]),
-                    broken=np.array(rec["broken"]), tangent=tangent, x=x, alive=alive, stats=stats,
-                    x_failure=x_failed)
+    x: jax.Array          # last completed step's equilibrium
+    eps_prev: jax.Array   # and its bond strains
+    alive: jax.Array
+    held: jax.Array
+    velocity: jax.Array   # predictor dx/du for the next trial
+    x_new: jax.Array      # the equilibrium the cascade goes on from
+    x_failed: jax.Array
+    u: jax.Array
+    du: jax.Array
+    u_try: jax.Array
+    peak: jax.Array
+    u_failed: jax.Array   # inf until the sample has failed
+    deps: jax.Array       # the step's largest strain and force increments (for the next du)
+    dforce: jax.Array
+    first_overlap: jax.Array
+    steps: jax.Array
+    refinements: jax.Array
+    cascade: jax.Array    # bool: breaking bonds at fixed u
+    ended: jax.Array
+    iterations: jax.Array
+    n_records: jax.Array
+    records: jax.Array    # (R, 4): u, load, counter, broken
+    counts: jax.Array     # (5,) minimisations, Newton steps, CG steps, unconverged, refinements
+    max_residual: jax.Array
+
+
+def _place(x, u, held, scene):
+    x = jnp.where(scene.prescribed, scene.x0 + u * scene.drive, x)
+    return x.at[:, 1].set(jnp.where(held, scene.x0[:, 1], x[:, 1]))
+
+
+def _free(held, scene):
+    free = (~scene.prescribed).astype(scene.x0.dtype)
+    return free.at[:, 1].set(jnp.where(held, 0.0, free[:, 1]))
+
+
+def _equilibrate(x, alive, u, held, lane, options, axis):
+    """Equilibrium of the free particles at load ``u``, the supports' active set resolved
+    (a support lets go where it would have to pull, and holds again a particle that rose above
+    its start). Returns ``(x, eps, load, counter, held, counts, max_residual, overlapped)``."""
+    scene = lane.scene
+    zero = jnp.zeros((), scene.x0.dtype)
+
+    def body(c):
+        k, x, g, eps, held, _, counts, residual, overlap = c
+        x, g, eps, min_gap, info = _equilibrium(x, _free(held, scene), alive, scene, lane.force_tol, options.cg_rtol)
+        counts = counts + jnp.stack([1, info.newton_steps, info.cg_steps, 1 - info.converged.astype(int), 0])
+        release = held & (g[:, 1] > lane.force_tol)
+        rehold = scene.support & ~held & (x[:, 1] > scene.x0[:, 1] + 1e-12)
+        change = jnp.any(release | rehold)
+        new_held = (held & ~release) | rehold
+        x = jnp.where(change, _place(x, u, new_held, scene), x)
+        return (k + 1, x, g, eps, jnp.where(change, new_held, held), ~change, counts,
+                jnp.maximum(residual, info.residual), overlap | (min_gap < 0))
+
+    init = (0, x, jnp.zeros_like(x), jnp.zeros_like(alive), held, False, jnp.zeros(5, int), zero, False)
+    _, x, g, eps, held, _, counts, residual, overlap = jax.lax.while_loop(
+        lambda c: (c[0] < 50) & ~c[5], body, init)
+    load = jnp.sum(g * scene.drive)
+    constrained = scene.prescribed[:, axis] | (held if axis == 1 else jnp.zeros_like(held))
+    counter = jnp.sum(jnp.where(constrained & (scene.drive[:, axis] == 0), g[:, axis], 0.0))
+    return x, eps, load, counter, held, counts, residual, overlap
 
 
 def _most_strained(eps, alive, stf, tolerance):
     """Bonds to break next: those past ``stf`` within ``tolerance`` (in units of stf) of the most
     strained. Breaking them in order of strain, not all at once, keeps the crack path from
     depending on the load step; bonds strained alike (a lattice) still break together."""
-    ratio = np.where(alive > 0, eps / stf, -np.inf)
-    top = ratio.max(initial=-np.inf)
+    ratio = jnp.where(alive > 0, eps / stf, -jnp.inf)
+    top = jnp.max(ratio, initial=-jnp.inf)
     return (ratio > 1.0) & (ratio >= top - tolerance)
+
+
+def _running(c: _Loop, lane, options):
+    # Between steps the run goes on while under max_steps and u_max; a step once begun (cut back
+    # or cascading) is always finished.
+    within = (c.steps < options.max_steps) & (c.u < lane.u_max)
+    return ~c.ended & (c.cascade | (c.refinements > 0) | within)
+
+
+def _iterate(c: _Loop, lane: Lane, options: QuasiStatic, failure_drop, axis) -> _Loop:
+    """One equilibrium of the loading loop (see ``run`` for what the steps do)."""
+    scene = lane.scene
+    stf, B, tol = scene.stf, scene.B, options.break_tol
+    trial = ~c.cascade
+    du = jnp.where(trial & (c.refinements == 0), jnp.minimum(c.du, lane.u_max - c.u), c.du)
+    u_try = jnp.where(trial, c.u + du, c.u_try)
+    x_start = jnp.where(trial, _place(c.x + du * c.velocity, u_try, c.held, scene), c.x_new)
+    x_eq, eps, load, counter, held, counts, residual, overlap = _equilibrate(x_start, c.alive, u_try, c.held, lane,
+                                                                             options, axis)
+    # A trial that overshoots a bond's stf is cut back: a secant on each overshooting bond's
+    # strain says where it would have crossed.
+    over = (c.alive > 0) & (eps > stf * (1 + tol))
+    refine = trial & jnp.any(over) & (c.refinements < 12)
+    rise = jnp.maximum(eps - c.eps_prev, 1e-300)
+    t = jnp.min(jnp.where(over, (stf * (1 + 0.5 * tol) - c.eps_prev) / rise, 1.0))
+    accept = trial & ~refine
+    # Eq. (1) saturates within a strain of a few 1/B: where B*stf is large the force, not the
+    # strain, is what a step must resolve.
+    saturation = lambda e: -jnp.expm1(-B * jnp.maximum(e, 0.0))
+    deps = jnp.where(accept, jnp.max(jnp.where(c.alive > 0, eps - c.eps_prev, 0.0)), c.deps)
+    dforce = jnp.where(accept, jnp.max(jnp.where(c.alive > 0, saturation(eps) - saturation(c.eps_prev), 0.0)),
+                       c.dforce)
+    peak = jnp.where(accept, jnp.maximum(c.peak, load), c.peak)
+    failing = _most_strained(eps, c.alive, stf, tol)
+    breaking = ~refine & jnp.any(failing)
+    done = ~refine & ~breaking  # the step is complete
+    cascade_end = c.cascade & done
+    # Records: the accepted trial (before its bonds break) and the end of a cascade.
+    record = accept | cascade_end
+    n_bonds = jnp.sum(scene.bond_mask)
+    row = jnp.stack([u_try, load, counter, n_bonds - jnp.sum(c.alive)])
+    slot = jnp.minimum(c.n_records, c.records.shape[0] - 1)
+    records = c.records.at[slot].set(jnp.where(record, row, c.records[slot]))
+    newly_failed = cascade_end & jnp.isinf(c.u_failed) & (load <= failure_drop * peak)
+    u_failed = jnp.where(newly_failed, u_try, c.u_failed)
+    ended = c.ended | (cascade_end & (load < options.stop_fraction * peak))
+    ended = ended | (done & jnp.isfinite(u_failed) & (u_try >= options.tail * u_failed))
+    growth = jnp.minimum(options.step * stf / jnp.maximum(deps, 1e-300), options.step / jnp.maximum(dforce, 1e-300))
+    du_next = jnp.where(refine, du * jnp.clip(t, 0.02, 0.9), jnp.where(done, du * jnp.clip(growth, 0.5, 2.0), du))
+    velocity = jnp.where(accept & done, (x_eq - c.x) / du, jnp.where(cascade_end, lane.path, c.velocity))
+    return _Loop(
+        x=jnp.where(done, x_eq, c.x), eps_prev=jnp.where(done, eps, c.eps_prev),
+        alive=jnp.where(breaking & failing, 0.0, c.alive), held=held, velocity=velocity,
+        x_new=jnp.where(breaking, x_eq, c.x_new), x_failed=jnp.where(newly_failed, x_eq, c.x_failed),
+        u=jnp.where(done, u_try, c.u), du=du_next, u_try=u_try, peak=peak, u_failed=u_failed, deps=deps,
+        dforce=dforce, first_overlap=jnp.where(overlap & jnp.isinf(c.first_overlap), u_try, c.first_overlap),
+        steps=c.steps + accept, refinements=jnp.where(refine, c.refinements + 1, jnp.where(done, 0, c.refinements)),
+        cascade=breaking, ended=ended, iterations=c.iterations + 1, n_records=c.n_records + record, records=records,
+        counts=counts.at[4].add(refine) + c.counts, max_residual=jnp.maximum(c.max_residual, residual))
+
+
+def _start(lane: Lane, options: QuasiStatic) -> _Loop:
+    scene = lane.scene
+    x0, dtype = scene.x0, scene.x0.dtype
+    n_rec = 2 * int(options.max_steps) + 1  # one record per step and one per cascade at most
+    inf, zero = jnp.asarray(jnp.inf, dtype), jnp.zeros((), dtype)
+    return _Loop(x=x0, eps_prev=jnp.zeros_like(scene.h0), alive=scene.bond_mask.astype(dtype), held=lane.held,
+                 velocity=lane.path, x_new=x0, x_failed=x0, u=zero, du=lane.du, u_try=zero, peak=zero, u_failed=inf,
+                 deps=zero, dforce=zero, first_overlap=inf, steps=0, refinements=0, cascade=False, ended=False,
+                 iterations=0, n_records=1, records=jnp.zeros((n_rec, 4), dtype), counts=jnp.zeros(5, int),
+                 max_residual=zero)
+
+
+@partial(jax.jit, static_argnames=("options", "failure_drop", "axis"))
+def _advance(c: _Loop, lane: Lane, limit, options, failure_drop, axis):
+    """Run the loading loop until it ends or has done ``limit`` equilibria in all."""
+    return jax.lax.while_loop(lambda s: _running(s, lane, options) & (s.iterations < limit),
+                              lambda s: _iterate(s, lane, options, failure_drop, axis), c)
+
+
+@partial(jax.jit, static_argnames=("options",))
+def _start_jit(lane, options):
+    return _start(lane, options)
+
+
+def prepare(scene, options: QuasiStatic = QuasiStatic(), u_max=None):
+    """The initial tangent and first step of a run: ``(lane, tangent, seconds)``.
+
+    Loading starts on the exact initial tangent (``initial_tangent``); the first step keeps
+    every bond within both step limits there (``d force/d eps = B`` at ``eps = 0``).
+    """
+    t0 = time.perf_counter()
+    constraints = Constraints(scene, options, {})
+    tangent, deps_du, path, held = initial_tangent(scene, constraints.free_mask(), constraints.held)
+    rate = float(np.max(np.abs(deps_du))) if deps_du.size else 0.0
+    if rate <= 0:
+        raise ValueError("the load reaches no bond: no bonded path joins the loaded particles (check rn and grip)")
+    stf = float(scene.stf)
+    u_first_break = stf / rate
+    du = options.step * u_first_break * min(1.0, 1.0 / (float(scene.B) * stf))
+    u_max = 100.0 * u_first_break if u_max is None else u_max
+    f = lambda v: jnp.asarray(v, scene.x0.dtype)
+    lane = Lane(scene=scene, path=jnp.asarray(path), held=jnp.asarray(held), du=f(du), u_max=f(u_max),
+                force_tol=f(constraints.force_tol))
+    return lane, tangent, time.perf_counter() - t0
+
+
+def load(lane: Lane, options: QuasiStatic, failure_drop, axis, *, progress=None, chunk=64) -> _Loop:
+    """Run the loading loop of one lane, or of a batch of lanes stacked along a leading axis
+    (vmapped: one computation), in chunks of ``chunk`` equilibria between progress updates.
+    ``progress(state)`` is called after every chunk."""
+    batched = lane.du.ndim == 1
+    start = jax.vmap(_start_jit, in_axes=(0, None)) if batched else _start_jit
+    advance = jax.vmap(_advance, in_axes=(0, 0, None, None, None, None)) if batched else _advance
+    running = jax.jit(jax.vmap(_running, in_axes=(0, 0, None)) if batched else _running, static_argnames="options")
+    state = start(lane, options)
+    limit = 0
+    while True:
+        limit += chunk
+        state = advance(state, lane, limit, options, float(failure_drop), int(axis))
+        if progress is not None:
+            progress(state)
+        if not bool(np.any(np.asarray(running(state, lane, options)))):
+            return state
+
+
+def path_of(state: _Loop, lane: Lane, tangent, options, *, u_max_chosen, label="", t_start=None,
+            t_tangent=0.0) -> LoadPath:
+    """The ``LoadPath`` of one lane's final loop state, with its warnings."""
+    n = int(state.n_records)
+    records = np.asarray(state.records)[:n]
+    counts = [int(v) for v in np.asarray(state.counts)]
+    u, steps, ended = float(state.u), int(state.steps), bool(state.ended)
+    if not ended and not (u_max_chosen and u >= float(lane.u_max) * (1 - 1e-12)):
+        warnings.warn(f"{label or 'the run'} stopped at u={u:.4g} after {steps} steps before the sample "
+                      "failed; raise max_steps or max_strain", RuntimeWarning, stacklevel=4)
+    if counts[3]:
+        warnings.warn(f"{counts[3]} of {counts[0]} minimisations stopped above the force tolerance",
+                      RuntimeWarning, stacklevel=4)
+    first = float(state.first_overlap)
+    stats = dict(first_overlap_u=first if np.isfinite(first) else None, minimisations=counts[0],
+                 newton_steps=counts[1], cg_steps=counts[2], unconverged=counts[3], max_residual=float(state.max_residual),
+                 refinements=counts[4], steps=steps, failed=ended, tangent_seconds=t_tangent,
+                 seconds=0.0 if t_start is None else time.perf_counter() - t_start, force_tol=float(lane.force_tol))
+    return LoadPath(u=records[:, 0], load=records[:, 1], counter=records[:, 2], broken=records[:, 3].astype(int),
+                    tangent=tangent, x=np.asarray(state.x), alive=np.asarray(state.alive), stats=stats,
+                    x_failure=np.asarray(state.x_failed) if np.isfinite(float(state.u_failed)) else None)
+
+
+def run(scene, options: QuasiStatic = QuasiStatic(), *, u_max=None, failure_drop=0.5, progress=False,
+        label="") -> LoadPath:
+    """Load ``scene`` quasi-statically until it fails (or ``u_max`` / ``max_steps``).
+
+    Each load step: predict the equilibrium along the last step's velocity ``dx/du``, bring the
+    free particles to equilibrium; if a bond overshot ``stf`` by more than ``break_tol``, cut
+    the step back (secant) and retry (at most 12 times). Then break the bonds past ``stf`` that
+    are within ``break_tol`` of the most strained, re-equilibrate at the same ``u``, and repeat
+    until none fails (the cascade). The next step grows or shrinks (by at most 2x) so that no
+    intact bond's strain grows by more than ``step * stf`` and its force by more than ``step``
+    of its strength. The whole loop is one jitted ``while_loop`` (``_advance``), so a batch of
+    runs vmaps (``coatjax.sweep``).
+
+    The sample has failed once the load after a breakage cascade is at most ``failure_drop``
+    times the peak; loading goes on to ``tail`` times that displacement (to show the curve past
+    failure), or until the load falls below ``stop_fraction`` of the peak.
+    """
+    t_start = time.perf_counter()
+    lane, tangent, t_tangent = prepare(scene, options, u_max)
+    bar = _progress(progress, label)
+    seen = [0]
+
+    def update(state):
+        steps = int(state.steps)
+        bar.update(steps - seen[0])
+        seen[0] = steps
+        last = np.asarray(state.records)[max(int(state.n_records) - 1, 0)]
+        bar.set_postfix(u=f"{last[0]:.3g}", load=f"{last[1]:.3g}", broken=int(last[3]))
+
+    state = load(lane, options, failure_drop, load_axis(scene), progress=update if progress else None)
+    bar.close()
+    return path_of(state, lane, tangent, options, u_max_chosen=u_max is not None, label=label, t_start=t_start,
+                   t_tangent=t_tangent)
 
 
 def _progress(enabled, label):
