@@ -16,6 +16,8 @@ from coatjax.tension import tension  # noqa: E402
 
 from coatjax.packing import Packing, pack, packing_report, with_pvc  # noqa: E402
 from coatjax.solvers.dynamics import Dynamics  # noqa: E402
+from coatjax.sweep import Table, sweep  # noqa: E402
 
 __all__ = ["Binder", "binder_from_table", "binder_table", "parse_binder", "tension", "bending", "TestResult",
-           "QuasiStatic", "Dynamics", "Packing", "pack", "packing_report", "with_pvc"]
+           "QuasiStatic", "Dynamics", "Packing", "pack", "packing_report", "with_pvc",
+           "sweep", "Table"]

@@ -81,10 +81,120 @@ def run_test(name, make_setup, packing, binder, *, rn, rb, C, contact, compressi
     ``info["jacobian"]``.
     """
     t_start = time.perf_counter()
+    kwargs = dict(rn=rn, rb=rb, C=C, contact=contact, compression=compression, strain=strain, solver=solver,
+                  solver_options=solver_options, max_strain=max_strain, failure_drop=failure_drop,
+                  extra_options=extra_options, smooth=smooth)
+    if smooth is not None and gradients.is_traced(binder.A, binder.B, binder.stf, rn, rb):
+        check_width_and_law(smooth, compression, solver)
+        rerun = lambda b, rn_, rb_, derivatives_: run_test(name, make_setup, packing, b, **dict(
+            kwargs, rn=rn_, rb=rb_, progress=progress, derivatives=derivatives_))
+        return gradients.traced_result(name, rerun, binder, rn, rb)
+    job = prepare(name, make_setup, packing, binder, derivatives=derivatives, **kwargs)
+    return job.finish(job.solve(progress), t_start)
+
+
+def check_width_and_law(smooth, compression, solver):
     width = smooth_lib.check_width(smooth)
+    if width is not None:
+        if compression != "bridge":
+            raise ValueError("smooth requires compression='bridge' (the literal law has no smooth surrogate)")
+        if solver != "quasistatic":
+            raise ValueError("smooth requires solver='quasistatic'")
+    return width
+
+
+@dataclasses.dataclass(frozen=True)
+class Job:
+    """One virtual test, checked and assembled, ready to solve (``solve``) and summarise
+    (``finish``). ``options`` are the solver's options; ``used`` what the result reports."""
+
+    name: str
+    scene: scene_lib.Scene
+    setup: Setup
+    binder: Binder
+    width: float | None
+    options: object
+    solver: str
+    u_max: float | None
+    failure_drop: float
+    contact: bool
+    contact_factor: float | None
+    derivatives: bool
+    used: dict
+    x: np.ndarray
+    radii: np.ndarray
+
+    @property
+    def label(self) -> str:
+        return f"{self.name} {self.x.shape[1]}D"
+
+    def solve(self, progress=False):
+        """The load path, from the solver the job names."""
+        kw = dict(u_max=self.u_max, failure_drop=self.failure_drop, progress=progress, label=self.label)
+        if self.width is not None:
+            b = self.binder
+            theta = (float(b.A), float(b.B), float(b.stf), self.used["rn"], self.used["rb"])
+            return sensitivity.run(self.scene, theta, self.options, contact_factor=self.contact_factor,
+                                   derivatives=self.derivatives, **kw)
+        if self.solver == "quasistatic":
+            return quasistatic.run(self.scene, self.options, **kw)
+        from coatjax.solvers import dynamics
+
+        return dynamics.run(self.scene, self.options, **kw)
+
+    def finish(self, path, t_start) -> TestResult:
+        """The ``TestResult`` of a load path: curve, summary figures, diagnostics."""
+        setup, scene, width, x = self.setup, self.scene, self.width, self.x
+        strain_curve = path.u * setup.strain_per_u
+        stress_curve = path.load * setup.stress_per_load
+        modulus = float(path.tangent * setup.stress_per_load / setup.strain_per_u)
+        jacobian = None
+        if width is None:
+            peak = summary.max_stress(stress_curve)
+            fail_strain, failed = summary.strain_at_failure(strain_curve, stress_curve, self.failure_drop)
+        else:
+            (peak, fail_strain), dfigures = summary.smooth_figures(
+                strain_curve, stress_curve, path.du * setup.strain_per_u, path.dload * setup.stress_per_load, width,
+                self.failure_drop)
+            failed = bool(path.stats["failed"])
+            if self.derivatives:
+                dmodulus = path.dtangent * setup.stress_per_load / setup.strain_per_u
+                jacobian = dict(zip(summary.FIGURES, (dict(zip(sensitivity.PARAMS, map(float, row)))
+                                                      for row in (dmodulus, *dfigures))))
+        balance = _balance_error(path)
+        _check_overlaps(scene, path, self.contact, fail_strain / setup.strain_per_u if failed else np.inf)
+        alive = path.alive if width is None else path.weights * np.asarray(
+            smooth_lib.survival(path.kappa, float(self.binder.stf), width))
+        real = np.asarray(scene.bond_mask) > 0  # the bonds, not the padded slots (``scene.build_scene``)
+        n_bonds = int(real.sum())
+        broken = int(path.broken[-1]) if width is None else int(np.sum((alive <= 0) & (path.weights > 0)))
+        info = dict(particles=int(x.shape[0]), bonds=n_bonds, bonds_per_particle=2.0 * n_bonds / x.shape[0],
+                    contact_pairs=int(np.sum(np.asarray(scene.contact_mask) > 0)), broken=broken,
+                    force_balance_error=balance, C=self.used["C"], geometry=setup.geometry, solver_stats=path.stats)
+        if jacobian is not None:
+            info["jacobian"] = jacobian
+        return TestResult(
+            test=self.name, strain=strain_curve, stress=stress_curve,
+            modulus=modulus, max_stress=peak, strain_at_failure=fail_strain, failed=failed,
+            options=self.used, run_time=time.perf_counter() - t_start, info=info,
+            positions=path.x, reference_positions=x, radii=self.radii,
+            bonds=np.stack([np.asarray(scene.bond_i), np.asarray(scene.bond_j)], axis=1)[real],
+            alive=np.asarray(alive)[real],
+        )
+
+
+def prepare(name, make_setup, packing, binder, *, rn, rb, C, contact, compression, strain, solver,
+            solver_options, max_strain, failure_drop, extra_options, smooth=None, derivatives=False,
+            capacity=None) -> Job:
+    """Check every input (a ``ValueError`` naming the parameter and its range) and assemble the
+    test's scene. ``capacity``: bond array length (``scene.build_scene``)."""
+    width = check_width_and_law(smooth, compression, solver)
     x, radii, box = check_packing(packing)
     if not isinstance(binder, Binder):
         raise ValueError(f"binder must be a coatjax.Binder, got {type(binder).__name__}")
+    if gradients.is_traced(binder.A, binder.B, binder.stf, rn, rb):
+        raise ValueError("differentiating the hard model gives zero or undefined gradients: pass smooth= "
+                         "(a relative width, e.g. 0.05) to tension/bending under jax.grad or jit")
     _validate.positive("rn", rn, upper=10.0)
     _validate.positive("rb", rb, upper=2.0)
     _validate.choice("compression", compression, scene_lib.COMPRESSION_LAWS)
@@ -93,20 +203,6 @@ def run_test(name, make_setup, packing, binder, *, rn, rb, C, contact, compressi
     _validate.positive("failure_drop", failure_drop, upper=0.99)
     if max_strain is not None:
         _validate.positive("max_strain", max_strain, upper=10.0)
-    if width is not None:
-        if compression != "bridge":
-            raise ValueError("smooth requires compression='bridge' (the literal law has no smooth surrogate)")
-        if solver != "quasistatic":
-            raise ValueError("smooth requires solver='quasistatic'")
-        if gradients.is_traced(binder.A, binder.B, binder.stf, rn, rb):
-            rerun = lambda b, rn_, rb_, derivatives_: run_test(
-                name, make_setup, packing, b, rn=rn_, rb=rb_, C=C, contact=contact, compression=compression,
-                strain=strain, solver=solver, solver_options=solver_options, max_strain=max_strain, progress=progress,
-                failure_drop=failure_drop, extra_options=extra_options, smooth=width, derivatives=derivatives_)
-            return gradients.traced_result(name, rerun, binder, rn, rb)
-    elif gradients.is_traced(binder.A, binder.B, binder.stf, rn, rb):
-        raise ValueError("differentiating the hard model gives zero or undefined gradients: pass smooth= "
-                         "(a relative width, e.g. 0.05) to tension/bending under jax.grad or jit")
     r_mean = float(radii.mean())
     area = np.pi * (float(rb) * r_mean) ** 2
     contact_factor = CONTACT_FACTOR if C is None else None
@@ -118,65 +214,24 @@ def run_test(name, make_setup, packing, binder, *, rn, rb, C, contact, compressi
     structure = scene_lib.Structure(dim=x.shape[1], contact=bool(contact), compression=compression, strain=strain,
                                     smooth=width is not None)
     scene = scene_lib.build_scene(packing, binder, rn=float(rn), rb=float(rb), C=C, prescribed=setup.prescribed,
-                                  drive=setup.drive, support=setup.support, structure=structure, width=width or 0.0)
-    real = np.asarray(scene.bond_mask) > 0  # the bonds, not the padded slots (``scene.build_scene``)
-    n_bonds = int(real.sum())
-    if n_bonds == 0:
+                                  drive=setup.drive, support=setup.support, structure=structure, width=width or 0.0,
+                                  capacity=capacity)
+    if not np.any(np.asarray(scene.bond_mask) > 0):
         raise ValueError(f"rn={rn} bonds no pair of this packing; rn must exceed the smallest gap "
                          f"({_smallest_gap(x, radii, box) / r_mean:.3g} mean radii)")
-    u_max = None if max_strain is None else max_strain / setup.strain_per_u
-    label = f"{name} {x.shape[1]}D"
-    jacobian = None
-    if width is not None:
+    if width is not None or solver == "quasistatic":
         options = solver_options or quasistatic.QuasiStatic()
-        theta = (float(binder.A), float(binder.B), float(binder.stf), float(rn), float(rb))
-        path = sensitivity.run(scene, theta, options, contact_factor=contact_factor, derivatives=derivatives,
-                               u_max=u_max, failure_drop=failure_drop, progress=progress, label=label)
-    elif solver == "quasistatic":
-        options = solver_options or quasistatic.QuasiStatic()
-        path = quasistatic.run(scene, options, u_max=u_max, failure_drop=failure_drop, progress=progress, label=label)
     else:
         from coatjax.solvers import dynamics
 
         options = solver_options or dynamics.Dynamics()
-        path = dynamics.run(scene, options, u_max=u_max, failure_drop=failure_drop, progress=progress, label=label)
-
-    strain_curve = path.u * setup.strain_per_u
-    stress_curve = path.load * setup.stress_per_load
-    modulus = float(path.tangent * setup.stress_per_load / setup.strain_per_u)
-    if width is None:
-        peak = summary.max_stress(stress_curve)
-        fail_strain, failed = summary.strain_at_failure(strain_curve, stress_curve, failure_drop)
-    else:
-        (peak, fail_strain), dfigures = summary.smooth_figures(
-            strain_curve, stress_curve, path.du * setup.strain_per_u, path.dload * setup.stress_per_load, width,
-            failure_drop)
-        failed = bool(path.stats["failed"])
-        if derivatives:
-            dmodulus = path.dtangent * setup.stress_per_load / setup.strain_per_u
-            jacobian = dict(zip(summary.FIGURES, (dict(zip(sensitivity.PARAMS, map(float, row)))
-                                                  for row in (dmodulus, *dfigures))))
-    balance = _balance_error(path)
-    _check_overlaps(scene, path, contact, fail_strain / setup.strain_per_u if failed else np.inf)
-    alive = path.alive if width is None else path.weights * np.asarray(
-        smooth_lib.survival(path.kappa, float(binder.stf), width))
-    broken = int(path.broken[-1]) if width is None else int(np.sum((alive <= 0) & (path.weights > 0)))
-    info = dict(particles=int(x.shape[0]), bonds=n_bonds, bonds_per_particle=2.0 * n_bonds / x.shape[0],
-                contact_pairs=int(np.sum(np.asarray(scene.contact_mask) > 0)), broken=broken,
-                force_balance_error=balance, C=float(C), geometry=setup.geometry, solver_stats=path.stats)
-    if jacobian is not None:
-        info["jacobian"] = jacobian
     used = dict(rn=float(rn), rb=float(rb), C=float(C), contact=bool(contact), compression=compression,
                 strain=strain, solver=solver, solver_options=dataclasses.asdict(options),
                 max_strain=max_strain, failure_drop=failure_drop, smooth=width, **extra_options)
-    return TestResult(
-        test=name, strain=strain_curve, stress=stress_curve,
-        modulus=modulus, max_stress=peak, strain_at_failure=fail_strain, failed=failed,
-        options=used, run_time=time.perf_counter() - t_start, info=info,
-        positions=path.x, reference_positions=x, radii=radii,
-        bonds=np.stack([np.asarray(scene.bond_i), np.asarray(scene.bond_j)], axis=1)[real],
-        alive=np.asarray(alive)[real],
-    )
+    return Job(name=name, scene=scene, setup=setup, binder=binder, width=width, options=options, solver=solver,
+               u_max=None if max_strain is None else max_strain / setup.strain_per_u, failure_drop=failure_drop,
+               contact=bool(contact), contact_factor=contact_factor, derivatives=derivatives, used=used, x=x,
+               radii=radii)
 
 
 def _smallest_gap(x, radii, box):

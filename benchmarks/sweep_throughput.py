@@ -1,0 +1,68 @@
+"""Throughput of a vmapped sweep against a Python loop over the same jitted runs.
+
+64 tension runs on one 2D 60 x 12 packing: the eight Table 1 binders at eight rn from 0.8 to 1.2.
+The loop of ``cj.tension`` calls, ``cj.sweep`` (rows one after another through one compiled
+program) and ``cj.sweep(vectorize=True)`` (vmapped) are each run once to compile (the loop
+compiles once per bond-capacity bucket, the sweep once for the batch), then timed; prints the medians of ``--repeat`` and the ratio per run, and writes
+``sweep_throughput.json`` to ``--out``. Usage: ``python benchmarks/sweep_throughput.py``.
+"""
+import argparse
+import json
+import statistics
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+import coatjax as cj
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", default="runs/bench")
+    parser.add_argument("--size", default="60x12")
+    parser.add_argument("--repeat", type=int, default=3)
+    args = parser.parse_args()
+    size = tuple(float(s) for s in args.size.split("x"))
+    packing = cj.pack(len(size), size, seed=0)
+    table = cj.binder_table()
+    rn = np.repeat(np.linspace(0.8, 1.2, 8), len(table))
+    A = np.tile([r["A_MPa"] for r in table], 8)
+    B = np.tile([r["B"] for r in table], 8)
+    stf = np.tile([r["stf_pct"] / 100 for r in table], 8)
+    warnings.simplefilter("ignore", RuntimeWarning)
+
+    def loop():
+        return [cj.tension(packing, cj.Binder(a, b, s), rn=r) for a, b, s, r in zip(A, B, stf, rn)]
+
+    def batch(vectorize):
+        return lambda: cj.sweep("tension", packing, A=A, B=B, stf=stf, rn=rn, progress=False, vectorize=vectorize)
+
+    timings, worst = {}, {}
+    for name, fn in (("loop", loop), ("sweep", batch(False)), ("sweep_vmapped", batch(True))):
+        t0 = time.perf_counter()
+        out = fn()
+        first = time.perf_counter() - t0
+        times = []
+        for _ in range(args.repeat):
+            t0 = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - t0)
+        timings[name] = dict(first_s=first, median_s=statistics.median(times), times_s=times)
+        if name == "loop":
+            reference = out
+        else:
+            worst[name] = max(abs(out[q][k] / getattr(reference[k], q) - 1) for k in range(len(A))
+                              for q in ("modulus", "max_stress", "strain_at_failure"))
+    result = dict(size=args.size, runs=len(A), particles=int(packing.positions.shape[0]), **timings,
+                  speedup_per_run={n: timings["loop"]["median_s"] / timings[n]["median_s"]
+                                   for n in ("sweep", "sweep_vmapped")},
+                  largest_relative_difference=worst)
+    print(json.dumps(result, indent=1))
+    Path(args.out).mkdir(parents=True, exist_ok=True)
+    (Path(args.out) / "sweep_throughput.json").write_text(json.dumps(result, indent=1))
+
+
+if __name__ == "__main__":
+    main()

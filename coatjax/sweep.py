@@ -1,0 +1,277 @@
+"""Batched sweeps: one virtual test over many parameter sets, vmapped as one computation.
+
+``sweep("tension", packing, A=[...], B=[...], stf=[...], rn=[...])`` builds one scene per row
+exactly as ``cj.tension`` would (the same checks, bonds and boundary conditions), pads the rows'
+bond and contact arrays to one capacity so that rows of different ``rn`` share their shapes
+(``scene.build_scene``), stacks them, and runs the quasi-static loading loop of all rows at once
+(``quasistatic.load`` under ``jax.vmap``): one compiled program, one call per chunk of
+equilibria. Rows whose scenes differ in structure (another packing size or dimension) form
+separate batches.
+
+Measured on this project's 2-core CPU (``benchmarks/sweep_throughput.py``, 64 tension runs of a
+2D 60 x 12 packing): the vmapped batch is about 18 times *slower* per run than running the rows
+one after another. A batched Hessian-vector product costs a third of a single one per row, but
+the loading loop is adaptive at every level (cut-back steps, cascades, Newton steps, CG
+iterations) and a vmapped ``while_loop`` runs every level as long as its slowest row needs. So
+``vectorize=False`` (the default) runs the rows one after another through the same compiled
+program (one compilation for the whole sweep, thanks to the shared capacity), and
+``vectorize=True`` runs them vmapped, for accelerators or for scenes where rows stay in step. Each row's figures equal those of ``cj.tension``/``cj.bending`` with the same
+inputs (to round-off of the batched arithmetic, tested to 1e-6).
+
+With ``executor=`` (a ``dask.distributed.Client`` or any ``concurrent.futures`` executor) the
+rows are split into chunks and each chunk is swept on a worker, vmapped there.
+"""
+from __future__ import annotations
+
+import csv
+import dataclasses
+import inspect
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from coatjax import _validate
+from coatjax.binder import Binder
+from coatjax.loading import prepare
+from coatjax.solvers import quasistatic
+from coatjax.summary import FIGURES
+
+TESTS = ("tension", "bending")
+VARIED = ("A", "B", "stf", "rn", "rb", "pvc")
+
+
+@dataclasses.dataclass(frozen=True)
+class Table:
+    """The results of a sweep, one row per run; ``table["modulus"]`` is a column (NumPy array).
+
+    Columns: the inputs (``packing``: index into the sweep's packings, ``A``, ``B``, ``stf``,
+    ``rn``, ``rb``, ``pvc``: NaN where not set), then ``modulus`` (MPa), ``max_stress`` (MPa),
+    ``strain_at_failure`` (fraction), ``failed`` and ``bonds``. ``results`` holds each row's full
+    ``TestResult`` (curves included); ``seconds`` the sweep's wall time.
+    """
+
+    columns: dict
+    results: list
+    seconds: float
+
+    def __getitem__(self, name):
+        if name not in self.columns:
+            raise KeyError(f"no column {name!r}; columns: {list(self.columns)}")
+        return self.columns[name]
+
+    def __len__(self):
+        return len(self.results)
+
+    @property
+    def names(self) -> list:
+        return list(self.columns)
+
+    def to_csv(self, path) -> Path:
+        """Write one row per run (``names`` as the header)."""
+        path = Path(path)
+        with open(path, "w", newline="") as fh:
+            writer = csv.writer(fh)
+            writer.writerow(self.names)
+            for k in range(len(self)):
+                writer.writerow([_cell(self.columns[n][k]) for n in self.names])
+        return path
+
+    def plot(self, x, y="modulus", ax=None, by=None):
+        """``y`` against ``x`` (column names), one line per value of ``by`` if given."""
+        import matplotlib.pyplot as plt
+
+        if ax is None:
+            _, ax = plt.subplots(figsize=(5.0, 3.6))
+        groups = [(None, np.ones(len(self), bool))] if by is None else [
+            (v, self[by] == v) for v in np.unique(self[by])]
+        for value, rows in groups:
+            order = np.argsort(self[x][rows])
+            ax.plot(self[x][rows][order], self[y][rows][order], "o-", label=None if by is None else f"{by}={value:g}")
+        ax.set(xlabel=x, ylabel=y)
+        if by is not None:
+            ax.legend(fontsize=8)
+        return ax
+
+
+def _cell(value):
+    return repr(float(value)) if isinstance(value, (float, np.floating)) else value
+
+
+def _test_defaults(test):
+    import coatjax as cj
+
+    fn = getattr(cj, test)
+    return {k: p.default for k, p in inspect.signature(fn).parameters.items()
+            if p.default is not inspect.Parameter.empty and k not in ("rn", "rb", "progress", "smooth", "solver")}
+
+
+def _setup(test, options):
+    """``(make_setup, extra_options)`` of a test, as ``cj.tension``/``cj.bending`` build them."""
+    from coatjax.bending import bending_setup
+    from coatjax.tension import tension_setup
+
+    if test == "tension":
+        grip = options.pop("grip")
+        return (lambda x, r, box: tension_setup(x, r, box, grip)), dict(grip=float(grip))
+    support, zone = options.pop("support"), options.pop("zone")
+    return (lambda x, r, box: bending_setup(x, r, box, support, zone)), dict(support=float(support), zone=float(zone))
+
+
+def _rows(packing, params):
+    """Broadcast the varied inputs (scalars or equal-length sequences) to a list of rows."""
+    packings = list(packing) if isinstance(packing, (list, tuple)) else [packing]
+    arrays = {k: np.atleast_1d(np.asarray(v, dtype=float)) for k, v in params.items() if v is not None}
+    lengths = {k: a.size for k, a in arrays.items() if a.size != 1}
+    if len(packings) != 1:
+        lengths["packing"] = len(packings)
+    if len(set(lengths.values())) > 1:
+        raise ValueError(f"sweep inputs must be scalars or sequences of one length; got lengths {lengths}")
+    n = next(iter(lengths.values()), 1)
+    for k, a in arrays.items():
+        if a.ndim != 1:
+            raise ValueError(f"sweep input {k} must be a scalar or a 1-D sequence, got shape {a.shape}")
+    index = np.arange(n) if len(packings) > 1 else np.zeros(n, int)
+    rows = [dict(packing=int(index[k]), **{p: float(arrays[p][0 if arrays[p].size == 1 else k]) if p in arrays
+                                           else float("nan") for p in VARIED}) for k in range(n)]
+    return packings, rows
+
+
+def sweep(test, packing, *, A, B, stf, rn=1.0, rb=1.0, pvc=None, progress=True, vectorize=False, executor=None,
+          chunks=None, **options) -> Table:
+    """Run one virtual test over a batch of parameter sets.
+
+    Args:
+      test: ``"tension"`` or ``"bending"``.
+      packing: a ``Packing``, or a list of them (one per row, e.g. several seeds).
+      A, B, stf: binder parameters (MPa, -, fraction): scalars or equal-length sequences.
+      rn, rb: bond criterion and bridge radius (mean radii), scalars or sequences.
+      pvc: PVC per row (``cj.with_pvc`` of the row's packing), or None to use the packing as is.
+      progress: a progress bar over the batch (equilibria done, runs finished).
+      vectorize: run each batch vmapped (one computation) instead of row after row through the
+        same compiled program; see the module docstring for which is faster where.
+      executor: None to run here; else a ``dask.distributed.Client`` or a
+        ``concurrent.futures`` executor, to which ``chunks`` chunks of rows (default: one per
+        worker or 2) are submitted, each swept there.
+      options: every keyword option of ``cj.tension``/``cj.bending`` (``grip``, ``support``,
+        ``zone``, ``C``, ``contact``, ``compression``, ``strain``, ``solver_options``,
+        ``max_strain``, ``failure_drop``), the same for every row. The quasi-static solver only.
+
+    Returns:
+      A ``Table``, one row per parameter set, in input order.
+    """
+    _validate.choice("test", test, TESTS)
+    for bad in ("smooth", "solver"):
+        if bad in options:
+            raise ValueError(f"sweep runs the hard model with the quasi-static solver; {bad}= is not an option "
+                             "(call cj.tension/cj.bending for the smooth model or the dynamics solver)")
+    unknown = set(options) - set(_test_defaults(test))
+    if unknown:
+        raise ValueError(f"unknown {test} options {sorted(unknown)}; allowed: {sorted(_test_defaults(test))}")
+    packings, rows = _rows(packing, dict(A=A, B=B, stf=stf, rn=rn, rb=rb, pvc=pvc))
+    if executor is not None:
+        return _distributed(test, packings, rows, options, executor, chunks, vectorize)
+    return _sweep_rows(test, packings, rows, options, progress, vectorize)
+
+
+def _sweep_rows(test, packings, rows, options, progress=False, vectorize=False) -> Table:
+    from coatjax.packing import with_pvc
+
+    t_start = time.perf_counter()
+    kw = dict(_test_defaults(test), **options)
+    make_setup, extra = _setup(test, kw)
+    solver_options = kw.pop("solver_options") or quasistatic.QuasiStatic()
+
+    def job(row, capacity=None):
+        p = packings[row["packing"]]
+        if not np.isnan(row["pvc"]):
+            p = with_pvc(p, row["pvc"])
+        return prepare(test, make_setup, p, Binder(row["A"], row["B"], row["stf"]), rn=row["rn"], rb=row["rb"],
+                       solver="quasistatic", solver_options=solver_options, extra_options=extra, capacity=capacity,
+                       **kw)
+
+    jobs = [job(r) for r in rows]
+    # One batch per scene structure (packing size, dimension); inside it, one bond capacity.
+    groups = {}
+    for k, j in enumerate(jobs):
+        groups.setdefault((j.scene.structure, j.scene.x0.shape), []).append(k)
+    results = [None] * len(rows)
+    for members in groups.values():
+        capacity = max(jobs[k].scene.bond_i.shape[0] for k in members)
+        for k in members:
+            if jobs[k].scene.bond_i.shape[0] != capacity:
+                jobs[k] = job(rows[k], capacity)
+        n_contact = max(jobs[k].scene.contact_i.shape[0] for k in members)
+        scenes = [_pad_contacts(jobs[k].scene, n_contact) for k in members]
+        jobs_g = [dataclasses.replace(jobs[k], scene=s) for k, s in zip(members, scenes)]
+        for k, r in zip(members, _run_batch(jobs_g, solver_options, progress, t_start, vectorize)):
+            results[k] = r
+    columns = {"packing": np.array([r["packing"] for r in rows])}
+    columns.update({p: np.array([r[p] for r in rows]) for p in VARIED})
+    columns.update({q: np.array([getattr(res, q) for res in results]) for q in FIGURES})
+    columns["failed"] = np.array([bool(res.failed) for res in results])
+    columns["bonds"] = np.array([res.info["bonds"] for res in results])
+    return Table(columns=columns, results=results, seconds=time.perf_counter() - t_start)
+
+
+def _pad_contacts(scene, length):
+    """The scene with its contact candidate list padded (masked self-pairs) to ``length``."""
+    extra = length - scene.contact_i.shape[0]
+    if extra == 0:
+        return scene
+    pad = lambda a, fill: jnp.concatenate([a, jnp.full(extra, fill, a.dtype)])
+    return dataclasses.replace(scene, contact_i=pad(scene.contact_i, 0), contact_j=pad(scene.contact_j, 0),
+                               contact_mask=pad(scene.contact_mask, 0.0))
+
+
+def _run_batch(jobs, options, progress, t_start, vectorize):
+    """Initial tangents one by one (host), then the loading loops of all jobs: vmapped, or one
+    after another through the same compiled program."""
+    prepared = [quasistatic.prepare(j.scene, options, j.u_max) for j in jobs]
+    axis = quasistatic.load_axis(jobs[0].scene)
+    failure_drop = jobs[0].failure_drop
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=len(jobs), desc=f"sweep {jobs[0].label}", unit="run", disable=not progress, leave=False)
+    if vectorize:
+        lanes = jax.tree.map(lambda *a: jnp.stack(a), *[p[0] for p in prepared])
+
+        def update(state):
+            running = np.asarray(jax.vmap(quasistatic._running, in_axes=(0, 0, None))(state, lanes, options))
+            bar.n = int(np.sum(~running))
+            bar.set_postfix(equilibria=int(np.sum(np.asarray(state.iterations))))
+            bar.refresh()
+
+        batch = quasistatic.load(lanes, options, failure_drop, axis, progress=update)
+        states = [jax.tree.map(lambda a: a[k], batch) for k in range(len(jobs))]
+    else:
+        states = []
+        for lane, _, _ in prepared:
+            states.append(quasistatic.load(lane, options, failure_drop, axis))
+            bar.update(1)
+    bar.close()
+    out = []
+    for k, (job, (lane, tangent, t_tangent), state) in enumerate(zip(jobs, prepared, states)):
+        path = quasistatic.path_of(state, lane, tangent, options,
+                                   u_max_chosen=job.u_max is not None, label=f"sweep row {k}", t_start=t_start,
+                                   t_tangent=t_tangent)
+        out.append(job.finish(path, t_start))
+    return out
+
+
+def _distributed(test, packings, rows, options, executor, chunks, vectorize) -> Table:
+    """Chunks of rows swept on the executor's workers, results joined in input order."""
+    t_start = time.perf_counter()
+    if chunks is None:
+        try:
+            chunks = max(len(executor.scheduler_info()["workers"]), 1)  # dask.distributed.Client
+        except AttributeError:
+            chunks = 2
+    parts = [list(c) for c in np.array_split(np.arange(len(rows)), min(chunks, len(rows))) if len(c)]
+    futures = [executor.submit(_sweep_rows, test, packings, [rows[k] for k in part], options, False, vectorize)
+               for part in parts]
+    tables = [f.result() for f in futures]
+    columns = {n: np.concatenate([t[n] for t in tables]) for n in tables[0].names}
+    return Table(columns=columns, results=[r for t in tables for r in t.results], seconds=time.perf_counter() - t_start)
