@@ -1,4 +1,4 @@
-"""Command line: ``coatjax tension|bending|pack|paper|bench|example``.
+"""Command line: ``coatjax tension|bending|pack|paper|sweep|bench|example``.
 
 Examples::
 
@@ -8,6 +8,7 @@ Examples::
     coatjax pack --dim 3 --size 100x10x10 --seed 0 --out runs/pack
     coatjax paper --out runs/paper --seeds 0 1 2
     coatjax bench --out runs/bench
+    coatjax sweep examples/sweep.toml --out runs/sweep
 
 Units: stresses in MPa, strains as fractions, lengths (sizes, grips, zones) in particle radii.
 Bad input ends the command with ``coatjax: error: ...`` on stderr and exit status 2.
@@ -20,6 +21,8 @@ import math
 import sys
 import time
 from pathlib import Path
+
+import numpy as np
 
 PROG = "coatjax"
 EXAMPLE_BINDER = "zhu-77"
@@ -151,6 +154,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="keep the runs already in DIR/results.csv and do the rest")
     p.set_defaults(func=_cmd_paper)
 
+    p = sub.add_parser("sweep", help="one test over a batch of parameter sets, from a TOML file",
+                       description="Runs the test of CONFIG.toml over its parameter sets (cj.sweep) and writes "
+                       "sweep.csv, sweep.png and sweep.json. See coatjax.cli.sweep_config for the file's format.")
+    p.add_argument("config", type=Path, metavar="CONFIG.toml")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
+    p.set_defaults(func=_cmd_sweep)
+
     p = sub.add_parser("bench", help="error against run time of every accuracy knob (the Pareto front)",
                        description="For tension and bending in 2D and 3D: each solver knob (quasi-static step and "
                        "tolerance, dynamics rate, sample size) against a tightly converged reference. Writes "
@@ -265,6 +275,110 @@ def _cmd_paper(args):
     seeds = tuple(dict.fromkeys(args.seeds))
     paper.reproduce(args.out, seeds=seeds, quick=args.quick, binders=args.binders, dims=tuple(args.dims),
                     resume=args.resume)
+    return 0
+
+
+def sweep_config(path) -> dict:
+    """Read a sweep's TOML file into ``cj.sweep`` arguments.
+
+    The file (all lengths in radii)::
+
+        test = "tension"              # or "bending"
+        dim = 2
+        size = [60, 12]
+        pvc = 0.63                    # of the packings (default 0.63)
+        seeds = [0]                   # one packing per seed; several seeds multiply the rows
+        [params]                      # scalars or equal-length lists: A, B, stf, rn, rb, pvc
+        rn = 1.0
+        [grid]                        # lists whose every combination is a row (with the seeds)
+        binder = ["zhu-38", "zhu-77"] # Table 1 binders (sets A, B, stf), or A/B/stf themselves
+        rn = [0.8, 1.0, 1.2]
+        [options]                     # keyword options of cj.tension/cj.bending
+        grip = 5.0
+
+    Returns ``dict(test, packing_spec, rows)`` with one dict of inputs per row.
+    """
+    import itertools
+    import tomllib
+
+    from coatjax.binder import parse_binder
+
+    try:
+        cfg = tomllib.loads(Path(path).read_text())
+    except (OSError, tomllib.TOMLDecodeError) as err:
+        raise ValueError(f"cannot read sweep config {path}: {err}") from None
+    unknown = set(cfg) - {"test", "dim", "size", "pvc", "seeds", "params", "grid", "options"}
+    if unknown:
+        raise ValueError(f"{path}: unknown keys {sorted(unknown)}")
+    for key in ("test", "dim", "size"):
+        if key not in cfg:
+            raise ValueError(f"{path}: missing {key!r}")
+    grid = dict(cfg.get("grid", {}))
+    seeds = [int(s) for s in cfg.get("seeds", [0])]
+    names = list(grid)
+    rows = []
+    for seed in seeds:
+        for combo in itertools.product(*(grid[n] for n in names)) if names else [()]:
+            row = dict(seed=seed, **dict(zip(names, combo)))
+            if "binder" in row:
+                b = parse_binder(row.pop("binder"))
+                row.update(A=b.A, B=b.B, stf=b.stf)
+            rows.append(row)
+    params = dict(cfg.get("params", {}))
+    if "binder" in params:
+        b = parse_binder(params.pop("binder"))
+        params.update(A=b.A, B=b.B, stf=b.stf)
+    for k, v in params.items():
+        if isinstance(v, list):
+            if len(v) != len(rows):
+                raise ValueError(f"{path}: params.{k} has {len(v)} values for {len(rows)} rows (the grid times the seeds)")
+            for row, value in zip(rows, v):
+                row[k] = value
+        else:
+            for row in rows:
+                row[k] = v
+    missing = [k for k in ("A", "B", "stf") if any(k not in r for r in rows)]
+    if missing:
+        raise ValueError(f"{path}: every row needs {missing}: give them (or a binder) in [params] or [grid]")
+    return dict(test=cfg["test"], dim=int(cfg["dim"]), size=tuple(float(v) for v in cfg["size"]),
+                pvc=float(cfg.get("pvc", DEFAULT_PVC)), seeds=seeds, rows=rows, options=dict(cfg.get("options", {})))
+
+
+def _cmd_sweep(args):
+    import coatjax as cj
+    from coatjax.io import write_json
+
+    t0 = time.perf_counter()
+    cfg = sweep_config(args.config)
+    packings = {s: cj.pack(cfg["dim"], cfg["size"], pvc=cfg["pvc"], seed=s) for s in cfg["seeds"]}
+    rows = cfg["rows"]
+    column = lambda k, default=None: [r.get(k, default) for r in rows]
+    table = cj.sweep(cfg["test"], [packings[r["seed"]] for r in rows], A=column("A"), B=column("B"),
+                     stf=column("stf"), rn=column("rn", 1.0), rb=column("rb", 1.0),
+                     pvc=None if all(r.get("pvc") is None for r in rows) else column("pvc", cfg["pvc"]),
+                     progress=True, **cfg["options"])
+    table.columns["seed"] = np.array(column("seed"))  # which packing, by its seed
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    table.to_csv(out / "sweep.csv")
+    varied = [k for k in ("rn", "A", "B", "stf", "rb", "pvc") if len(set(np.asarray(table[k]).tolist())) > 1]
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.6))
+    x = varied[0] if varied else "A"
+    by = varied[1] if len(varied) > 1 else None
+    for ax, q in zip(axes, ("modulus", "max_stress", "strain_at_failure")):
+        table.plot(x, q, ax=ax, by=by)
+    fig.tight_layout()
+    fig.savefig(out / "sweep.png", dpi=110)
+    plt.close(fig)
+    write_json(dict(config=str(args.config), test=cfg["test"], runs=len(table), seconds=time.perf_counter() - t0,
+                    sweep_seconds=table.seconds), out / "sweep.json")
+    print(f"sweep: {len(table)} runs in {time.perf_counter() - t0:.1f} s; wrote {out / 'sweep.csv'}, "
+          f"{out / 'sweep.png'}, {out / 'sweep.json'}")
     return 0
 
 

@@ -186,3 +186,23 @@ def test_tension_with_the_smooth_model(tmp_path, capsys):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["options"]["smooth"] == 0.1 and summary["modulus"] > 0 and summary["max_stress"] > 0
     assert (out / "curve.png").stat().st_size > 0
+
+
+def test_sweep_command_runs_a_toml_grid(tmp_path):
+    config = tmp_path / "sweep.toml"
+    config.write_text('test = "tension"\ndim = 2\nsize = [24, 8]\n[grid]\nbinder = ["zhu-58", "najafi-80"]\n'
+                      'rn = [0.9, 1.1]\n[options]\ngrip = 4.0\n')
+    out = tmp_path / "sweep"
+    assert cli.main(["sweep", str(config), "--out", str(out)]) == 0
+    with open(out / "sweep.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert [(float(r["A"]), float(r["rn"])) for r in rows] == [(15.5, 0.9), (15.5, 1.1), (4.9, 0.9), (4.9, 1.1)]
+    assert all(float(r["modulus"]) > 0 and r["seed"] == "0" for r in rows)
+    assert (out / "sweep.png").read_bytes().startswith(PNG_MAGIC)
+    assert json.loads((out / "sweep.json").read_text())["runs"] == 4
+    # A params list must match the rows; errors name the key.
+    config.write_text('test = "tension"\ndim = 2\nsize = [24, 8]\n[grid]\nrn = [0.9, 1.1]\n[params]\nA = [1, 2, 3]\n')
+    with pytest.raises(SystemExit):
+        cli.main(["sweep", str(config), "--out", str(out)])
+    with pytest.raises(ValueError, match="params.A has 3 values for 2 rows"):
+        cli.sweep_config(config)
