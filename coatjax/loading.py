@@ -256,7 +256,13 @@ def _check_overlaps(scene, path, contact, u_failed):
         # At failure, not at the end: past failure, fragments fly apart and what overlaps no longer
         # changes a result.
         x = path.x if path.x_failure is None else path.x_failure
-        i, j = _overlapping_pairs(x, np.asarray(scene.radii))
+        # A loose fragment past failure can drift without bound (no bond holds it); keep it out of
+        # the k-d tree, whose squared distances would overflow, and say so.
+        finite = np.all(np.abs(x) < 1e100, axis=1)
+        if not finite.all():
+            warnings.warn(f"{int((~finite).sum())} particles ended at diverged positions (loose fragments after "
+                          "failure); the figures come from the curve before", RuntimeWarning, stacklevel=3)
+        i, j = _overlapping_pairs(x, np.asarray(scene.radii), finite)
         known = set(zip(np.asarray(scene.contact_i).tolist(), np.asarray(scene.contact_j).tolist()))
         if any(pair not in known for pair in zip(i.tolist(), j.tolist())):
             warnings.warn("surfaces overlap that were not contact candidates at set-up: particles moved "
@@ -268,15 +274,17 @@ def _check_overlaps(scene, path, contact, u_failed):
                       "without contact repulsion: pass contact=True", RuntimeWarning, stacklevel=3)
 
 
-def _overlapping_pairs(x, radii):
-    """``(i, j)``, ``i < j``, of the pairs whose surfaces overlap at ``x`` (NumPy).
+def _overlapping_pairs(x, radii, keep=None):
+    """``(i, j)``, ``i < j``, of the pairs whose surfaces overlap at ``x`` (NumPy), among the
+    particles where ``keep`` is true (default all).
 
     A k-d tree on the host, not ``bonds.pairs_within_gap``: a jax-md cell list sized to the final,
     deformed sample would compile anew for nearly every run (its shapes follow the positions).
     """
     from scipy.spatial import cKDTree  # a dependency of jax
 
-    pairs = cKDTree(x).query_pairs(2.0 * float(radii.max()), output_type="ndarray")
-    i, j = pairs.min(axis=1), pairs.max(axis=1)
+    index = np.arange(x.shape[0]) if keep is None else np.flatnonzero(keep)
+    pairs = cKDTree(x[index]).query_pairs(2.0 * float(radii.max()), output_type="ndarray")
+    i, j = index[pairs.min(axis=1)], index[pairs.max(axis=1)]
     overlap = np.linalg.norm(x[j] - x[i], axis=1) < radii[i] + radii[j]
     return i[overlap], j[overlap]

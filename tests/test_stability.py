@@ -36,3 +36,13 @@ def test_pvc_range(pvc):
 
 def test_huge_C_with_literal_law(small_2d):
     _check(cj.tension(small_2d, STIFFEST, C=1e6, compression="literal"))
+
+
+def test_overlap_check_skips_particles_at_non_finite_positions():
+    from coatjax.loading import _overlapping_pairs
+
+    x = np.array([[0.0, 0.0, 0.0], [1.5, 0.0, 0.0], [np.inf, 0.0, 0.0], [1e300, 1e300, 0.0], [5.0, 0.0, 0.0]])
+    radii = np.ones(5)
+    keep = np.all(np.abs(x) < 1e100, axis=1)  # as the overlap check keeps them
+    i, j = _overlapping_pairs(x, radii, keep)
+    assert list(zip(i.tolist(), j.tolist())) == [(0, 1)]
