@@ -106,6 +106,7 @@ def _with_capacity(monkeypatch, factor):
     built = []
 
     def padded(*args, **kwargs):
+        kwargs.pop("capacity", None)
         m = build(*args, **kwargs).n_bonds
         built.append(build(*args, capacity=factor * m, **kwargs))
         return built[-1]
