@@ -91,6 +91,14 @@ def pareto(seconds, errors) -> np.ndarray:
     return ~np.any(better & strictly, axis=1)
 
 
+def mark_front(rows, dim, test):
+    """Set ``on_front`` for the scene's rows. The size knob's points are measured against another
+    reference (the longer sample), so they stay off the front of the solver knobs."""
+    scene = [r for r in rows if r["dim"] == dim and r["test"] == test and r["knob"] != "size"]
+    for r, front in zip(scene, pareto([r["seconds"] for r in scene], [r["error"] for r in scene])):
+        r["on_front"] = bool(front)
+
+
 def relative_errors(result, reference) -> dict:
     return {q: abs(getattr(result, q) / getattr(reference, q) - 1.0) for q in FIGURES}
 
@@ -160,9 +168,8 @@ def run(out, quick=False, repeats=3, dims=(2, 3), tests=("tension", "bending"), 
                 row = rows[-1]
                 say(f"{dim}D {test:<7} {variant.knob}={variant.value:g}: {seconds:.3g} s, error {row['error']:.2e}",
                     flush=True)
+            mark_front(rows, dim, test)
             scene = [r for r in rows if r["dim"] == dim and r["test"] == test]
-            for r, front in zip(scene, pareto([r["seconds"] for r in scene], [r["error"] for r in scene])):
-                r["on_front"] = bool(front)
             default = next(r for r in scene if r["default"])
             say(f"{dim}D {test}: default error {default['error']:.2e} in {default['seconds']:.3g} s; "
                 f"{'on' if default['on_front'] else 'not on'} the Pareto front", flush=True)
