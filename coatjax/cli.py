@@ -164,7 +164,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("bench", help="error against run time of every accuracy knob (the Pareto front)",
                        description="For tension and bending in 2D and 3D: each solver knob (quasi-static step and "
                        "tolerance, dynamics rate, sample size) against a tightly converged reference. Writes "
-                       "bench.csv and bench.png. About an hour at full size; --quick for a smoke run.")
+                       "bench.csv and bench.png. About 1.5 hours at full size on 2 cores; --quick for a smoke run.")
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
     p.add_argument("--quick", action="store_true", help="small samples and fewer knob values (smoke test)")
     p.add_argument("--repeats", type=int, default=3, help="timed runs per point, median reported (default 3)")
