@@ -185,33 +185,19 @@ class Constraints:
         return x
 
     def equilibrate(self, scene, x, alive, u):
-        """``(x, eps, load, counter, grad)`` at equilibrium, supports' active set resolved."""
-        counters, x0, support = self.counters, self.x0, self.support
-        for _ in range(50):
-            x, g, eps, min_gap, info = _equilibrium(jnp.asarray(x), jnp.asarray(self.free_mask()), jnp.asarray(alive),
-                                                    scene, self.force_tol, self.options.cg_rtol)
-            x, g, eps = np.array(x), np.asarray(g), np.asarray(eps)
-            if float(min_gap) < 0 and counters.get("first_overlap_u") is None:
-                counters["first_overlap_u"] = u
-            counters["minimisations"] += 1
-            counters["newton_steps"] += int(info.newton_steps)
-            counters["cg_steps"] += int(info.cg_steps)
-            counters["unconverged"] += int(not bool(info.converged))
-            counters["max_residual"] = max(counters["max_residual"], float(info.residual))
-            if not support.any():
-                break
-            release = self.held & (g[:, 1] > self.force_tol)
-            rehold = support & ~self.held & (x[:, 1] > x0[:, 1] + 1e-12)
-            if not (release.any() or rehold.any()):
-                break
-            self.held = (self.held & ~release) | rehold
-            x = self.place(x, u)
-        axis, drive = self.axis, self.drive
-        constrained = self.prescribed[:, axis] | (self.held if axis == 1 else np.zeros_like(self.held))
-        load = float(np.sum(g * drive))
-        counter = float(np.sum(np.where(constrained & (drive[:, axis] == 0), g[:, axis], 0.0)))
-        return x, eps, load, counter, g
-
+        """``(x, eps, load, counter)`` at equilibrium, supports' active set resolved (the loading
+        loop's own ``_equilibrate``, one jitted call), with the solver counters updated."""
+        x, eps, load, counter, held, counts, residual, overlap = _equilibrate_jit(
+            jnp.asarray(x), jnp.asarray(alive), u, jnp.asarray(self.held), scene, self.force_tol, self.options,
+            self.axis)
+        self.held = np.array(held)
+        c = self.counters
+        if bool(overlap) and c.get("first_overlap_u") is None:
+            c["first_overlap_u"] = u
+        for key, value in zip(("minimisations", "newton_steps", "cg_steps", "unconverged"), np.asarray(counts)[:4]):
+            c[key] += int(value)
+        c["max_residual"] = max(c["max_residual"], float(residual))
+        return np.array(x), np.asarray(eps), float(load), float(counter)
 
 class Lane(NamedTuple):
     """What one loading run needs besides its scene and the static options (a PyTree: a batch of
@@ -272,18 +258,17 @@ def _free(held, scene):
     return free.at[:, 1].set(jnp.where(held, 0.0, free[:, 1]))
 
 
-def _equilibrate(x, alive, u, held, lane, options, axis):
+def _equilibrate(x, alive, u, held, scene, force_tol, options, axis):
     """Equilibrium of the free particles at load ``u``, the supports' active set resolved
     (a support lets go where it would have to pull, and holds again a particle that rose above
     its start). Returns ``(x, eps, load, counter, held, counts, max_residual, overlapped)``."""
-    scene = lane.scene
     zero = jnp.zeros((), scene.x0.dtype)
 
     def body(c):
         k, x, g, eps, held, _, counts, residual, overlap = c
-        x, g, eps, min_gap, info = _equilibrium(x, _free(held, scene), alive, scene, lane.force_tol, options.cg_rtol)
+        x, g, eps, min_gap, info = _equilibrium(x, _free(held, scene), alive, scene, force_tol, options.cg_rtol)
         counts = counts + jnp.stack([1, info.newton_steps, info.cg_steps, 1 - info.converged.astype(int), 0])
-        release = held & (g[:, 1] > lane.force_tol)
+        release = held & (g[:, 1] > force_tol)
         rehold = scene.support & ~held & (x[:, 1] > scene.x0[:, 1] + 1e-12)
         change = jnp.any(release | rehold)
         new_held = (held & ~release) | rehold
@@ -298,6 +283,9 @@ def _equilibrate(x, alive, u, held, lane, options, axis):
     constrained = scene.prescribed[:, axis] | (held if axis == 1 else jnp.zeros_like(held))
     counter = jnp.sum(jnp.where(constrained & (scene.drive[:, axis] == 0), g[:, axis], 0.0))
     return x, eps, load, counter, held, counts, residual, overlap
+
+
+_equilibrate_jit = jax.jit(_equilibrate, static_argnames=("options", "axis"))
 
 
 def _most_strained(eps, alive, stf, tolerance):
@@ -324,8 +312,8 @@ def _iterate(c: _Loop, lane: Lane, options: QuasiStatic, failure_drop, axis) -> 
     du = jnp.where(trial & (c.refinements == 0), jnp.minimum(c.du, lane.u_max - c.u), c.du)
     u_try = jnp.where(trial, c.u + du, c.u_try)
     x_start = jnp.where(trial, _place(c.x + du * c.velocity, u_try, c.held, scene), c.x_new)
-    x_eq, eps, load, counter, held, counts, residual, overlap = _equilibrate(x_start, c.alive, u_try, c.held, lane,
-                                                                             options, axis)
+    x_eq, eps, load, counter, held, counts, residual, overlap = _equilibrate(x_start, c.alive, u_try, c.held, scene,
+                                                                             lane.force_tol, options, axis)
     # A trial that overshoots a bond's stf is cut back: a secant on each overshooting bond's
     # strain says where it would have crossed.
     over = (c.alive > 0) & (eps > stf * (1 + tol))
