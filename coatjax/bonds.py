@@ -137,6 +137,20 @@ def contact_energy(h, C, r_mean):
     return 0.5 * C * overlap**2 / r_mean
 
 
+def pair_columns(x, i, j):
+    """``x[j] - x[i]`` as a list of its ``dim`` columns: XLA's CPU gather of one column is about
+    four times faster than that of rows of 2-3 (measured on 8 800 pairs: 79 against 320 us
+    for the distances), so pair kernels gather and compute column by column."""
+    return [x[:, c][j] - x[:, c][i] for c in range(x.shape[1])]
+
+
+def pair_distance(x, i, j):
+    """``|x[j] - x[i]|`` of pairs, with a finite gradient at 0 (``safe_norm``)."""
+    sq = sum(w * w for w in pair_columns(x, i, j))
+    positive = sq > 0
+    return jnp.where(positive, jnp.sqrt(jnp.where(positive, sq, 1.0)), 0.0)
+
+
 def safe_norm(dx):
     """``|dx|`` along the last axis with a finite gradient at 0 (the double-where trick)."""
     sq = jnp.sum(dx**2, axis=-1)

@@ -69,7 +69,8 @@ class Scene:
       bond_mask: (M,) 1.0 for a real bond, 0.0 for a padded slot.
       contact_i, contact_j: (K,) candidate pairs for overlap repulsion (empty without contact);
         the bond slots come first (``contact_i[:M] == bond_i``, padding included), so a solver
-        can hold one Hessian block per pair. contact_mask: (K,) as ``bond_mask``.
+        can hold one Hessian block per pair. contact_mask: (K,) as ``bond_mask``. contact_reach:
+        (K,) ``r_i + r_j`` of each candidate (kept, not gathered: XLA's CPU gathers are slow).
       prescribed: (N, dim) bool, displacement components set by the test (grips, pull-up zone).
       drive: (N, dim) displacement of each prescribed component per unit load displacement ``u``.
       support: (N,) bool, particles that a one-sided support keeps from moving up (+y).
@@ -91,6 +92,7 @@ class Scene:
     contact_i: jax.Array
     contact_j: jax.Array
     contact_mask: jax.Array
+    contact_reach: jax.Array
     prescribed: jax.Array
     drive: jax.Array
     support: jax.Array
@@ -227,7 +229,8 @@ def build_scene(packing, binder, *, rn, rb, C, prescribed, drive, support, struc
     f = jnp.asarray
     return Scene(
         x0=f(x0), radii=f(radii), bond_i=f(bi), bond_j=f(bj), h0=f(h0), d0=f(d0), bond_mask=f(bond_mask),
-        contact_i=f(ci), contact_j=f(cj), contact_mask=f(contact_mask), prescribed=f(prescribed), drive=f(drive),
+        contact_i=f(ci), contact_j=f(cj), contact_mask=f(contact_mask), contact_reach=f(radii[ci] + radii[cj]),
+        prescribed=f(prescribed), drive=f(drive),
         support=f(support),
         aggregate=f(aggregate), A=f(binder.A, dtype=float), B=f(binder.B, dtype=float), stf=f(binder.stf, dtype=float),
         area=math.pi * (rb * r_mean) ** 2 * jnp.ones((), dtype=float), C=f(C, dtype=float),
@@ -236,16 +239,15 @@ def build_scene(packing, binder, *, rn, rb, C, prescribed, drive, support, struc
     )
 
 
-def pair_geometry(x, scene: Scene, i, j):
-    """Centre distance ``d`` and surface gap ``h`` of pairs ``(i, j)`` at positions ``x``."""
-    d = bonds_lib.safe_norm(x[j] - x[i])
-    return d, d - scene.radii[i] - scene.radii[j]
+def bond_gap(d, scene: Scene):
+    """Surface gap of every bond slot at centre distance ``d``: ``h = d - (d0 - h0)``."""
+    return d - (scene.d0 - scene.h0)
 
 
 def strains(x, scene: Scene):
     """(M,) local strain of every bond at positions ``x`` (0 in padded slots)."""
-    d, h = pair_geometry(x, scene, scene.bond_i, scene.bond_j)
-    return scene.bond_mask * bonds_lib.bond_strain(d, h, scene.h0, scene.d0, scene.structure.strain)
+    d = bonds_lib.pair_distance(x, scene.bond_i, scene.bond_j)
+    return scene.bond_mask * bonds_lib.bond_strain(d, bond_gap(d, scene), scene.h0, scene.d0, scene.structure.strain)
 
 
 def bond_pair_energy(d, alive, scene: Scene):
@@ -254,8 +256,7 @@ def bond_pair_energy(d, alive, scene: Scene):
     ``alive`` (M,) weights each bond (1 intact, 0 broken; fractional values are allowed).
     Padded slots give 0 whatever ``alive`` says (``bond_mask``).
     """
-    h = d - scene.radii[scene.bond_i] - scene.radii[scene.bond_j]
-    eps = bonds_lib.bond_strain(d, h, scene.h0, scene.d0, scene.structure.strain)
+    eps = bonds_lib.bond_strain(d, bond_gap(d, scene), scene.h0, scene.d0, scene.structure.strain)
     L0 = scene.rest_length
     if scene.structure.smooth:
         return scene.bond_mask * alive * smooth_lib.damage_energy(eps, scene.kappa, L0, scene.A, scene.B, scene.stf,
@@ -272,16 +273,15 @@ def bond_pair_energy(d, alive, scene: Scene):
 def contact_pair_energy(d, scene: Scene):
     """(K,) overlap repulsion of each contact candidate as a function of its centre distance
     (0 in padded slots, whose self-pair "overlaps" by a diameter)."""
-    h = d - scene.radii[scene.contact_i] - scene.radii[scene.contact_j]
-    return scene.contact_mask * bonds_lib.contact_energy(h, scene.C, scene.r_mean)
+    return scene.contact_mask * bonds_lib.contact_energy(d - scene.contact_reach, scene.C, scene.r_mean)
 
 
 def pair_distances(x, scene: Scene):
     """Centre distances of the bonds and (if the scene has contacts) of the contact pairs."""
-    d_bond = bonds_lib.safe_norm(x[scene.bond_j] - x[scene.bond_i])
+    d_bond = bonds_lib.pair_distance(x, scene.bond_i, scene.bond_j)
     if not scene.structure.contact:
         return d_bond, None
-    return d_bond, bonds_lib.safe_norm(x[scene.contact_j] - x[scene.contact_i])
+    return d_bond, bonds_lib.pair_distance(x, scene.contact_i, scene.contact_j)
 
 
 def energy(x, alive, scene: Scene):

@@ -223,7 +223,8 @@ def _pad_contacts(scene, length):
         return scene
     pad = lambda a, fill: jnp.concatenate([a, jnp.full(extra, fill, a.dtype)])
     return dataclasses.replace(scene, contact_i=pad(scene.contact_i, 0), contact_j=pad(scene.contact_j, 0),
-                               contact_mask=pad(scene.contact_mask, 0.0))
+                               contact_mask=pad(scene.contact_mask, 0.0),
+                               contact_reach=pad(scene.contact_reach, 2 * float(scene.radii[0])))
 
 
 def _run_batch(jobs, options, progress, t_start, vectorize):

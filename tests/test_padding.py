@@ -144,7 +144,9 @@ def _same(a, b, rtol=1e-9):
     for key in ("bonds", "broken", "contact_pairs"):
         assert b.info[key] == a.info[key], key
     np.testing.assert_array_equal(b.bonds, a.bonds)
-    np.testing.assert_array_equal(b.alive, a.alive)
+    # alive: 0/1 in the hard model; in the smooth one a survival, which a final state's round-off moves.
+    print(f"  alive: {np.max(np.abs(b.alive - a.alive)):.1e} at most")
+    np.testing.assert_allclose(b.alive, a.alive, rtol=0, atol=1e-12)
 
 
 @pytest.mark.parametrize("smooth", [None, 0.1])

@@ -20,6 +20,10 @@ import jax.numpy as jnp
 
 from coatjax import bonds as bonds_lib
 from coatjax import scene as scene_lib
+from coatjax.solvers import direct
+
+# With a direct preconditioner CG is capped: a stale factor is renewed, not iterated around.
+MAX_CG_DIRECT = 60
 
 
 class MinimiseInfo(NamedTuple):
@@ -27,6 +31,7 @@ class MinimiseInfo(NamedTuple):
     cg_steps: jax.Array
     residual: jax.Array  # max |force| on a free component at the end, MPa * length^2
     converged: jax.Array
+    factor: jax.Array    # handle of the direct factor in use at the end (-1: iterative solver)
 
 
 class PairHessian(NamedTuple):
@@ -66,7 +71,7 @@ class PairHessian(NamedTuple):
 
 
 def _pair_terms(x, i, j, pair_energy):
-    dx = x[j] - x[i]
+    dx = jnp.stack(bonds_lib.pair_columns(x, i, j), axis=1)
     d = bonds_lib.safe_norm(dx)
     safe_d = jnp.where(d > 0, d, 1.0)
     first = lambda r: jax.grad(lambda s: jnp.sum(pair_energy(s)))(r)
@@ -148,6 +153,8 @@ def _pcg(hvp, b, precond, rtol, max_iter):
         k, _, r, _, _, stop = s
         return (k < max_iter) & ~stop & (jnp.linalg.norm(r) > rtol * jnp.linalg.norm(b))
 
+    z0 = precond(b)
+
     def body(s):
         k, p, r, z_dir, rz, _ = s
         hz = hvp(z_dir)
@@ -155,21 +162,25 @@ def _pcg(hvp, b, precond, rtol, max_iter):
         negative = curvature <= 0
         alpha = rz / jnp.where(negative, 1.0, curvature)
         # On negative curvature keep what we have; if nothing yet, the preconditioned gradient.
-        p_new = jnp.where(negative, jnp.where(k == 0, precond(b), p), p + alpha * z_dir)
+        p_new = jnp.where(negative, jnp.where(k == 0, z0, p), p + alpha * z_dir)
         r_new = jnp.where(negative, r, r - alpha * hz)
         z = precond(r_new)
         rz_new = jnp.vdot(r_new, z)
         d_new = z + (rz_new / jnp.where(rz == 0, 1.0, rz)) * z_dir
         return k + 1, p_new, r_new, d_new, rz_new, negative
 
-    z = precond(b)
-    init = (jnp.zeros((), jnp.int32), jnp.zeros_like(b), b, z, jnp.vdot(b, z), jnp.zeros((), bool))
+    init = (jnp.zeros((), jnp.int32), jnp.zeros_like(b), b, z0, jnp.vdot(b, z0), jnp.zeros((), bool))
     k, p, *_ = jax.lax.while_loop(cond, body, init)
     return p, k
 
 
-def minimise(x, free, alive, scene, *, force_tol, max_newton=60, max_cg=4000, cg_rtol=1e-6, max_move=None):
+def minimise(x, free, alive, scene, *, force_tol, max_newton=60, max_cg=4000, cg_rtol=1e-6, max_move=None,
+             factor=None):
     """Minimise the scene's energy over the components where ``free`` is 1.
+
+    Each Newton step's CG is preconditioned either by the two-level preconditioner
+    (``factor=None``) or by a sparse direct factor of an earlier Hessian (``solvers.direct``),
+    renewed when CG needs more than ``direct.REFACTOR_AFTER`` iterations with it.
 
     Args:
       x: (N, dim) start; prescribed components keep their values.
@@ -178,6 +189,8 @@ def minimise(x, free, alive, scene, *, force_tol, max_newton=60, max_cg=4000, cg
       force_tol: stop when every free force component is below this (MPa * length^2).
       max_move: largest move of any component per Newton step (default a tenth of the mean
         radius).
+      factor: handle (int32 scalar) of the direct factor to start from, ``-1`` for none yet;
+        ``None`` for the iterative solver.
 
     Returns ``(x, MinimiseInfo)``.
     """
@@ -188,14 +201,20 @@ def minimise(x, free, alive, scene, *, force_tol, max_newton=60, max_cg=4000, cg
     def masked_grad(y):
         return grad(y) * free
 
+    use_direct = factor is not None
+
     def cond(s):
-        it, _, g, _, _, stalled = s
+        it, _, g, _, _, stalled, _ = s
         return (it < max_newton) & (jnp.max(jnp.abs(g)) > force_tol) & ~stalled
 
     def body(s):
-        it, y, g, e, cg_total, _ = s
-        hvp, precond = _masked_system(pair_hessian(y, alive, scene), free, scene)
-        p, k = _pcg(hvp, -g, precond, cg_rtol, max_cg)
+        it, y, g, e, cg_total, _, handle = s
+        hessian = pair_hessian(y, alive, scene)
+        if use_direct:
+            p, k, handle = direct.newton_direction(handle, hessian, free, -g, cg_rtol, min(max_cg, MAX_CG_DIRECT))
+        else:
+            hvp, precond = _masked_system(hessian, free, scene)
+            p, k = _pcg(hvp, -g, precond, cg_rtol, max_cg)
         # A loose fragment pushed by a contact has (almost) no stiffness along its escape, so
         # the Newton step there is unbounded; no particle moves more than max_move per step.
         p = p * jnp.minimum(1.0, max_move / jnp.maximum(jnp.max(jnp.abs(p)), 1e-300))
@@ -218,25 +237,31 @@ def minimise(x, free, alive, scene, *, force_tol, max_newton=60, max_cg=4000, cg
         y_new = jnp.where(accept, y + alpha * p, y)
         e_new = jnp.where(accept, e_new, e)
         # A rejected step leaves y as it was, and the next iteration would repeat it exactly.
-        return it + 1, y_new, masked_grad(y_new), e_new, cg_total + k, ~accept
+        return it + 1, y_new, masked_grad(y_new), e_new, cg_total + k, ~accept, handle
 
     g0 = masked_grad(x)
-    init = (jnp.zeros((), jnp.int32), x, g0, energy(x), jnp.zeros((), jnp.int32), jnp.zeros((), bool))
-    it, x, g, _, cg_total, _ = jax.lax.while_loop(cond, body, init)
+    handle = jnp.asarray(-1 if factor is None else factor, jnp.int32)
+    zero = jnp.zeros((), jnp.int32)
+    init = (zero, x, g0, energy(x), zero, jnp.zeros((), bool), handle)
+    it, x, g, _, cg_total, _, handle = jax.lax.while_loop(cond, body, init)
     residual = jnp.max(jnp.abs(g))
-    return x, MinimiseInfo(it, cg_total, residual, residual <= force_tol)
+    return x, MinimiseInfo(it, cg_total, residual, residual <= force_tol, handle)
 
 
-def linear_response(x, free, alive, scene, direction, *, rtol=1e-10, max_cg=20000):
+def linear_response(x, free, alive, scene, direction, *, rtol=1e-10, max_cg=20000, use_direct=False):
     """Free displacement ``v`` that balances a prescribed displacement ``direction`` to first order.
 
     Solves ``H_ff v = -(H direction)_f`` at ``x``; ``direction + v`` is the tangent of the
-    equilibrium path, so ``d(reaction)/du`` comes out exactly (no fitted slope).
+    equilibrium path, so ``d(reaction)/du`` comes out exactly (no fitted slope). ``use_direct``:
+    CG preconditioned by a one-off sparse LU (``solvers.direct``) instead of the two-level one.
     """
     hessian = pair_hessian(x, alive, scene)
-    hvp, precond = _masked_system(hessian, free, scene)
     rhs = -hessian.matvec(direction) * free
-    v, k = _pcg(hvp, rhs, precond, rtol, max_cg)
+    if use_direct:
+        v, k, _ = direct.newton_direction(-1, hessian, free, rhs, rtol, max_cg, keep=False)
+    else:
+        hvp, precond = _masked_system(hessian, free, scene)
+        v, k = _pcg(hvp, rhs, precond, rtol, max_cg)
     return v * free, k
 
 

@@ -23,9 +23,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from coatjax import bonds as bonds_lib
 from coatjax import scene as scene_lib
 from coatjax import _validate
-from coatjax.solvers import newton
+from coatjax.solvers import direct, newton
 
 
 @dataclasses.dataclass(frozen=True)
@@ -43,6 +44,10 @@ class QuasiStatic:
       stop_fraction: the run ends once the load after a break falls below this fraction of peak.
       cg_rtol: relative residual at which each Newton step's conjugate-gradient solve stops.
       tail: after failure, loading goes on to ``tail`` times the failure displacement.
+      linear_solver: how each Newton step solves ``H p = -g``: ``"direct"`` (CG preconditioned by
+        a reused sparse LU, ``solvers.direct``), ``"iterative"`` (CG with the two-level
+        preconditioner: no host callbacks, vmaps) or ``"auto"``: direct for a single run of
+        ``DIRECT_MIN`` to ``DIRECT_LIMIT`` components, iterative otherwise and for batched runs.
     """
 
     step: float = 0.1
@@ -52,8 +57,10 @@ class QuasiStatic:
     stop_fraction: float = 0.02
     cg_rtol: float = 1e-2
     tail: float = 1.2
+    linear_solver: str = "auto"
 
     def __post_init__(self):
+        _validate.choice("linear_solver", self.linear_solver, ("auto", "direct", "iterative"))
         _validate.positive("step", self.step, upper=1.0)
         _validate.positive("break_tol", self.break_tol, upper=1.0)
         _validate.positive("force_tol", self.force_tol, upper=1e-2)
@@ -87,19 +94,36 @@ class LoadPath:
     x_failure: np.ndarray | None = None
 
 
+# The problems (components) that "auto" gives the direct solver: below DIRECT_MIN its host
+# callbacks cost more than the CG iterations they save; above DIRECT_LIMIT the factor's fill
+# (growing faster than the problem: 3D 100 x 10 x 10, 4 584 components, 0.76 M entries) does.
+DIRECT_MIN, DIRECT_LIMIT = 2_000, 60_000
+
+
+def resolved(options: QuasiStatic, scene, batched=False) -> QuasiStatic:
+    """``options`` with ``linear_solver="auto"`` replaced by the choice it makes for ``scene``."""
+    if options.linear_solver != "auto":
+        if batched and options.linear_solver == "direct":
+            raise ValueError("linear_solver='direct' cannot run a vmapped batch (host callbacks); use 'iterative'")
+        return options
+    size = scene.x0.shape[-1] * scene.x0.shape[-2]
+    direct = DIRECT_MIN <= size <= DIRECT_LIMIT and not batched
+    return dataclasses.replace(options, linear_solver="direct" if direct else "iterative")
+
+
 @partial(jax.jit, static_argnames=("max_newton", "max_cg"))
-def _equilibrium(x, free, alive, scene, force_tol, cg_rtol, max_newton=60, max_cg=4000):
+def _equilibrium(x, free, alive, scene, force_tol, cg_rtol, factor=None, max_newton=60, max_cg=4000):
     x, info = newton.minimise(x, free, alive, scene, force_tol=force_tol, cg_rtol=cg_rtol, max_newton=max_newton,
-                              max_cg=max_cg)
+                              max_cg=max_cg, factor=factor)
     g = jax.grad(scene_lib.energy)(x, alive, scene)
-    _, gaps = scene_lib.pair_geometry(x, scene, scene.bond_i, scene.bond_j)
-    # A padded slot's self-pair has gap -2 r_0: it is no overlap.
-    gaps = jnp.where(scene.bond_mask > 0, gaps, jnp.inf)
-    return x, g, scene_lib.strains(x, scene), jnp.min(gaps, initial=jnp.inf), info
+    # (XLA merges the distances computed here and in ``strains``.)
+    gap = scene_lib.bond_gap(bonds_lib.pair_distance(x, scene.bond_i, scene.bond_j), scene)
+    gap = jnp.where(scene.bond_mask > 0, gap, jnp.inf)  # padded slots: no overlap
+    return x, g, scene_lib.strains(x, scene), jnp.min(gap, initial=jnp.inf), info
 
 
-@jax.jit
-def _initial_tangent(free, scene, probe, alive):
+@partial(jax.jit, static_argnames="use_direct")
+def _initial_tangent(free, scene, probe, alive, use_direct=False):
     """``(d load/du, d eps/du, dx/du, d grad/du)`` at the unloaded state, bonds weighted ``alive``.
 
     ``probe`` is a vanishing displacement (~1e-10 radii) along the expected loading path: where
@@ -107,7 +131,7 @@ def _initial_tangent(free, scene, probe, alive):
     on the branch that loading takes it to; elsewhere it changes nothing.
     """
     x = scene.x0 + probe
-    v, _ = newton.linear_response(x, free, alive, scene, scene.drive)
+    v, _ = newton.linear_response(x, free, alive, scene, scene.drive, use_direct=use_direct)
     path = scene.drive + v
     grad = jax.grad(scene_lib.energy)
     dg = jax.jvp(lambda y: grad(y, alive, scene), (x,), (path,))[1]
@@ -115,25 +139,28 @@ def _initial_tangent(free, scene, probe, alive):
     return jnp.vdot(dg, scene.drive), deps, path, dg
 
 
-def initial_tangent(scene, free, held, alive=None):
+def initial_tangent(scene, free, held, alive=None, options: QuasiStatic = QuasiStatic()):
     """The exact tangent of the equilibrium path at zero load, with two active sets resolved:
     supports that the response would pull on let go, and (literal law) each bond takes the
     stiffness of the side, tension or compression, that loading moves it to. ``alive``: bond
-    weights (default all real bonds intact)."""
+    weights (default all real bonds intact). ``options.linear_solver`` picks the linear solver."""
     free = free.copy()
+    use_direct = resolved(options, scene).linear_solver == "direct"
     alive = scene.bond_mask if alive is None else jnp.asarray(alive)
     probe = np.zeros(scene.x0.shape)
     if scene.structure.compression == "literal":
         # Start from the path of a bond law equally stiff both ways.
         smooth = dataclasses.replace(scene, structure=dataclasses.replace(scene.structure, compression="bridge"))
-        _, deps, path, _ = (np.asarray(a) for a in _initial_tangent(jnp.asarray(free), smooth, jnp.asarray(probe), alive))
+        _, deps, path, _ = (np.asarray(a) for a in _initial_tangent(jnp.asarray(free), smooth, jnp.asarray(probe),
+                                                                    alive, use_direct))
         probe = 1e-10 * float(scene.r_mean) * path / np.abs(path).max()
         signs = np.sign(deps)
     else:
         signs = None
     previous = np.inf
     for _ in range(50):
-        tangent, deps, path, dg = (np.asarray(a) for a in _initial_tangent(jnp.asarray(free), scene, jnp.asarray(probe), alive))
+        tangent, deps, path, dg = (np.asarray(a) for a in _initial_tangent(jnp.asarray(free), scene,
+                                                                           jnp.asarray(probe), alive, use_direct))
         release = held & (dg[:, 1] > 1e-9 * max(abs(float(tangent)), 1e-300))
         held = held & ~release
         free[release, 1] = 1.0
@@ -162,7 +189,9 @@ class Constraints:
     """
 
     def __init__(self, scene, options: QuasiStatic, counters: dict):
+        options = resolved(options, scene)
         self.x0 = np.asarray(scene.x0)
+        self.factor = -1
         self.prescribed = np.asarray(scene.prescribed)
         self.drive = np.asarray(scene.drive)
         self.support = np.asarray(scene.support)
@@ -187,9 +216,9 @@ class Constraints:
     def equilibrate(self, scene, x, alive, u):
         """``(x, eps, load, counter)`` at equilibrium, supports' active set resolved (the loading
         loop's own ``_equilibrate``, one jitted call), with the solver counters updated."""
-        x, eps, load, counter, held, counts, residual, overlap = _equilibrate_jit(
+        x, eps, load, counter, held, counts, residual, overlap, self.factor = _equilibrate_jit(
             jnp.asarray(x), jnp.asarray(alive), u, jnp.asarray(self.held), scene, self.force_tol, self.options,
-            self.axis)
+            self.axis, self.factor)
         self.held = np.array(held)
         c = self.counters
         if bool(overlap) and c.get("first_overlap_u") is None:
@@ -198,6 +227,11 @@ class Constraints:
             c[key] += int(value)
         c["max_residual"] = max(c["max_residual"], float(residual))
         return np.array(x), np.asarray(eps), float(load), float(counter)
+
+    def close(self):
+        """Free the direct solver's factor (if any) on the host."""
+        direct.release(self.factor)
+        self.factor = -1
 
 class Lane(NamedTuple):
     """What one loading run needs besides its scene and the static options (a PyTree: a batch of
@@ -246,6 +280,7 @@ class _Loop(NamedTuple):
     records: jax.Array    # (R, 4): u, load, counter, broken
     counts: jax.Array     # (5,) minimisations, Newton steps, CG steps, unconverged, refinements
     max_residual: jax.Array
+    factor: jax.Array     # the direct solver's factor handle (-1: none)
 
 
 def _place(x, u, held, scene):
@@ -258,15 +293,19 @@ def _free(held, scene):
     return free.at[:, 1].set(jnp.where(held, 0.0, free[:, 1]))
 
 
-def _equilibrate(x, alive, u, held, scene, force_tol, options, axis):
+def _equilibrate(x, alive, u, held, scene, force_tol, options, axis, factor):
     """Equilibrium of the free particles at load ``u``, the supports' active set resolved
     (a support lets go where it would have to pull, and holds again a particle that rose above
-    its start). Returns ``(x, eps, load, counter, held, counts, max_residual, overlapped)``."""
+    its start). ``factor``: the direct solver's factor handle (``-1`` none yet; ignored by the
+    iterative solver). Returns ``(x, eps, load, counter, held, counts, max_residual, overlapped,
+    factor)``."""
     zero = jnp.zeros((), scene.x0.dtype)
+    direct = options.linear_solver == "direct"
 
     def body(c):
-        k, x, g, eps, held, _, counts, residual, overlap = c
-        x, g, eps, min_gap, info = _equilibrium(x, _free(held, scene), alive, scene, force_tol, options.cg_rtol)
+        k, x, g, eps, held, _, counts, residual, overlap, factor = c
+        x, g, eps, min_gap, info = _equilibrium(x, _free(held, scene), alive, scene, force_tol, options.cg_rtol,
+                                                factor if direct else None)
         counts = counts + jnp.stack([1, info.newton_steps, info.cg_steps, 1 - info.converged.astype(int), 0])
         release = held & (g[:, 1] > force_tol)
         rehold = scene.support & ~held & (x[:, 1] > scene.x0[:, 1] + 1e-12)
@@ -274,15 +313,16 @@ def _equilibrate(x, alive, u, held, scene, force_tol, options, axis):
         new_held = (held & ~release) | rehold
         x = jnp.where(change, _place(x, u, new_held, scene), x)
         return (k + 1, x, g, eps, jnp.where(change, new_held, held), ~change, counts,
-                jnp.maximum(residual, info.residual), overlap | (min_gap < 0))
+                jnp.maximum(residual, info.residual), overlap | (min_gap < 0), info.factor)
 
-    init = (0, x, jnp.zeros_like(x), jnp.zeros_like(alive), held, False, jnp.zeros(5, int), zero, False)
-    _, x, g, eps, held, _, counts, residual, overlap = jax.lax.while_loop(
+    init = (0, x, jnp.zeros_like(x), jnp.zeros_like(alive), held, False, jnp.zeros(5, int), zero, False,
+            jnp.asarray(factor, jnp.int32))
+    _, x, g, eps, held, _, counts, residual, overlap, factor = jax.lax.while_loop(
         lambda c: (c[0] < 50) & ~c[5], body, init)
     load = jnp.sum(g * scene.drive)
     constrained = scene.prescribed[:, axis] | (held if axis == 1 else jnp.zeros_like(held))
     counter = jnp.sum(jnp.where(constrained & (scene.drive[:, axis] == 0), g[:, axis], 0.0))
-    return x, eps, load, counter, held, counts, residual, overlap
+    return x, eps, load, counter, held, counts, residual, overlap, factor
 
 
 _equilibrate_jit = jax.jit(_equilibrate, static_argnames=("options", "axis"))
@@ -312,8 +352,8 @@ def _iterate(c: _Loop, lane: Lane, options: QuasiStatic, failure_drop, axis) -> 
     du = jnp.where(trial & (c.refinements == 0), jnp.minimum(c.du, lane.u_max - c.u), c.du)
     u_try = jnp.where(trial, c.u + du, c.u_try)
     x_start = jnp.where(trial, _place(c.x + du * c.velocity, u_try, c.held, scene), c.x_new)
-    x_eq, eps, load, counter, held, counts, residual, overlap = _equilibrate(x_start, c.alive, u_try, c.held, scene,
-                                                                             lane.force_tol, options, axis)
+    x_eq, eps, load, counter, held, counts, residual, overlap, factor = _equilibrate(
+        x_start, c.alive, u_try, c.held, scene, lane.force_tol, options, axis, c.factor)
     # A trial that overshoots a bond's stf is cut back: a secant on each overshooting bond's
     # strain says where it would have crossed.
     over = (c.alive > 0) & (eps > stf * (1 + tol))
@@ -353,7 +393,7 @@ def _iterate(c: _Loop, lane: Lane, options: QuasiStatic, failure_drop, axis) -> 
         dforce=dforce, first_overlap=jnp.where(overlap & jnp.isinf(c.first_overlap), u_try, c.first_overlap),
         steps=c.steps + accept, refinements=jnp.where(refine, c.refinements + 1, jnp.where(done, 0, c.refinements)),
         cascade=breaking, ended=ended, iterations=c.iterations + 1, n_records=c.n_records + record, records=records,
-        counts=counts.at[4].add(refine) + c.counts, max_residual=jnp.maximum(c.max_residual, residual))
+        counts=counts.at[4].add(refine) + c.counts, max_residual=jnp.maximum(c.max_residual, residual), factor=factor)
 
 
 def _start(lane: Lane, options: QuasiStatic) -> _Loop:
@@ -365,7 +405,7 @@ def _start(lane: Lane, options: QuasiStatic) -> _Loop:
                  velocity=lane.path, x_new=x0, x_failed=x0, u=zero, du=lane.du, u_try=zero, peak=zero, u_failed=inf,
                  deps=zero, dforce=zero, first_overlap=inf, steps=0, refinements=0, cascade=False, ended=False,
                  iterations=0, n_records=1, records=jnp.zeros((n_rec, 4), dtype), counts=jnp.zeros(5, int),
-                 max_residual=zero)
+                 max_residual=zero, factor=jnp.asarray(-1, jnp.int32))
 
 
 @partial(jax.jit, static_argnames=("options", "failure_drop", "axis"))
@@ -388,7 +428,8 @@ def prepare(scene, options: QuasiStatic = QuasiStatic(), u_max=None):
     """
     t0 = time.perf_counter()
     constraints = Constraints(scene, options, {})
-    tangent, deps_du, path, held = initial_tangent(scene, constraints.free_mask(), constraints.held)
+    tangent, deps_du, path, held = initial_tangent(scene, constraints.free_mask(), constraints.held,
+                                                   options=options)
     rate = float(np.max(np.abs(deps_du))) if deps_du.size else 0.0
     if rate <= 0:
         raise ValueError("the load reaches no bond: no bonded path joins the loaded particles (check rn and grip)")
@@ -407,6 +448,7 @@ def load(lane: Lane, options: QuasiStatic, failure_drop, axis, *, progress=None,
     (vmapped: one computation), in chunks of ``chunk`` equilibria between progress updates.
     ``progress(state)`` is called after every chunk."""
     batched = lane.du.ndim == 1
+    options = resolved(options, lane.scene, batched)
     start = jax.vmap(_start_jit, in_axes=(0, None)) if batched else _start_jit
     advance = jax.vmap(_advance, in_axes=(0, 0, None, None, None, None)) if batched else _advance
     running = jax.jit(jax.vmap(_running, in_axes=(0, 0, None)) if batched else _running, static_argnames="options")
@@ -418,6 +460,8 @@ def load(lane: Lane, options: QuasiStatic, failure_drop, axis, *, progress=None,
         if progress is not None:
             progress(state)
         if not bool(np.any(np.asarray(running(state, lane, options)))):
+            if not batched:
+                direct.release(state.factor)
             return state
 
 

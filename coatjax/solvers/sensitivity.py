@@ -169,12 +169,14 @@ def run(base, theta, options=quasistatic.QuasiStatic(), *, contact_factor=None, 
     constraints = quasistatic.Constraints(scene, options, counters)
     # The step's rate from the unweighted tangent: it then depends on no parameter value (only on
     # which pairs rn lists).
-    _, deps_unit, _, _ = quasistatic.initial_tangent(scene, constraints.free_mask(), constraints.held.copy())
+    _, deps_unit, _, _ = quasistatic.initial_tangent(scene, constraints.free_mask(), constraints.held.copy(),
+                                                     options=options)
     rate = float(np.max(np.abs(deps_unit)))
     if rate <= 0:
         raise ValueError("the load reaches no bond: no bonded path joins the loaded particles (check rn and grip)")
     tangent, _, path, constraints.held = quasistatic.initial_tangent(scene, constraints.free_mask(),
-                                                                     constraints.held, alive=weights)
+                                                                     constraints.held, alive=weights,
+                                                                     options=options)
     free0 = jnp.asarray(constraints.free_mask())
     dtangent = np.zeros(n_params)
     if derivatives:
@@ -285,6 +287,7 @@ def run(base, theta, options=quasistatic.QuasiStatic(), *, contact_factor=None, 
             ended = True
             break
     bar.close()
+    constraints.close()
     if not ended and not limit_chosen:
         warnings.warn(f"{label or 'the run'} stopped at u={k * du:.4g} after {k} steps before the sample failed",
                       RuntimeWarning, stacklevel=3)

@@ -1,0 +1,81 @@
+"""The direct (sparse LU) preconditioner: its matrix, its handles, and runs that agree with CG's."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import coatjax as cj
+from coatjax import scene as scene_lib
+from coatjax.solvers import direct, newton, quasistatic
+from test_newton import _scene
+
+
+def test_assembled_matrix_is_the_masked_pair_hessian(small_3d):
+    scene = _scene(small_3d, True, "bridge")
+    rng = np.random.default_rng(2)
+    x = scene.x0 + 0.02 * jnp.asarray(rng.standard_normal(scene.x0.shape))
+    hessian = newton.pair_hessian(x, jnp.ones(scene.bond_i.shape), scene)
+    free = np.ones(scene.x0.shape)
+    free[:7] = 0.0
+    k = direct.assemble(hessian.i, hessian.j, hessian.blocks(positive=True), free)
+    v = rng.standard_normal(scene.x0.shape)
+    # The positive stand-in of H on the free components, identity on the held ones.
+    positive = newton.PairHessian(hessian.i, hessian.j, hessian.n, jnp.abs(hessian.k), jnp.abs(hessian.f_over_d))
+    expected = np.asarray(positive.matvec(jnp.asarray(v * free))) * free + (1 - free) * v
+    got = (k @ v.reshape(-1)).reshape(v.shape)
+    scale = np.abs(expected).max()
+    np.testing.assert_allclose(got, expected, atol=1e-8 * scale)
+    np.testing.assert_allclose((k - k.T).toarray(), 0.0, atol=1e-12 * scale)
+
+
+def test_newton_direction_solves_and_renews_its_factor(small_2d):
+    scene = _scene(small_2d, False, "bridge")
+    x = scene.x0 * 1.001  # every bridge stretched: H positive definite (up to floppy modes)
+    hessian = newton.pair_hessian(x, jnp.ones(scene.bond_i.shape), scene)
+    free = jnp.ones(scene.x0.shape).at[:4].set(0.0)
+    b = jnp.asarray(np.random.default_rng(4).standard_normal(scene.x0.shape)) * free
+    before = direct.held()
+    solve = jax.jit(direct.newton_direction, static_argnames="keep")
+    p, its, handle = solve(jnp.int32(-1), hessian, free, b, 1e-10, 100)
+    assert direct.held() == before + 1 and int(its) <= 3  # its own Hessian: (nearly) exact
+    hvp, _ = newton._masked_system(hessian, free, scene)
+    np.testing.assert_allclose(np.asarray(hvp(p)), np.asarray(b), atol=1e-8 * float(jnp.abs(b).max()))
+    # A factor of another Hessian preconditions worse; past REFACTOR_AFTER iterations it is
+    # renewed (the old one freed) at the next solve.
+    other = newton.pair_hessian(x * 1.05, jnp.ones(scene.bond_i.shape).at[::3].set(0.0), scene)
+    _, its_other, same = solve(handle, other, free, b, 1e-10, 200)
+    assert int(same) == int(handle) and int(its_other) > direct.REFACTOR_AFTER
+    _, _, renewed = solve(same, other, free, b, 1e-10, 200)
+    assert int(renewed) != int(handle) and direct.held() == before + 1
+    with pytest.raises(Exception, match="no longer held"):
+        jax.block_until_ready(solve(handle, hessian, free, b, 1e-10, 100))
+    direct.release(renewed)
+    _, _, none = solve(jnp.int32(-1), hessian, free, b, 1e-10, 100, keep=False)
+    assert int(none) == -1 and direct.held() == before
+
+
+def test_direct_and_iterative_runs_agree(small_2d):
+    binder = cj.binder_from_table("zhu", 58)
+    before = direct.held()
+    runs = {solver: cj.tension(small_2d, binder, rn=1.0,
+                               solver_options=quasistatic.QuasiStatic(linear_solver=solver))
+            for solver in ("direct", "iterative")}
+    a, b = runs["direct"], runs["iterative"]
+    assert a.info["broken"] > 0
+    assert a.info["solver_stats"]["cg_steps"] < b.info["solver_stats"]["cg_steps"]
+    for name in ("modulus", "max_stress", "strain_at_failure"):
+        assert getattr(a, name) == pytest.approx(getattr(b, name), rel=1e-6), name
+    assert direct.held() == before  # the run gave its factor back
+
+
+def test_auto_picks_by_size_and_batching(small_2d):
+    scene = _scene(small_2d, False, "bridge")
+    auto = quasistatic.QuasiStatic()
+    size = scene.x0.size
+    pick = lambda: quasistatic.resolved(auto, scene).linear_solver
+    assert pick() == ("direct" if quasistatic.DIRECT_MIN <= size <= quasistatic.DIRECT_LIMIT else "iterative")
+    assert quasistatic.resolved(auto, scene, batched=True).linear_solver == "iterative"
+    with pytest.raises(ValueError, match="linear_solver"):
+        quasistatic.resolved(quasistatic.QuasiStatic(linear_solver="direct"), scene, batched=True)
+    with pytest.raises(ValueError, match="linear_solver"):
+        quasistatic.QuasiStatic(linear_solver="lu")
