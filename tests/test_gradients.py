@@ -176,6 +176,26 @@ def test_jax_grad_through_tension(tiny, binder, paths):
         assert np.all(jac[figures_checked, p] != 0.0)
 
 
+def test_failure_strain_gradient_through_a_late_snap(tiny, binder):
+    """Run to failure: the sample fails in a snap long after the first onset (bridges part-failed).
+    The failure strain's point is placed past that snap's onset event, so its derivative in rn
+    matches central differences; it does not depend on A or rb at all (all forces scale with
+    them, contacts included), and its derivatives there vanish."""
+
+    def failure_strain(A, rn, rb):
+        return cj.tension(tiny, cj.Binder(A, binder.B, binder.stf), rn=rn, rb=rb, smooth=WIDTH,
+                          solver_options=TIGHT).strain_at_failure
+
+    args = (jnp.float64(binder.A), jnp.float64(1.0), jnp.float64(1.0))
+    grad = [float(g) for g in jax.jacfwd(failure_strain, argnums=(0, 1, 2))(*args)]
+    value = float(failure_strain(*args))
+    h = 1e-3
+    fd_rn = (float(failure_strain(args[0], 1.0 + h, 1.0)) - float(failure_strain(args[0], 1.0 - h, 1.0))) / (2 * h)
+    assert abs(fd_rn) > 1e-3 * value  # rn moves the failure
+    assert grad[1] == pytest.approx(fd_rn, rel=1e-3)
+    assert abs(grad[0]) * float(binder.A) < 1e-9 * value and abs(grad[2]) < 1e-9 * value
+
+
 def _strain_per_u(packing):
     """Sample strain per unit load displacement of the tension set-up (1 / gauge length)."""
     x, r, box = (np.asarray(a) for a in (packing.positions, packing.radii, packing.box))

@@ -62,7 +62,7 @@ class PairHessian(NamedTuple):
         semi-definite stand-in for preconditioners: a softening bridge has ``k < 0``)."""
         nn = self.n[:, :, None] * self.n[:, None, :]
         k, f_over_d = (jnp.abs(self.k), jnp.abs(self.f_over_d)) if positive else (self.k, self.f_over_d)
-        return k[:, None, None] * nn + f_over_d[:, None, None] * (jnp.eye(self.n.shape[1]) - nn)
+        return k[:, None, None] * nn + f_over_d[:, None, None] * (jnp.eye(self.n.shape[1], dtype=self.n.dtype) - nn)
 
     def diagonal(self, n_particles):
         """Positive approximation of the Hessian's diagonal (both terms in absolute value)."""
@@ -111,7 +111,7 @@ def _masked_system(hessian, free, scene):
     scale = jnp.max(jnp.diagonal(diag, axis1=1, axis2=2))
     # A whisper of Levenberg damping keeps CG well posed on exactly singular directions.
     damping = 1e-12 * scale
-    held = jnp.eye(dim) * (damping + (1.0 - free[:, :, None]))
+    held = jnp.eye(dim, dtype=diag.dtype) * (damping + (1.0 - free[:, :, None]))
     diag_inv = jnp.linalg.inv(diag * mask + held) * mask
     jacobi = lambda r: jnp.einsum("nab,nb->na", diag_inv, r)
     n_coarse = scene.structure.coarse_cells

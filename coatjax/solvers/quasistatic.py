@@ -146,21 +146,20 @@ def initial_tangent(scene, free, held, alive=None, options: QuasiStatic = QuasiS
     weights (default all real bonds intact). ``options.linear_solver`` picks the linear solver."""
     free = free.copy()
     use_direct = resolved(options, scene).linear_solver == "direct"
-    alive = scene.bond_mask if alive is None else jnp.asarray(alive)
+    f = lambda a: jnp.asarray(a, scene.x0.dtype)  # the scene's precision (float32 scenes stay so)
+    alive = scene.bond_mask if alive is None else f(alive)
     probe = np.zeros(scene.x0.shape)
     if scene.structure.compression == "literal":
         # Start from the path of a bond law equally stiff both ways.
         smooth = dataclasses.replace(scene, structure=dataclasses.replace(scene.structure, compression="bridge"))
-        _, deps, path, _ = (np.asarray(a) for a in _initial_tangent(jnp.asarray(free), smooth, jnp.asarray(probe),
-                                                                    alive, use_direct))
+        _, deps, path, _ = (np.asarray(a) for a in _initial_tangent(f(free), smooth, f(probe), alive, use_direct))
         probe = 1e-10 * float(scene.r_mean) * path / np.abs(path).max()
         signs = np.sign(deps)
     else:
         signs = None
     previous = np.inf
     for _ in range(50):
-        tangent, deps, path, dg = (np.asarray(a) for a in _initial_tangent(jnp.asarray(free), scene,
-                                                                           jnp.asarray(probe), alive, use_direct))
+        tangent, deps, path, dg = (np.asarray(a) for a in _initial_tangent(f(free), scene, f(probe), alive, use_direct))
         release = held & (dg[:, 1] > 1e-9 * max(abs(float(tangent)), 1e-300))
         held = held & ~release
         free[release, 1] = 1.0
@@ -438,7 +437,7 @@ def prepare(scene, options: QuasiStatic = QuasiStatic(), u_max=None):
     du = options.step * u_first_break * min(1.0, 1.0 / (float(scene.B) * stf))
     u_max = 100.0 * u_first_break if u_max is None else u_max
     f = lambda v: jnp.asarray(v, scene.x0.dtype)
-    lane = Lane(scene=scene, path=jnp.asarray(path), held=jnp.asarray(held), du=f(du), u_max=f(u_max),
+    lane = Lane(scene=scene, path=f(path), held=jnp.asarray(held), du=f(du), u_max=f(u_max),
                 force_tol=f(constraints.force_tol))
     return lane, tangent, time.perf_counter() - t0
 

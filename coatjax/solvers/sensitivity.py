@@ -28,7 +28,12 @@ intact bridge past the onset of failure ``stf/(1+w)`` (less ``EVENT_MARGIN``) wh
 part-failed (later onsets, in a network with part-failed bridges, stay on the grid), the load ``u_e`` at which the most strained one reaches it is found by regula falsi
 and an equilibrium is recorded there, with ``du_e/dp = (d onset/dp - deps*/dp) / (deps*/du)`` from
 one extra tangent along ``u``. That point carries the peak and moves smoothly with every
-parameter. Past a snap, which branch the minimiser lands on can depend on round-off.
+parameter. The same is done for the onset within the step where the load first falls to
+``failure_drop`` times the peak, part-failed bridges or not, and the equilibrium after that snap
+is recorded just past the onset, at ``u_e (1 + rho)`` (``SNAP_OFFSETS``) with derivative
+``(1 + rho) du_e/dp``: it is the failure strain's point, which then moves smoothly with the
+parameters too. Past a snap,
+which branch the minimiser lands on can depend on round-off.
 
 The modulus is the initial tangent ``T = w^T H w`` at ``w`` the tangent path; by the envelope
 theorem ``dT/dtheta = w^T (dH/dtheta) w``: one Hessian-vector product, no solve.
@@ -55,6 +60,10 @@ PARAMS = ("A", "B", "stf", "rn", "rb")
 # where the equilibrium is a smooth function of the parameters (1e-6 was too close: the
 # finite-difference neighbours then differed from the sensitivities by 0.6 %).
 EVENT_MARGIN = 1e-3
+# The equilibrium after a failing snap goes at ``u_e (1 + rho)``, the first of these ``rho`` at
+# which the network has snapped (the onset itself is ``EVENT_MARGIN`` above the event in strain).
+# A fixed ladder, so that nearby parameters pick the same rho.
+SNAP_OFFSETS = tuple(EVENT_MARGIN * 2.0**k for k in range(1, 11))
 
 
 def scene_at(base, theta, contact_factor):
@@ -266,19 +275,41 @@ def run(base, theta, options=quasistatic.QuasiStatic(), *, contact_factor=None, 
         return u_lo, lower
 
     bar = quasistatic._progress(progress, label)
+    failed = False  # has an accepted point fallen below failure_drop * peak?
     while k < options.max_steps and (k + 1) * du <= u_max * (1 + 1e-12):
         k += 1
         u = k * du
         x_new, eps, load, counter = solve(u)
         kappa_now = np.asarray(state["kappa"])
         settled = not np.any((kappa_now > onset) & (np.asarray(smooth_lib.survival(kappa_now, float(scene.stf), float(base.width))) > 0))
-        if settled and np.any((kappa_now < onset) & (eps > onset)):
-            # A bridge starts to fail within this step: put an equilibrium exactly at the onset,
-            # so that the peak and the drop after it move smoothly with the parameters.
+        fails_here = not failed and load < failure_drop * peak
+        take_grid, n_before = True, len(rec["load"])
+        if (settled or fails_here) and np.any((kappa_now < onset) & (eps > onset)):
+            # A bridge starts to fail within this step, the first one or the one whose failure
+            # brings the sample down: put an equilibrium exactly at the onset, so that the peak
+            # and the drop after it move smoothly with the parameters.
             u_event, (x_e, eps_e, load_e, counter_e) = locate_onset(state["u"], u, eps)
             accept(u_event, x_e, eps_e, load_e, counter_e, None, event=True)
             x_new, eps, load, counter = solve(u)
-        accept(u, x_new, eps, load, counter, k * ddu)
+            if not failed and load < failure_drop * peak:
+                # The sample fails in this snap: its first point below failure_drop * peak (the
+                # failure strain) goes just past the onset, at u_e (1 + rho) with the smallest
+                # rho of SNAP_OFFSETS at which the network has snapped, not at the grid point, so
+                # that it too moves with the parameters. It takes the grid point's place if it
+                # lies beyond it.
+                for rho in SNAP_OFFSETS:
+                    u_after = u_event * (1.0 + rho)
+                    if u_after >= u + 0.5 * du:
+                        break
+                    after = solve(u_after)
+                    if after[2] < failure_drop * peak:
+                        accept(u_after, *after, (1.0 + rho) * rec["du"][-1])
+                        take_grid = u_after < u
+                        x_new, eps, load, counter = solve(u) if take_grid else after
+                        break
+        if take_grid:
+            accept(u, x_new, eps, load, counter, k * ddu)
+        failed = failed or min(rec["load"][n_before:]) < failure_drop * peak
         bar.update(1)
         bar.set_postfix(u=f"{u:.3g}", load=f"{load:.3g}")
         # Far enough below the failure level that the soft failure strain no longer sees the
