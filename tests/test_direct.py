@@ -68,13 +68,10 @@ def test_direct_and_iterative_runs_agree(small_2d):
     assert direct.held() == before  # the run gave its factor back
 
 
-def test_auto_picks_by_size_and_batching(small_2d):
+def test_auto_picks_the_iterative_solver_and_direct_refuses_batches(small_2d):
     scene = _scene(small_2d, False, "bridge")
-    auto = quasistatic.QuasiStatic()
-    size = scene.x0.size
-    pick = lambda: quasistatic.resolved(auto, scene).linear_solver
-    assert pick() == ("direct" if quasistatic.DIRECT_MIN <= size <= quasistatic.DIRECT_LIMIT else "iterative")
-    assert quasistatic.resolved(auto, scene, batched=True).linear_solver == "iterative"
+    assert quasistatic.resolved(quasistatic.QuasiStatic(), scene).linear_solver == "iterative"
+    assert quasistatic.resolved(quasistatic.QuasiStatic(), scene, batched=True).linear_solver == "iterative"
     with pytest.raises(ValueError, match="linear_solver"):
         quasistatic.resolved(quasistatic.QuasiStatic(linear_solver="direct"), scene, batched=True)
     with pytest.raises(ValueError, match="linear_solver"):

@@ -17,6 +17,12 @@ costs about 0.5 ms besides its work). A run's handle is threaded through its loo
 solve depends on the factorisation it uses. The callback does not vectorise (``vmap`` would run
 the lanes' host CGs one after another with no gain): batched runs use the two-level iterative
 preconditioner instead (``solvers.newton``).
+
+Known defect: memory grows with the number of callbacks, by about the size of their arguments
+(measured: 3D 100 x 10 x 10 bending, Zhu 100 %, about 40 MB/s with one 8 MB factor held; the 3D
+paper study died in such a run, a 24 GB process killed by the kernel). SuperLU itself frees its factors (100 factorisations
+in a loop: +1 MB), so it is the callback path; until that is fixed the quasi-static solver uses
+this module only when asked (``QuasiStatic(linear_solver="direct")``).
 """
 from __future__ import annotations
 

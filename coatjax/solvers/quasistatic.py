@@ -45,9 +45,10 @@ class QuasiStatic:
       cg_rtol: relative residual at which each Newton step's conjugate-gradient solve stops.
       tail: after failure, loading goes on to ``tail`` times the failure displacement.
       linear_solver: how each Newton step solves ``H p = -g``: ``"direct"`` (CG preconditioned by
-        a reused sparse LU, ``solvers.direct``), ``"iterative"`` (CG with the two-level
-        preconditioner: no host callbacks, vmaps) or ``"auto"``: direct for a single run of
-        ``DIRECT_MIN`` to ``DIRECT_LIMIT`` components, iterative otherwise and for batched runs.
+        a reused sparse LU, ``solvers.direct``: 4-5x faster on full-size samples, but its host
+        callbacks leak memory, see ``solvers.direct``), ``"iterative"`` (CG with the two-level
+        preconditioner: no host callbacks, vmaps) or ``"auto"`` (the default): iterative, until
+        the direct solver's leak is fixed.
     """
 
     step: float = 0.1
@@ -94,21 +95,14 @@ class LoadPath:
     x_failure: np.ndarray | None = None
 
 
-# The problems (components) that "auto" gives the direct solver: below DIRECT_MIN its host
-# callbacks cost more than the CG iterations they save; above DIRECT_LIMIT the factor's fill
-# (growing faster than the problem: 3D 100 x 10 x 10, 4 584 components, 0.76 M entries) does.
-DIRECT_MIN, DIRECT_LIMIT = 2_000, 60_000
-
-
 def resolved(options: QuasiStatic, scene, batched=False) -> QuasiStatic:
-    """``options`` with ``linear_solver="auto"`` replaced by the choice it makes for ``scene``."""
+    """``options`` with ``linear_solver="auto"`` replaced by the choice it makes for ``scene``
+    (the iterative solver: the direct one leaks host memory, ``solvers.direct``)."""
+    if options.linear_solver == "direct" and batched:
+        raise ValueError("linear_solver='direct' cannot run a vmapped batch (host callbacks); use 'iterative'")
     if options.linear_solver != "auto":
-        if batched and options.linear_solver == "direct":
-            raise ValueError("linear_solver='direct' cannot run a vmapped batch (host callbacks); use 'iterative'")
         return options
-    size = scene.x0.shape[-1] * scene.x0.shape[-2]
-    direct = DIRECT_MIN <= size <= DIRECT_LIMIT and not batched
-    return dataclasses.replace(options, linear_solver="direct" if direct else "iterative")
+    return dataclasses.replace(options, linear_solver="iterative")
 
 
 @partial(jax.jit, static_argnames=("max_newton", "max_cg"))
