@@ -293,12 +293,12 @@ def _equilibrate(x, alive, u, held, scene, force_tol, options, axis, factor):
     iterative solver). Returns ``(x, eps, load, counter, held, counts, max_residual, overlapped,
     factor)``."""
     zero = jnp.zeros((), scene.x0.dtype)
-    direct = options.linear_solver == "direct"
+    use_direct = options.linear_solver == "direct"
 
     def body(c):
         k, x, g, eps, held, _, counts, residual, overlap, factor = c
         x, g, eps, min_gap, info = _equilibrium(x, _free(held, scene), alive, scene, force_tol, options.cg_rtol,
-                                                factor if direct else None)
+                                                factor if use_direct else None)
         counts = counts + jnp.stack([1, info.newton_steps, info.cg_steps, 1 - info.converged.astype(int), 0])
         release = held & (g[:, 1] > force_tol)
         rehold = scene.support & ~held & (x[:, 1] > scene.x0[:, 1] + 1e-12)
