@@ -1,4 +1,7 @@
 """The direct (sparse LU) preconditioner: its matrix, its handles, and runs that agree with CG's."""
+import threading
+import types
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -28,7 +31,24 @@ def test_assembled_matrix_is_the_masked_pair_hessian(small_3d):
     np.testing.assert_allclose((k - k.T).toarray(), 0.0, atol=1e-12 * scale)
 
 
-def test_newton_direction_solves_and_renews_its_factor(small_2d):
+def test_newton_direction_solves_and_renews_its_factor(small_2d, monkeypatch):
+    # Every factor must be made and freed on the module's own host thread: SciPy never frees a
+    # SuperLU factor dropped on another thread (scipy issue #15921), and XLA runs callbacks on
+    # threads of its pool.
+    made, freed, splu = [], [], direct.sparse_linalg.splu
+
+    class Tracked:
+        def __init__(self, lu):
+            self.lu = lu
+            made.append(threading.current_thread().name)
+
+        def solve(self, r):
+            return self.lu.solve(r)
+
+        def __del__(self):
+            freed.append(threading.current_thread().name)
+
+    monkeypatch.setattr(direct.sparse_linalg, "splu", lambda *a, **k: Tracked(splu(*a, **k)))
     scene = _scene(small_2d, False, "bridge")
     x = scene.x0 * 1.001  # every bridge stretched: H positive definite (up to floppy modes)
     hessian = newton.pair_hessian(x, jnp.ones(scene.bond_i.shape), scene)
@@ -52,6 +72,8 @@ def test_newton_direction_solves_and_renews_its_factor(small_2d):
     direct.release(renewed)
     _, _, none = solve(jnp.int32(-1), hessian, free, b, 1e-10, 100, keep=False)
     assert int(none) == -1 and direct.held() == before
+    assert len(made) == 3 and len(freed) == 3
+    assert all(name.startswith("coatjax-superlu") for name in made + freed), (made, freed)
 
 
 def test_direct_and_iterative_runs_agree(small_2d):
@@ -68,10 +90,14 @@ def test_direct_and_iterative_runs_agree(small_2d):
     assert direct.held() == before  # the run gave its factor back
 
 
-def test_auto_picks_the_iterative_solver_and_direct_refuses_batches(small_2d):
+def test_auto_picks_direct_for_large_single_runs_and_direct_refuses_batches(small_2d):
+    auto = lambda scene, batched=False: quasistatic.resolved(quasistatic.QuasiStatic(), scene, batched).linear_solver
     scene = _scene(small_2d, False, "bridge")
-    assert quasistatic.resolved(quasistatic.QuasiStatic(), scene).linear_solver == "iterative"
-    assert quasistatic.resolved(quasistatic.QuasiStatic(), scene, batched=True).linear_solver == "iterative"
+    assert scene.x0.size < quasistatic.DIRECT_FROM and auto(scene) == "iterative"
+    large = types.SimpleNamespace(x0=np.zeros((quasistatic.DIRECT_FROM // 2, 2)))
+    assert auto(large) == "direct"
+    batch = types.SimpleNamespace(x0=np.zeros((3, quasistatic.DIRECT_FROM // 2, 2)))
+    assert auto(batch, batched=True) == "iterative"
     with pytest.raises(ValueError, match="linear_solver"):
         quasistatic.resolved(quasistatic.QuasiStatic(linear_solver="direct"), scene, batched=True)
     with pytest.raises(ValueError, match="linear_solver"):

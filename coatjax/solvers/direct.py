@@ -18,15 +18,16 @@ solve depends on the factorisation it uses. The callback does not vectorise (``v
 the lanes' host CGs one after another with no gain): batched runs use the two-level iterative
 preconditioner instead (``solvers.newton``).
 
-Known defect: memory grows with the number of callbacks, by about the size of their arguments
-(measured: 3D 100 x 10 x 10 bending, Zhu 100 %, about 40 MB/s with one 8 MB factor held; the 3D
-paper study died in such a run, a 24 GB process killed by the kernel). SuperLU itself frees its factors (100 factorisations
-in a loop: +1 MB), so it is the callback path; until that is fixed the quasi-static solver uses
-this module only when asked (``QuasiStatic(linear_solver="direct")``).
+Every SuperLU object is made, used and freed on one host thread of this module's own
+(``_host``): XLA runs callbacks on threads of its pool, and a SuperLU factor freed on a thread
+other than the one that made it is never freed at all (scipy issue #15921: SciPy tracks SuperLU's
+allocations per thread). Made on one callback thread and dropped on another, every factor leaked
+(3D 60 x 8 x 8 bending: 55 MB/s, the 3D paper study killed at 24 GB); on the one thread, none does.
 """
 from __future__ import annotations
 
 import collections
+import concurrent.futures
 import itertools
 import threading
 
@@ -42,6 +43,8 @@ _CAPACITY = 64
 _factors: collections.OrderedDict[int, sparse_linalg.SuperLU] = collections.OrderedDict()
 _lock = threading.Lock()
 _handles = itertools.count(1)
+# The one thread that touches SuperLU objects (see the module docstring).
+_host = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="coatjax-superlu")
 
 
 def assemble(i, j, blocks, free):
@@ -134,7 +137,11 @@ def _store(lu, old):
     return handle
 
 
-def _direction_host(handle, i, j, n, k, f_over_d, free, b, rtol, max_iter, keep):
+def _direction_host(*args):
+    return _host.submit(_direction, *args).result()
+
+
+def _direction(handle, i, j, n, k, f_over_d, free, b, rtol, max_iter, keep):
     i, j, free, b = np.asarray(i), np.asarray(j), np.asarray(free, np.float64), np.asarray(b, np.float64)
     pairs = _Pairs(i, j, np.asarray(n, np.float64), np.asarray(k, np.float64), np.asarray(f_over_d, np.float64),
                    free)
@@ -152,7 +159,7 @@ def _direction_host(handle, i, j, n, k, f_over_d, free, b, rtol, max_iter, keep)
     precond = lambda r: lu.solve(r.reshape(-1)).reshape(r.shape) * free
     p, its = _pcg(pairs.matvec, b * free, precond, float(rtol), int(max_iter))
     if not keep:
-        release(handle)
+        _drop(handle)
         handle = -1
     elif its > REFACTOR_AFTER:
         with _lock:
@@ -175,9 +182,13 @@ def newton_direction(handle, hessian, free, b, rtol, max_iter, keep=True):
 
 def release(handle):
     """Free a factor from the host table (host side, after a run)."""
+    _host.submit(_drop, int(handle)).result()
+
+
+def _drop(handle):
     with _lock:
-        _factors.pop(int(handle), None)
-        _stale.discard(int(handle))
+        _factors.pop(handle, None)
+        _stale.discard(handle)
 
 
 def held():

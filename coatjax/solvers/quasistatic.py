@@ -45,10 +45,10 @@ class QuasiStatic:
       cg_rtol: relative residual at which each Newton step's conjugate-gradient solve stops.
       tail: after failure, loading goes on to ``tail`` times the failure displacement.
       linear_solver: how each Newton step solves ``H p = -g``: ``"direct"`` (CG preconditioned by
-        a reused sparse LU, ``solvers.direct``: 4-5x faster on full-size samples, but its host
-        callbacks leak memory, see ``solvers.direct``), ``"iterative"`` (CG with the two-level
-        preconditioner: no host callbacks, vmaps) or ``"auto"`` (the default): iterative, until
-        the direct solver's leak is fixed.
+        a reused sparse LU on the host, ``solvers.direct``: 4-5x faster on full-size samples),
+        ``"iterative"`` (CG with the two-level preconditioner: no host callbacks, vmaps) or
+        ``"auto"`` (the default): direct for a single run of at least ``DIRECT_FROM`` position
+        components, iterative for smaller scenes and for vmapped batches.
     """
 
     step: float = 0.1
@@ -95,14 +95,22 @@ class LoadPath:
     x_failure: np.ndarray | None = None
 
 
+# Where the direct solver starts to win (after compilation, Zhu 77 % to failure): 2D 60 x 12
+# tension (288 components) 0.22 s direct against 0.15 s iterative, 2D 150 x 20 (about 1 200)
+# 0.69 against 0.87 s, 3D 40 x 8 x 8 (about 1 150) 4.05 against 4.49 s.
+DIRECT_FROM = 1000
+
+
 def resolved(options: QuasiStatic, scene, batched=False) -> QuasiStatic:
-    """``options`` with ``linear_solver="auto"`` replaced by the choice it makes for ``scene``
-    (the iterative solver: the direct one leaks host memory, ``solvers.direct``)."""
+    """``options`` with ``linear_solver="auto"`` replaced by the choice it makes for ``scene``:
+    the direct solver for one run of at least ``DIRECT_FROM`` position components, the iterative
+    one otherwise (host callbacks run vmapped lanes one after another)."""
     if options.linear_solver == "direct" and batched:
         raise ValueError("linear_solver='direct' cannot run a vmapped batch (host callbacks); use 'iterative'")
     if options.linear_solver != "auto":
         return options
-    return dataclasses.replace(options, linear_solver="iterative")
+    large = scene.x0.shape[-2] * scene.x0.shape[-1] >= DIRECT_FROM
+    return dataclasses.replace(options, linear_solver="direct" if large and not batched else "iterative")
 
 
 @partial(jax.jit, static_argnames=("max_newton", "max_cg"))
