@@ -3,15 +3,16 @@
 On samples of a few thousand particles CG needs about a hundred iterations per Newton step even
 with the two-level preconditioner (gaps of 0.005 radii make bridges ~200x stiffer than their
 neighbours, and a damaged network is nearly floppy). A sparse LU of the free-free Hessian (SuperLU
-through ``scipy.sparse.linalg.splu``, COLAMD ordering) costs about as much as 60 such iterations
-(3D 100 x 10 x 10, 4 128 free components: 35 ms to factor, 1 ms per solve, 20 ms to assemble), so
+through ``scipy.sparse.linalg.splu``, minimum degree on its symmetric graph, no pivoting) costs about as much as 60 such iterations
+(3D 100 x 10 x 10, 4 584 components: 25 to 40 ms to factor, 0.6 to 1 ms per solve, 3 ms to
+assemble, measured on systems taken from a run), so
 it pays only if it is kept: the factor of one Newton step preconditions CG in the following
 steps and load steps, and is renewed only when CG starts to need more than a few iterations.
 
 XLA cannot hold a SuperLU object, so the factors live in a small host-side table and the traced
 program carries an integer handle (``-1``: none yet). Each Newton step is one
-``jax.pure_callback`` that runs the whole preconditioned CG on the host (NumPy matvecs from the
-pair blocks, SuperLU solves), renewing the factor first if the last solve with it needed more
+``jax.pure_callback`` that runs the whole preconditioned CG on the host (Hessian products through the
+pairs' sparse incidence matrix, SuperLU solves), renewing the factor first if the last solve with it needed more
 than ``REFACTOR_AFTER`` iterations: one callback per step, not two per CG iteration (each callback
 costs about 0.5 ms besides its work). A run's handle is threaded through its loop state, so every
 solve depends on the factorisation it uses. The callback does not vectorise (``vmap`` would run
@@ -47,58 +48,86 @@ _handles = itertools.count(1)
 _host = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="coatjax-superlu")
 
 
+class _Pattern:
+    """What of a pair-block Hessian depends only on its pairs (a run's pairs never change): the
+    CSC sparsity over ``n * dim`` components (each pair's four blocks and the whole diagonal)
+    with the slot every block entry lands in, so that filling a matrix is one weighted
+    ``bincount`` instead of a COO sort; and the pairs' incidence matrix ``G`` (row ``p``:
+    ``+1`` at ``j_p``, ``-1`` at ``i_p``), so that ``H v = G^T (blocks (G v))``.
+    Padded slots (self-pairs, zero blocks) are left out of the matrix: it, and so the factor to
+    the last bit, does not depend on the scene's capacity."""
+
+    def __init__(self, i, j, n, dim):
+        p = np.arange(i.size)
+        self.incidence = sparse.csr_matrix((np.r_[np.ones(i.size), -np.ones(i.size)], (np.r_[p, p], np.r_[j, i])),
+                                           shape=(i.size, n))
+        self.incidence_t = self.incidence.T.tocsr()
+        self.real = i != j
+        self.i, self.j = i[self.real], j[self.real]
+        self.size = n * dim
+        comp = np.arange(dim)
+        ri, rj = self.i[:, None] * dim + comp, self.j[:, None] * dim + comp
+        # Entry (a, b) of a pair's block sits at row a, column b of its (ii, jj, ij, ji) block.
+        rows = np.concatenate([np.repeat(r, dim, axis=1).ravel() for r in (ri, rj, ri, rj)] + [np.arange(self.size)])
+        cols = np.concatenate([np.tile(c, (1, dim)).ravel() for c in (ri, rj, rj, ri)] + [np.arange(self.size)])
+        keys, self.slot = np.unique(cols.astype(np.int64) * self.size + rows, return_inverse=True)
+        self.indices = (keys % self.size).astype(np.int32)
+        self.indptr = np.searchsorted(keys // self.size, np.arange(self.size + 1)).astype(np.int32)
+        self.diagonal = self.slot[-self.size:]
+
+    def matrix(self, blocks, free, diagonal):
+        """``D H D + diag(diagonal)`` as CSC, ``H`` made of the pair ``blocks`` (P, dim, dim),
+        ``D = diag(free)``."""
+        blocks, free = blocks[self.real], free.reshape(-1, blocks.shape[-1])
+        fi, fj = free[self.i], free[self.j]
+        masked = lambda a, b: (a[:, :, None] * blocks * b[:, None, :]).ravel()
+        values = np.concatenate([masked(fi, fi), masked(fj, fj), -masked(fi, fj), -masked(fj, fi),
+                                 np.broadcast_to(diagonal, (self.size,))])
+        data = np.bincount(self.slot, weights=values, minlength=self.indices.size)
+        return sparse.csc_matrix((data, self.indices, self.indptr), shape=(self.size, self.size))
+
+    def matvec(self, v, n, k, f_over_d):
+        """``H v`` for the pair blocks ``k n n^T + (f/d)(I - n n^T)``, ``v`` (N, dim)."""
+        w = self.incidence @ v
+        along = np.einsum("pc,pc->p", n, w)
+        return self.incidence_t @ (((k - f_over_d) * along)[:, None] * n + f_over_d[:, None] * w)
+
+
+_patterns: collections.OrderedDict[tuple, _Pattern] = collections.OrderedDict()
+
+
+def _pattern(i, j, n, dim):
+    key = (n, dim, hash(i.tobytes()), hash(j.tobytes()))
+    pattern = _patterns.pop(key, None) or _Pattern(i, j, n, dim)
+    _patterns[key] = pattern
+    while len(_patterns) > 4:  # the scenes being run now
+        _patterns.popitem(last=False)
+    return pattern
+
+
+def _blocks(n, k, f_over_d, positive=False):
+    """(P, dim, dim) pair blocks ``k n n^T + (f/d)(I - n n^T)`` (``newton.PairHessian.blocks``)."""
+    nn = n[:, :, None] * n[:, None, :]
+    k, f_over_d = (np.abs(k), np.abs(f_over_d)) if positive else (k, f_over_d)
+    return k[:, None, None] * nn + f_over_d[:, None, None] * (np.eye(n.shape[1]) - nn)
+
+
 def assemble(i, j, blocks, free):
     """The free-free Hessian as a CSC matrix over all ``N * dim`` components, held components
     replaced by identity rows and a relative shift of ``1e-10`` times the largest diagonal entry
     on the free ones (floppy modes and particles without bonds stay factorable)."""
     i, j, blocks, free = (np.asarray(a) for a in (i, j, blocks, free))
-    # Padded slots are self-pairs with zero blocks: left out, the matrix (and so the factor, to
-    # the last bit) does not depend on the scene's capacity.
-    real = i != j
-    i, j, blocks = i[real], j[real], blocks[real]
-    n, dim = free.shape
-    comp = np.arange(dim)
-    ri, rj = i[:, None] * dim + comp, j[:, None] * dim + comp
-    # Block (a, b) of pair p sits at rows a-components, columns b-components.
-    rows = np.concatenate([np.repeat(r, dim, axis=1).ravel() for r in (ri, rj, ri, rj)])
-    cols = np.concatenate([np.tile(c, (1, dim)).ravel() for c in (ri, rj, rj, ri)])
-    flat = blocks.reshape(-1)
-    f = free.reshape(-1)
-    values = np.concatenate([flat, flat, -flat, -flat]) * f[rows] * f[cols]
-    k = sparse.csc_matrix((values, (rows, cols)), shape=(n * dim, n * dim))
+    f = free.reshape(-1).astype(np.float64)
+    k = _pattern(i, j, *free.shape).matrix(blocks, f, 0.0)
     scale = max(float(k.diagonal().max(initial=0.0)), 1e-300)
-    return k + sparse.diags(np.where(f > 0, 1e-10 * scale, 1.0), format="csc")
+    k.data[_pattern(i, j, *free.shape).diagonal] += np.where(f > 0, 1e-10 * scale, 1.0)
+    return k
 
 
 # A factor is renewed once CG needs more than this many iterations with it: a factor costs
 # about as much as 40 CG iterations with one (3D 100 x 10 x 10), so one this far off pays for its
 # own replacement within a few Newton steps.
 REFACTOR_AFTER = 8
-
-
-class _Pairs:
-    """The pair-block Hessian (``newton.PairHessian``) on the host, free components only."""
-
-    def __init__(self, i, j, n, k, f_over_d, free):
-        self.i, self.j, self.n, self.k, self.fd = i, j, n, k, f_over_d
-        self.free = free
-        # The JAX operator's whisper of Levenberg damping (``newton._masked_system``).
-        self.damping = 1e-12 * float(np.max(np.abs(k) + np.abs(f_over_d), initial=0.0))
-
-    def matvec(self, v):
-        v = v * self.free
-        w = v[self.j] - v[self.i]
-        along = np.einsum("pc,pc->p", self.n, w)
-        hw = ((self.k - self.fd) * along)[:, None] * self.n + self.fd[:, None] * w
-        size = v.shape[0]
-        out = np.stack([np.bincount(self.j, hw[:, c], size) - np.bincount(self.i, hw[:, c], size)
-                        for c in range(v.shape[1])], axis=1)
-        return out * self.free + self.damping * v
-
-    def positive_blocks(self):
-        nn = self.n[:, :, None] * self.n[:, None, :]
-        eye = np.eye(self.n.shape[1])
-        return np.abs(self.k)[:, None, None] * nn + np.abs(self.fd)[:, None, None] * (eye - nn)
 
 
 def _pcg(matvec, b, precond, rtol, max_iter):
@@ -142,9 +171,9 @@ def _direction_host(*args):
 
 
 def _direction(handle, i, j, n, k, f_over_d, free, b, rtol, max_iter, keep):
+    dtype = np.asarray(b).dtype
     i, j, free, b = np.asarray(i), np.asarray(j), np.asarray(free, np.float64), np.asarray(b, np.float64)
-    pairs = _Pairs(i, j, np.asarray(n, np.float64), np.asarray(k, np.float64), np.asarray(f_over_d, np.float64),
-                   free)
+    n, k, f_over_d = (np.asarray(a, np.float64) for a in (n, k, f_over_d))
     handle = int(handle)
     with _lock:
         lu = _factors.get(handle)
@@ -154,17 +183,25 @@ def _direction(handle, i, j, n, k, f_over_d, free, b, rtol, max_iter, keep):
                            f"factor is renewed or released, and at most {_CAPACITY} are held at once; "
                            "use linear_solver='iterative' to run without host factors")
     if renew:
-        lu = sparse_linalg.splu(assemble(i, j, pairs.positive_blocks(), free), permc_spec="COLAMD")
+        # The matrix is symmetric positive definite: a minimum-degree ordering of its own graph
+        # and no pivoting (15-20 % less time to factor and to solve than COLAMD, 3D 100 x 10 x 10).
+        lu = sparse_linalg.splu(assemble(i, j, _blocks(n, k, f_over_d, positive=True), free),
+                                permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options=dict(SymmetricMode=True))
         handle = _store(lu, handle)
-    precond = lambda r: lu.solve(r.reshape(-1)).reshape(r.shape) * free
-    p, its = _pcg(pairs.matvec, b * free, precond, float(rtol), int(max_iter))
+    # The operator of ``newton._masked_system``: H on the free components, with its whisper of
+    # Levenberg damping.
+    damping = 1e-12 * float(np.max(np.abs(k) + np.abs(f_over_d), initial=0.0))
+    pattern = _pattern(i, j, *free.shape)
+    matvec = lambda v: pattern.matvec(v * free, n, k, f_over_d) * free + damping * v
+    precond = lambda r: lu.solve(r.reshape(-1)).reshape(b.shape) * free
+    p, its = _pcg(matvec, b * free, precond, float(rtol), int(max_iter))
     if not keep:
         _drop(handle)
         handle = -1
     elif its > REFACTOR_AFTER:
         with _lock:
             _stale.add(handle)
-    return p.astype(np.asarray(b).dtype), np.asarray(its, np.int32), np.asarray(handle, np.int32)
+    return p.astype(dtype), np.asarray(its, np.int32), np.asarray(handle, np.int32)
 
 
 def newton_direction(handle, hessian, free, b, rtol, max_iter, keep=True):

@@ -96,8 +96,8 @@ class LoadPath:
 
 
 # Where the direct solver starts to win (after compilation, Zhu 77 % to failure): 2D 60 x 12
-# tension (288 components) 0.22 s direct against 0.15 s iterative, 2D 150 x 20 (about 1 200)
-# 0.69 against 0.87 s, 3D 40 x 8 x 8 (about 1 150) 4.05 against 4.49 s.
+# tension (398 components) 0.22 s direct against 0.15 s iterative, 3D 40 x 8 x 8 (1 173)
+# 4.05 against 4.49 s, 2D 150 x 20 (1 662) 0.69 against 0.87 s.
 DIRECT_FROM = 1000
 
 
