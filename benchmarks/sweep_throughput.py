@@ -5,6 +5,11 @@ The loop of ``cj.tension`` calls, ``cj.sweep`` (rows one after another through o
 program) and ``cj.sweep(vectorize=True)`` (vmapped) are each run once to compile (the loop
 compiles once per bond-capacity bucket, the sweep once for the batch), then timed; prints the medians of ``--repeat`` and the ratio per run, and writes
 ``sweep_throughput.json`` to ``--out``. Usage: ``python benchmarks/sweep_throughput.py``.
+
+It also times what batching could gain at best: one CG iteration (Hessian-vector product and
+two-level preconditioner) of one scene, against the same iteration vmapped over the 64 scenes of
+the batch (each row's binder at rn = 1), both in a jitted loop of 2 000 iterations: the per-row
+cost of a loop whose levels ran in perfect step.
 """
 import argparse
 import json
@@ -16,6 +21,50 @@ from pathlib import Path
 import numpy as np
 
 import coatjax as cj
+
+
+def cg_iteration_per_row(packing, A, B, stf, iterations=2000):
+    """Seconds per row of one CG iteration, one scene alone and vmapped over the batch."""
+    import jax
+    import jax.numpy as jnp
+
+    from coatjax import scene as scene_lib
+    from coatjax.solvers import newton
+
+    n, dim = packing.positions.shape
+    structure = scene_lib.Structure(dim=dim, contact=True, compression="bridge")
+    scenes = [scene_lib.build_scene(packing, cj.Binder(a, b, s), rn=1.0, rb=1.0, C=1e4, prescribed=np.zeros((n, dim), bool),
+                                    drive=np.zeros((n, dim)), support=np.zeros(n, bool), structure=structure)
+              for a, b, s in zip(A, B, stf)]
+
+    def iterate(scene):
+        x = scene.x0 * 1.001
+        hessian = newton.pair_hessian(x, scene.bond_mask.astype(x.dtype), scene)
+        hvp, precond = newton._masked_system(hessian, jnp.ones_like(x), scene)
+
+        def body(_, s):
+            p, r, d = s
+            hd = hvp(d)
+            a = jnp.vdot(r, r) / jnp.vdot(d, hd)
+            return p + a * d, r - a * hd, precond(r - a * hd) + 0.1 * d
+
+        b = jnp.ones_like(x)
+        return jax.lax.fori_loop(0, iterations, body, (0 * b, b, precond(b)))[0]
+
+    single, batched = jax.jit(iterate), jax.jit(jax.vmap(iterate))
+    stacked = jax.tree.map(lambda *a: jnp.stack(a), *scenes)
+
+    def seconds(fn, arg):
+        jax.block_until_ready(fn(arg))
+        times = []
+        for _ in range(5):
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(arg))
+            times.append(time.perf_counter() - t0)
+        return statistics.median(times) / iterations
+
+    one, many = seconds(single, scenes[0]), seconds(batched, stacked) / len(scenes)
+    return dict(single_us=one * 1e6, vmapped_per_row_us=many * 1e6, gain=one / many)
 
 
 def main():
@@ -56,6 +105,7 @@ def main():
             worst[name] = max(abs(out[q][k] / getattr(reference[k], q) - 1) for k in range(len(A))
                               for q in ("modulus", "max_stress", "strain_at_failure"))
     result = dict(size=args.size, runs=len(A), particles=int(packing.positions.shape[0]), **timings,
+                  cg_iteration=cg_iteration_per_row(packing, A, B, stf),
                   speedup_per_run={n: timings["loop"]["median_s"] / timings[n]["median_s"]
                                    for n in ("sweep", "sweep_vmapped")},
                   largest_relative_difference=worst)
