@@ -243,3 +243,21 @@ def test_gradients_finite_on_extreme_cases(tiny, case):
     jac = np.stack([np.asarray(g) for g in jax.jacfwd(figures, argnums=(0, 1, 2, 3, 4))(*args)], axis=1)
     assert np.all(np.isfinite(jac))
     assert np.all(jac[0, [0, 1, 3, 4]] > 0)  # a stiffer binder, more bonds, wider bridges: stiffer coating
+
+
+@pytest.mark.slow
+def test_gradient_finite_after_a_3d_bending_sample_comes_apart():
+    """A narrow surrogate (w = 0.01) on a small 3D bending sample: the network comes apart in one
+    snap, loose fragments drift off, and the tangent solve on them used to give NaN derivatives.
+    A sample that has come apart carries no load near these parameters, so its points' load
+    derivatives are 0, and the peak's A derivative is the peak over A (every force scales with A)."""
+    packing = cj.pack(3, (20, 5, 5), seed=0)
+
+    def max_stress(A):
+        return cj.bending(packing, cj.Binder(A, 29.0, 0.41), smooth=0.01, zone=6.0, support=3.0).max_stress
+
+    with warnings.catch_warnings():  # loose fragments after failure: reported, expected here
+        warnings.simplefilter("ignore", RuntimeWarning)
+        value, grad = jax.value_and_grad(max_stress)(jnp.float64(15.5))
+    assert np.isfinite(float(grad))
+    assert float(grad) == pytest.approx(float(value) / 15.5, rel=1e-6)

@@ -217,7 +217,11 @@ def run(base, theta, options=quasistatic.QuasiStatic(), *, contact_factor=None, 
         dload = np.zeros(n_params)
         if du_dtheta is None:
             du_dtheta = np.zeros(n_params)  # an event's, until the derivatives place it
-        if derivatives:
+        # A network that has come apart carries no load, nor does it near these parameters: its
+        # load's derivatives are 0 (and a tangent solve on its loose fragments, some far away,
+        # is ill-posed: it gave NaN on a 3D bending sample).
+        separated = not event and peak > 0 and abs(load) <= 1e-12 * peak
+        if derivatives and not separated:
             free = jnp.asarray(constraints.free_mask())
             rows, dk_rows, du_rows = eye, state["dkappa"], du_dtheta
             if event:  # one more direction: the load displacement alone
