@@ -8,9 +8,11 @@
    covariance with those targets, each parameter marked identifiable where it is below 0.5
    and the normal matrix is well conditioned.
 3. Fits from A, B a factor 2 off (and rn = 1.25 where it is free): tension modulus + peak with
-   rn held; tension, all three figures, all free; tension + bending, all free.
+   rn held; tension, all three figures, all free; tension + bending modulus and peak, all free;
+   tension's three figures + bending modulus, all free.
 
-Prints and writes ``twin_3d.json`` to ``--out``. Usage: ``python benchmarks/twin_3d.py``.
+Prints and writes ``twin_3d.json`` to ``--out``. Usage: ``python benchmarks/twin_3d.py [--cases tension-all]
+[--no-map]`` (smooth width 0.01 and load step 0.1 by default).
 """
 import argparse
 import itertools
@@ -28,12 +30,25 @@ from fitting import Target, calibrate
 from fitting.loss import simulate
 
 
+# The fits from a distant start: name -> (targets, parameters held).
+CASES = {
+    "tension-peak": ([("tension", "modulus"), ("tension", "max_stress")], ("rn",)),
+    "tension-all": ([("tension", q) for q in FIGURES], ()),
+    "tension+bending": ([(t, q) for t in ("tension", "bending") for q in ("modulus", "max_stress")], ()),
+    # The smooth model's bending peak and failure strain do not converge to the hard model's in
+    # 3D (README), its bending modulus does (the exact tangent): this pairing is unbiased.
+    "tension+bending-modulus": ([("tension", q) for q in FIGURES] + [("bending", "modulus")], ()),
+}
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="runs/bench")
     parser.add_argument("--size", default="40x6x6")
-    parser.add_argument("--smooth", type=float, default=0.05)
-    parser.add_argument("--step", type=float, default=0.3, help="load step of the smooth model (fraction of stf)")
+    parser.add_argument("--smooth", type=float, default=0.01)
+    parser.add_argument("--step", type=float, default=0.1, help="load step of the smooth model (fraction of stf)")
+    parser.add_argument("--cases", nargs="*", default=list(CASES), choices=list(CASES), help="which fits to run")
+    parser.add_argument("--no-map", action="store_true", help="skip the identifiability map")
     args = parser.parse_args()
     size = tuple(float(s) for s in args.size.split("x"))
     packing = cj.pack(3, size, seed=0)
@@ -55,7 +70,7 @@ def main():
     # 2. Identifiability map from the Jacobian at the truth.
     t0 = time.perf_counter()
     jac = {}
-    for test in ("tension", "bending"):
+    for test in () if args.no_map else ("tension", "bending"):
         value, J, _ = simulate(test, packing, truth, stf=stf, **fit_options)
         out.setdefault("smooth_at_truth", {})[test] = dict(zip(FIGURES, map(float, value)))
         for k, q in enumerate(FIGURES):
@@ -81,12 +96,9 @@ def main():
 
     # 3. Fits from a distant start.
     start = dict(A=2 * truth["A"], B=0.5 * truth["B"], rn=1.25)
-    cases = [("tension modulus+peak, rn held", [("tension", "modulus"), ("tension", "max_stress")], ("rn",)),
-             ("tension all three, all free", [("tension", q) for q in FIGURES], ()),
-             ("tension+bending modulus+peak, all free", [(t, q) for t in ("tension", "bending")
-                                                          for q in ("modulus", "max_stress")], ())]
     out["fits"] = []
-    for name, keys, fixed in cases:
+    for name in args.cases:
+        keys, fixed = CASES[name]
         t0 = time.perf_counter()
         init = dict(start, rn=truth["rn"]) if "rn" in fixed else start
         fit = calibrate([targets[k] for k in keys], packing, stf=stf, init=init, fixed=fixed, steps=15,
