@@ -2,19 +2,20 @@
 
 On samples of a few thousand particles CG needs about a hundred iterations per Newton step even
 with the two-level preconditioner (gaps of 0.005 radii make bridges ~200x stiffer than their
-neighbours, and a damaged network is nearly floppy). A sparse LU of the free-free Hessian (SuperLU
-through ``scipy.sparse.linalg.splu``, minimum degree on its symmetric graph, no pivoting) costs about as much as 60 such iterations
-(3D 100 x 10 x 10, 4 584 components: 25 to 40 ms to factor, 0.6 to 1 ms per solve, 3 ms to
-assemble, measured on systems taken from a run), so
-it pays only if it is kept: the factor of one Newton step preconditions CG in the following
-steps and load steps, and is renewed only when CG starts to need more than a few iterations.
+neighbours, and a damaged network is nearly floppy). A sparse LU of the free-free Hessian
+(SuperLU through ``scipy.sparse.linalg.splu``, minimum degree on its symmetric graph, no
+pivoting) costs about as much as 60 to 90 such iterations (3D 100 x 10 x 10, 4 584 components:
+25 to 40 ms to factor, 0.6 to 1 ms per solve, 3 ms to assemble, measured on systems taken from a
+run; a two-level CG iteration there takes about 0.4 ms), so it pays only if it is kept: the
+factor of one Newton step preconditions CG in the following steps and load steps, and is
+renewed only when CG starts to need more than a few iterations.
 
 XLA cannot hold a SuperLU object, so the factors live in a small host-side table and the traced
 program carries an integer handle (``-1``: none yet). Each Newton step is one
-``jax.pure_callback`` that runs the whole preconditioned CG on the host (Hessian products through the
-pairs' sparse incidence matrix, SuperLU solves), renewing the factor first if the last solve with it needed more
-than ``REFACTOR_AFTER`` iterations: one callback per step, not two per CG iteration (each callback
-costs about 0.5 ms besides its work). A run's handle is threaded through its loop state, so every
+``jax.pure_callback`` that runs the whole preconditioned CG on the host (Hessian products
+through the pairs' sparse incidence matrix, SuperLU solves), renewing the factor first if the
+last solve with it needed more than ``REFACTOR_AFTER`` iterations: one callback per step, not
+two per CG iteration (each callback costs about 0.5 ms besides its work). A run's handle is threaded through its loop state, so every
 solve depends on the factorisation it uses. The callback does not vectorise (``vmap`` would run
 the lanes' host CGs one after another with no gain): batched runs use the two-level iterative
 preconditioner instead (``solvers.newton``).
@@ -118,9 +119,10 @@ def assemble(i, j, blocks, free):
     on the free ones (floppy modes and particles without bonds stay factorable)."""
     i, j, blocks, free = (np.asarray(a) for a in (i, j, blocks, free))
     f = free.reshape(-1).astype(np.float64)
-    k = _pattern(i, j, *free.shape).matrix(blocks, f, 0.0)
+    pattern = _pattern(i, j, *free.shape)
+    k = pattern.matrix(blocks, f, 0.0)
     scale = max(float(k.diagonal().max(initial=0.0)), 1e-300)
-    k.data[_pattern(i, j, *free.shape).diagonal] += np.where(f > 0, 1e-10 * scale, 1.0)
+    k.data[pattern.diagonal] += np.where(f > 0, 1e-10 * scale, 1.0)
     return k
 
 
