@@ -38,30 +38,24 @@ def cg_iteration_per_row(packing, A, B, stf, iterations=2000):
               for a, b, s in zip(A, B, stf)]
 
     def iterate(scene):
+        # The solver's own CG (newton._pcg) with no tolerance: it runs ``iterations`` iterations
+        # unless it meets negative curvature, so it returns its count too.
         x = scene.x0 * 1.001
         hessian = newton.pair_hessian(x, scene.bond_mask.astype(x.dtype), scene)
         hvp, precond = newton._masked_system(hessian, jnp.ones_like(x), scene)
-
-        def body(_, s):
-            p, r, d = s
-            hd = hvp(d)
-            a = jnp.vdot(r, r) / jnp.vdot(d, hd)
-            return p + a * d, r - a * hd, precond(r - a * hd) + 0.1 * d
-
-        b = jnp.ones_like(x)
-        return jax.lax.fori_loop(0, iterations, body, (0 * b, b, precond(b)))[0]
+        return newton._pcg(hvp, jnp.ones_like(x), precond, 0.0, iterations)
 
     single, batched = jax.jit(iterate), jax.jit(jax.vmap(iterate))
     stacked = jax.tree.map(lambda *a: jnp.stack(a), *scenes)
 
     def seconds(fn, arg):
-        jax.block_until_ready(fn(arg))
+        done = int(np.max(jax.block_until_ready(fn(arg))[1]))  # a vmapped loop runs to its longest lane
         times = []
         for _ in range(5):
             t0 = time.perf_counter()
             jax.block_until_ready(fn(arg))
             times.append(time.perf_counter() - t0)
-        return statistics.median(times) / iterations
+        return statistics.median(times) / done
 
     one, many = seconds(single, scenes[0]), seconds(batched, stacked) / len(scenes)
     return dict(single_us=one * 1e6, vmapped_per_row_us=many * 1e6, gain=one / many)
