@@ -100,6 +100,9 @@ class LoadPath:
 # 4.05 against 4.49 s, 2D 150 x 20 (1 662) 0.69 against 0.87 s.
 DIRECT_FROM = 1000
 
+# Smallest step a cut-back may make, as a fraction of the first step (``_iterate``).
+MIN_STEP = 1e-3
+
 
 def resolved(options: QuasiStatic, scene, batched=False) -> QuasiStatic:
     """``options`` with ``linear_solver="auto"`` replaced by the choice it makes for ``scene``:
@@ -356,9 +359,13 @@ def _iterate(c: _Loop, lane: Lane, options: QuasiStatic, failure_drop, axis) -> 
     x_eq, eps, load, counter, held, counts, residual, overlap, factor = _equilibrate(
         x_start, c.alive, u_try, c.held, scene, lane.force_tol, options, axis, c.factor)
     # A trial that overshoots a bond's stf is cut back: a secant on each overshooting bond's
-    # strain says where it would have crossed.
+    # strain says where it would have crossed. Where a bond's strain jumps past the band at some
+    # u* (a snap of the network), every cut-back lands short of u*, is accepted, and the next
+    # trial overshoots again: steps shrink geometrically toward u* and the run stalls there
+    # (seen: 1 200 steps at u = 5.29 in 3D tension). So a step already below MIN_STEP of the first
+    # is not cut back: its overshoot is accepted and the bond breaks.
     over = (c.alive > 0) & (eps > stf * (1 + tol))
-    refine = trial & jnp.any(over) & (c.refinements < 12)
+    refine = trial & jnp.any(over) & (c.refinements < 12) & (du > MIN_STEP * lane.du)
     rise = jnp.maximum(eps - c.eps_prev, 1e-300)
     t = jnp.min(jnp.where(over, (stf * (1 + 0.5 * tol) - c.eps_prev) / rise, 1.0))
     accept = trial & ~refine
@@ -495,7 +502,8 @@ def run(scene, options: QuasiStatic = QuasiStatic(), *, u_max=None, failure_drop
 
     Each load step: predict the equilibrium along the last step's velocity ``dx/du``, bring the
     free particles to equilibrium; if a bond overshot ``stf`` by more than ``break_tol``, cut
-    the step back (secant) and retry (at most 12 times). Then break the bonds past ``stf`` that
+    the step back (secant) and retry (at most 12 times, and not below ``MIN_STEP`` of the first
+    step, where a bond's strain jumps rather than crosses). Then break the bonds past ``stf`` that
     are within ``break_tol`` of the most strained, re-equilibrate at the same ``u``, and repeat
     until none fails (the cascade). The next step grows or shrinks (by at most 2x) so that no
     intact bond's strain grows by more than ``step * stf`` and its force by more than ``step``
