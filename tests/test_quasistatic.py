@@ -49,3 +49,33 @@ def test_default_law_does_not_depend_on_C(small_2d):
     soft, stiff = (cj.bending(small_2d, binder, C=f * bridge, support=4.0, zone=8.0) for f in (1e2, 1e4))
     for q in ("modulus", "max_stress", "strain_at_failure"):
         assert getattr(soft, q) == pytest.approx(getattr(stiff, q), rel=0.01), q
+
+
+def test_cut_backs_stop_at_the_step_floor():
+    """A trial that overshoots stf is cut back, except once the step is below ``MIN_STEP`` of
+    the first: then its bonds break. (Without the floor a bond whose strain jumps past the band
+    -- a snapping network -- makes every cut-back fall short, and the run creeps toward the snap
+    for thousands of steps.)"""
+    import jax
+
+    from conftest import lattice
+    from coatjax import loading
+    from coatjax.tension import tension_setup
+    from coatjax.solvers import quasistatic as qs
+
+    sample = lattice((10, 3))
+    packing = cj.Packing(sample.positions, sample.radii, sample.box)
+    job = loading.prepare("tension", lambda x, r, b: tension_setup(x, r, b, 2.5), packing,
+                          cj.Binder(1.0, 1.0, 0.5), rn=0.5, rb=1.0, C=None, contact=False, compression="bridge",
+                          strain="gap", solver="quasistatic", solver_options=None, max_strain=None, failure_drop=0.5,
+                          extra_options={})
+    options = qs.resolved(job.options, job.scene)
+    lane, _, _ = qs.prepare(job.scene, options)
+    iterate = jax.jit(qs._iterate, static_argnames=("options", "failure_drop", "axis"))
+    start = qs._start(lane, options)
+    far = 20.0 * float(lane.du)  # twice the strain at which the first bond fails: it overshoots
+    for du, cut_back in ((float(lane.du), True), (0.5 * qs.MIN_STEP * float(lane.du), False)):
+        state = iterate(start._replace(u=far - du, du=du), lane, options, 0.5, 0)
+        assert int(state.refinements) == int(cut_back)
+        broken = (np.asarray(job.scene.bond_mask) > 0) & (np.asarray(state.alive) < 1)
+        assert broken.any() == (not cut_back)
