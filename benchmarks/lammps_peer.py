@@ -56,6 +56,13 @@ from coatjax.tension import tension_setup
 LAMMPS_PYTHON = "/usr/lib/python3/dist-packages"  # Debian's python3-lammps
 
 
+def lammps_available() -> bool:
+    """Whether Debian's LAMMPS library and Python module are installed (without loading them)."""
+    import ctypes.util
+
+    return ctypes.util.find_library("lammps") is not None and Path(LAMMPS_PYTHON, "lammps", "core.py").exists()
+
+
 def load_lammps():
     """Debian's ``lammps`` Python module, or None. Its loader asks for ``liblammps.so``, which
     only the -dev package links; the runtime package has ``liblammps.so.0``, so point it there."""
