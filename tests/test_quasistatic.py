@@ -51,31 +51,49 @@ def test_default_law_does_not_depend_on_C(small_2d):
         assert getattr(soft, q) == pytest.approx(getattr(stiff, q), rel=0.01), q
 
 
+_FLOOR_CHECK = """
+import sys
+import jax
+jax.config.update("jax_enable_x64", True)
+import numpy as np
+import coatjax as cj
+from coatjax import loading
+from coatjax.tension import tension_setup
+from coatjax.solvers import quasistatic as qs
+sys.path.insert(0, sys.argv[1])
+from conftest import lattice
+
+sample = lattice((10, 3))
+packing = cj.Packing(sample.positions, sample.radii, sample.box)
+job = loading.prepare("tension", lambda x, r, b: tension_setup(x, r, b, 2.5), packing, cj.Binder(1.0, 1.0, 0.5),
+                      rn=0.5, rb=1.0, C=None, contact=False, compression="bridge", strain="gap", solver="quasistatic",
+                      solver_options=None, max_strain=None, failure_drop=0.5, extra_options={})
+options = qs.resolved(job.options, job.scene)
+lane, _, _ = qs.prepare(job.scene, options)
+iterate = jax.jit(qs._iterate, static_argnames=("options", "failure_drop", "axis"))
+start = qs._start(lane, options)
+far = 20.0 * float(lane.du)  # twice the strain at which the first bond fails: it overshoots
+for du in (float(lane.du), 0.5 * qs.MIN_STEP * float(lane.du)):
+    state = iterate(start._replace(u=far - du, du=du), lane, options, 0.5, 0)
+    broken = (np.asarray(job.scene.bond_mask) > 0) & (np.asarray(state.alive) < 1)
+    print(int(state.refinements), int(broken.sum()))
+"""
+
+
 def test_cut_backs_stop_at_the_step_floor():
     """A trial that overshoots stf is cut back, except once the step is below ``MIN_STEP`` of
     the first: then its bonds break. (Without the floor a bond whose strain jumps past the band
     -- a snapping network -- makes every cut-back fall short, and the run creeps toward the snap
-    for thousands of steps.)"""
-    import jax
+    for thousands of steps.) Run in a child process: it jits the loop's body on its own, and with
+    it in the suite's process a later XLA compilation crashed."""
+    import subprocess
+    import sys
+    from pathlib import Path
 
-    from conftest import lattice
-    from coatjax import loading
-    from coatjax.tension import tension_setup
-    from coatjax.solvers import quasistatic as qs
-
-    sample = lattice((10, 3))
-    packing = cj.Packing(sample.positions, sample.radii, sample.box)
-    job = loading.prepare("tension", lambda x, r, b: tension_setup(x, r, b, 2.5), packing,
-                          cj.Binder(1.0, 1.0, 0.5), rn=0.5, rb=1.0, C=None, contact=False, compression="bridge",
-                          strain="gap", solver="quasistatic", solver_options=None, max_strain=None, failure_drop=0.5,
-                          extra_options={})
-    options = qs.resolved(job.options, job.scene)
-    lane, _, _ = qs.prepare(job.scene, options)
-    iterate = jax.jit(qs._iterate, static_argnames=("options", "failure_drop", "axis"))
-    start = qs._start(lane, options)
-    far = 20.0 * float(lane.du)  # twice the strain at which the first bond fails: it overshoots
-    for du, cut_back in ((float(lane.du), True), (0.5 * qs.MIN_STEP * float(lane.du), False)):
-        state = iterate(start._replace(u=far - du, du=du), lane, options, 0.5, 0)
-        assert int(state.refinements) == int(cut_back)
-        broken = (np.asarray(job.scene.bond_mask) > 0) & (np.asarray(state.alive) < 1)
-        assert broken.any() == (not cut_back)
+    done = subprocess.run([sys.executable, "-c", _FLOOR_CHECK, str(Path(__file__).parent)], capture_output=True,
+                          text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    (refined, broken_big), (refined_small, broken_small) = (tuple(map(int, l.split())) for l in
+                                                             done.stdout.strip().splitlines()[-2:])
+    assert (refined, broken_big) == (1, 0)  # an ordinary step is cut back, nothing breaks
+    assert refined_small == 0 and broken_small > 0  # below the floor the overshoot is accepted
