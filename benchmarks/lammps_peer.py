@@ -15,8 +15,8 @@ instance. So, as issue 4 suggests:
   grip (``displace_atoms``), equilibrium by LAMMPS's ``minimize`` with ``min_style fire`` and both
   grips held (``fix setforce``, whose sum is the grip force), bonds past ``stf`` deleted
   (``delete_bonds``) and the state re-minimised until none fails, steps sized so no intact bond's
-  strain grows by more than ``--step * stf``, and a step that overshoots a bond's failure cut back
-  by a secant estimate (to ``--break-tol * stf``).
+  strain grows by more than ``step * stf``, and a step that overshoots a bond's failure cut back
+  by a secant estimate (to ``break_tol * stf``).
 - FIRE, not LAMMPS's conjugate gradients: a table's energy and force are separate splines, and
   the CG line searches, which compare energies, stalled on that mismatch ("linesearch alpha is
   zero" in 7 700 of 7 781 minimisations of a 24 x 6 x 6 scene, against 0 with FIRE, which uses
@@ -84,26 +84,21 @@ def load_lammps():
 
 
 def bridge_table(h, h0, A, B, area):
-    """Energy and force of one bridge at surface gaps ``h`` (NumPy), as LAMMPS tables them.
-
-    ``E = h0 * integral F deps`` with ``eps = (h - h0) / h0`` (``coatjax.bonds.bond_energy``), and
-    LAMMPS's force column ``-dE/dr``: the negative of coatjax's ``bond_force`` (positive pulls).
-    """
+    """Energy and force of one bridge at surface gaps ``h``, as LAMMPS tables them: coatjax's
+    ``bonds.bond_energy`` (``dU/dh = F``) and LAMMPS's force column ``-dE/dr``, the negative of
+    ``bonds.bond_force`` (positive pulls together)."""
     eps = (h - h0) / h0
-    et, ec = np.where(eps > 0, eps, 0.0), np.where(eps > 0, 0.0, eps)
-    energy = h0 * A * area * ((et + np.expm1(-B * et) / B) + 0.5 * B * ec**2)
-    force = A * area * (-np.expm1(-B * et) + B * ec)
-    return energy, -force
+    return np.asarray(bonds_lib.bond_energy(eps, h0, A, B, area)), -np.asarray(bonds_lib.bond_force(eps, A, B, area))
 
 
 def contact_table(r, reach, C, r_mean):
-    """Overlap repulsion ``U = C (reach - r)^2 / (2 r_mean)`` for ``r < reach`` and its force."""
-    overlap = np.maximum(reach - r, 0.0)
-    return 0.5 * C * overlap**2 / r_mean, C * overlap / r_mean
+    """Overlap repulsion (``bonds.contact_energy``) at centre distances ``r`` and its force
+    ``C (reach - r) / r_mean``."""
+    return np.asarray(bonds_lib.contact_energy(r - reach, C, r_mean)), C * np.maximum(reach - r, 0.0) / r_mean
 
 
 def group_by_gap(h0, types):
-    """Bins of (nearly) equal count in ``log h0``: ``(type per bond (1-based), median h0 per type)``."""
+    """Bins of (nearly) equal count in order of ``h0``, each at its median (in ``log h0``): ``(type per bond (1-based), median h0 per type)``."""
     order = np.argsort(h0)
     kind = np.empty(h0.size, dtype=int)
     for t, members in enumerate(np.array_split(order, min(types, h0.size))):
@@ -256,7 +251,8 @@ class LammpsTension:
         du = step * self.stf / rate
         peak, u_fail = load, None
         for n in range(max_steps):
-            x_prev, eps_prev = self.positions(), self.strains(self.positions())
+            x_prev = self.positions()
+            eps_prev = self.strains(x_prev)
             for _ in range(8):  # cut back a step that overshoots the first failure
                 self.displace(du)
                 load, hold = self.equilibrate(force_tol * f_ref)

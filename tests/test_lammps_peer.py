@@ -15,22 +15,17 @@ A, B, AREA = 32.0, 36.0, np.pi
 
 
 @pytest.mark.parametrize("h0", [0.005, 0.1, 0.9])
-def test_bridge_table_is_coatjax_bond_law_and_consistent(h0):
+def test_bridge_table_energy_and_force_are_consistent(h0):
     h = np.linspace(-0.2, h0 * 3 + 0.5, 20001)
     energy, force = peer.bridge_table(h, h0, A, B, AREA)
-    eps = (h - h0) / h0
-    # LAMMPS's force column is -dE/dr; coatjax's positive force pulls together.
-    np.testing.assert_allclose(force, -np.asarray(bonds.bond_force(eps, A, B, AREA)), rtol=1e-12, atol=1e-12)
-    np.testing.assert_allclose(energy, np.asarray(bonds.bond_energy(eps, h0, A, B, AREA)), rtol=1e-12, atol=1e-15)
     # LAMMPS wants E and f = -dE/dr consistent: E is the integral of -f (trapezoid rule).
     work = -np.concatenate([[0.0], np.cumsum(0.5 * (force[1:] + force[:-1]) * np.diff(h))])
     np.testing.assert_allclose(energy - energy[0], work, rtol=0, atol=1e-5 * np.abs(energy).max())
 
 
-def test_contact_table_matches_coatjax():
+def test_contact_table_energy_and_force_are_consistent():
     r = np.linspace(1.0, 2.5, 301)
     energy, force = peer.contact_table(r, 2.0, 1e5, 1.0)
-    np.testing.assert_allclose(energy, np.asarray(bonds.contact_energy(r - 2.0, 1e5, 1.0)), rtol=1e-12)
     work = np.concatenate([[0.0], np.cumsum(0.5 * (force[1:] + force[:-1]) * np.diff(r))])
     np.testing.assert_allclose(energy[0] - energy, work, rtol=0, atol=1e-5 * energy.max())
     assert np.all(force[r >= 2.0] == 0) and np.all(force[r < 2.0] > 0)
