@@ -49,12 +49,15 @@ def main():
     parser.add_argument("--step", type=float, default=0.1, help="load step of the smooth model (fraction of stf)")
     parser.add_argument("--cases", nargs="*", default=list(CASES), choices=list(CASES), help="which fits to run")
     parser.add_argument("--no-map", action="store_true", help="skip the identifiability map")
+    parser.add_argument("--residuals", default="hard", choices=("smooth", "hard"),
+                        help="fit the hard model (residuals from hard runs, Jacobian from smooth ones) or the surrogate")
     args = parser.parse_args()
     size = tuple(float(s) for s in args.size.split("x"))
     packing = cj.pack(3, size, seed=0)
     truth = dict(A=15.5, B=29.0, rn=1.0)
     stf = 0.41
     fit_options = dict(smooth=args.smooth, solver_options=QuasiStatic(step=args.step))
+    Path(args.out).mkdir(parents=True, exist_ok=True)
     warnings.simplefilter("ignore", RuntimeWarning)
     out = dict(size=args.size, particles=int(packing.positions.shape[0]), truth=truth, stf=stf, smooth=args.smooth,
                step=args.step)
@@ -102,15 +105,15 @@ def main():
         t0 = time.perf_counter()
         init = dict(start, rn=truth["rn"]) if "rn" in fixed else start
         fit = calibrate([targets[k] for k in keys], packing, stf=stf, init=init, fixed=fixed, steps=15,
+                        residuals=args.residuals, save=Path(args.out) / f"twin_3d_{name}_{args.residuals}_state.json",
                         progress=False, **fit_options)
-        row = dict(case=name, params=fit.params, truth=truth,
+        row = dict(case=name, residuals=args.residuals, params=fit.params, truth=truth,
                    error={k: fit.params[k] / truth[k] - 1 for k in truth}, uncertainty=fit.uncertainty,
                    identifiable=fit.identifiable, simulations=fit.simulations, loss=fit.loss_history,
                    seconds=time.perf_counter() - t0)
         out["fits"].append(row)
         print(name, {k: f"{v:+.2%}" for k, v in row["error"].items()}, f"{fit.simulations} simulations",
               f"{row['seconds']:.0f} s", flush=True)
-    Path(args.out).mkdir(parents=True, exist_ok=True)
     (Path(args.out) / "twin_3d.json").write_text(json.dumps(out, indent=1, default=float))
 
 

@@ -8,16 +8,24 @@ The default optimiser is Levenberg-Marquardt on the weighted residuals: every si
 its exact Jacobian (forward sensitivities), so a Gauss-Newton step uses all of it and a fit needs
 a handful of simulations. Any optax ``GradientTransformation`` can be passed instead; it then
 steps on the loss gradient ``J^T r`` in the unconstrained coordinates (``parameters.Space``).
+
+``residuals="hard"`` fits the hard model instead of its surrogate: the residuals come from hard
+runs and only the Jacobian from smooth ones (a Gauss-Newton method with an approximate Jacobian,
+the defect correction of multi-fidelity optimisation). Its fixed point is where the hard model
+meets the targets, whatever the surrogate's bias; the surrogate only has to point the way. A trial
+step costs one hard run per test, and the smooth runs are made only where a step is accepted.
 """
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import warnings
 from pathlib import Path
 
 import numpy as np
 
+from coatjax import _validate
 from fitting import loss as loss_lib
 from fitting.parameters import NAMES, Space, rn_range as packing_rn_range
 
@@ -53,8 +61,8 @@ class Fit:
     labels: tuple
 
 
-def calibrate(targets, packing, *, stf, init, steps=20, optimizer=None, smooth=0.05, rn_range=None, fixed=(),
-              progress=True, save=None, resume=False, tol=1e-6, **options) -> Fit:
+def calibrate(targets, packing, *, stf, init, steps=20, optimizer=None, smooth=0.05, residuals="smooth",
+              rn_range=None, fixed=(), progress=True, save=None, resume=False, tol=1e-6, **options) -> Fit:
     """Fit ``A``, ``B`` and ``rn`` so that the smooth model reproduces ``targets``.
 
     Args:
@@ -66,7 +74,9 @@ def calibrate(targets, packing, *, stf, init, steps=20, optimizer=None, smooth=0
         may be one start for all or mappings from blend to start.
       steps: optimiser iterations at most.
       optimizer: None (Levenberg-Marquardt) or an optax ``GradientTransformation``.
-      smooth: the surrogate width of the simulations (``cj.tension(smooth=)``).
+      smooth: the surrogate width of the simulations (``cj.tension(smooth=)``), a float.
+      residuals: ``"smooth"`` (fit the surrogate: residuals and Jacobian from one smooth run) or
+        ``"hard"`` (fit the hard model: residuals from hard runs, the Jacobian from smooth ones).
       rn_range: ``(lo, hi)`` range of rn; default ``parameters.rn_range(packing)``.
       fixed: names of parameters held at their ``init`` value (e.g. ``("rn",)``; ``"A"`` holds
         every blend's A).
@@ -83,14 +93,19 @@ def calibrate(targets, packing, *, stf, init, steps=20, optimizer=None, smooth=0
     unknown = set(fixed) - set(NAMES)
     if unknown:
         raise ValueError(f"fixed must name parameters among {NAMES}, got {sorted(unknown)}")
+    if smooth is None:
+        raise ValueError("smooth must be a surrogate width in (0, 0.5], not None: the fit's Jacobian comes from the "
+                         "smooth model (residuals='hard' takes its residuals from the hard model)")
+    _validate.choice("residuals", residuals, ("smooth", "hard"))
     blends = tuple(dict.fromkeys(t.blend for t in targets))
     space = Space(tuple(rn_range) if rn_range is not None else packing_rn_range(packing), blends)
     free = np.array([n not in fixed for n in space.names()], dtype=float)
     stf = _per_blend("stf", stf, blends)
-    evaluate = lambda z: loss_lib.residuals(targets, packing, space, z, stf=stf, smooth=smooth, **options)
+    evaluate = lambda z, width: loss_lib.residuals(targets, packing, space, z, stf=stf, smooth=width, **options)
     # What a saved state must match to be resumed: the problem, not the iteration.
     setup = dict(targets=[dataclasses.astuple(t) for t in targets], fixed=sorted(fixed), rn_range=list(space.rn_range),
-                 stf=stf, smooth=smooth, optimizer=None if optimizer is None else repr(type(optimizer)),
+                 stf=stf, smooth=smooth, residuals=residuals,
+                 optimizer=None if optimizer is None else repr(type(optimizer)),
                  options={k: repr(v) for k, v in sorted(options.items())})
     setup = json.loads(json.dumps(setup))
     state = dict(z=space.to_z(init).tolist(), lam=1e-2, loss=[], params=[], simulations=0, setup=setup)
@@ -106,14 +121,26 @@ def calibrate(targets, packing, *, stf, init, steps=20, optimizer=None, smooth=0
     z = np.array(state["z"])
 
     def run(z):
-        r, J, n = evaluate(z)
+        """``(r, jacobian)`` at ``z``: the residuals, and a function giving their Jacobian to ``z``
+        (with ``residuals="hard"`` its smooth run is made on the first call only)."""
+
+        def smooth_run():
+            r, J, n = evaluate(z, smooth)
+            state["simulations"] += n
+            return r, J * (space.jacobian(z) * free)[None, :]  # fixed parameters get no step
+
+        if residuals == "smooth":
+            r, Jz = smooth_run()
+            return r, lambda: Jz
+        r, _, n = evaluate(z, None)
         state["simulations"] += n
-        return r, J * (space.jacobian(z) * free)[None, :]  # fixed parameters get no step
+        return r, functools.cache(lambda: smooth_run()[1])
 
     from tqdm.auto import tqdm
 
     bar = tqdm(total=steps, desc="calibrate", disable=not progress)
-    r, Jz = run(z)
+    r, jacobian = run(z)
+    Jz = jacobian()
     if not state["loss"]:
         state["loss"].append(0.5 * float(r @ r))
         state["params"].append(space.to_params(z))
@@ -127,7 +154,8 @@ def calibrate(targets, packing, *, stf, init, steps=20, optimizer=None, smooth=0
 
             updates, opt_state = opt.update(Jz.T @ r, opt_state, z)
             z_new = np.asarray(optax.apply_updates(z, updates))
-            r_new, Jz_new = run(z_new)
+            r_new, jacobian = run(z_new)
+            Jz_new = jacobian()
             accepted = True  # a first-order step is taken whatever it does to the loss
         if accepted:
             z, r, Jz = z_new, r_new, Jz_new
@@ -175,10 +203,10 @@ def _levenberg_marquardt_step(z, r, Jz, state, run):
         # A step longer than e (a factor ~3 in A or B) is not trusted.
         dz *= min(1.0, 1.0 / max(np.abs(dz).max(), 1e-300))
         z_try = z + dz
-        r_try, J_try = run(z_try)
+        r_try, jacobian = run(z_try)
         if float(r_try @ r_try) < current:
             state["lam"] = max(state["lam"] / 3.0, 1e-9)
-            return z_try, r_try, J_try, True
+            return z_try, r_try, jacobian(), True
         state["lam"] *= 4.0
     return z, r, Jz, False
 

@@ -81,6 +81,27 @@ def test_twin_calibration_recovers_A_and_B(tmp_path):
     assert all(np.isfinite(list(fit.uncertainty.values()))) and fit.identifiable == {"A": True, "B": True}
 
 
+def test_hard_residuals_fit_the_hard_model_past_the_surrogate_bias():
+    """Targets made by the hard model; the surrogate (w = 0.1) misses them at the truth by
+    several sigma, so fitting it lands off the truth, while ``residuals="hard"`` (hard residuals,
+    smooth Jacobian) lands on it."""
+    packing = cj.pack(2, (24, 8), seed=0)
+    true = dict(A=15.5, B=29.0, rn=1.0)
+    hard, jac, _ = simulate("tension", packing, true, stf=0.41, smooth=None)
+    assert jac is None
+    smooth, _, _ = simulate("tension", packing, true, stf=0.41, smooth=0.1)
+    targets = [Target("tension", q, float(v), 0.01 * abs(float(v))) for q, v in zip(("modulus", "max_stress"), hard)]
+    assert abs(smooth[1] / hard[1] - 1) > 0.02  # the surrogate's peak bias, in sigmas: > 2
+    fit = calibrate(targets, packing, stf=0.41, init=dict(A=8.0, B=15.0, rn=1.0), fixed=("rn",), steps=20,
+                    progress=False, smooth=0.1, residuals="hard")
+    assert abs(fit.params["A"] / true["A"] - 1) < 2e-3 and abs(fit.params["B"] / true["B"] - 1) < 2e-3
+    assert np.abs(fit.residuals).max() < 0.1
+    with pytest.raises(ValueError, match="smooth must be a surrogate width"):
+        calibrate(targets, packing, stf=0.41, init=true, smooth=None, progress=False)
+    with pytest.raises(ValueError, match="residuals must be one of"):
+        calibrate(targets, packing, stf=0.41, init=true, residuals="exact", progress=False)
+
+
 def test_calibrate_takes_an_optax_optimizer_and_checks_resume(tmp_path):
     import optax
 
