@@ -12,8 +12,11 @@ steps on the loss gradient ``J^T r`` in the unconstrained coordinates (``paramet
 ``residuals="hard"`` fits the hard model instead of its surrogate: the residuals come from hard
 runs and only the Jacobian from smooth ones (a Gauss-Newton method with an approximate Jacobian,
 the defect correction of multi-fidelity optimisation). Its fixed point is where the hard model
-meets the targets, whatever the surrogate's bias; the surrogate only has to point the way. A trial
-step costs one hard run per test, and the smooth runs are made only where a step is accepted.
+meets the targets, whatever the surrogate's bias; the surrogate only has to point the way. The
+smooth Jacobian is taken at the start; after that every trial step corrects it by Broyden's
+rank-one secant update from the hard residuals' actual change, and a new smooth run is made only
+where a secant-updated Jacobian finds no lower loss (and once at the end, for the uncertainty). A
+trial step then costs one hard run per test.
 """
 from __future__ import annotations
 
@@ -120,6 +123,8 @@ def calibrate(targets, packing, *, stf, init, steps=20, optimizer=None, smooth=0
                           stacklevel=2)
     z = np.array(state["z"])
 
+    hard = residuals == "hard"
+
     def run(z):
         """``(r, jacobian)`` at ``z``: the residuals, and a function giving their Jacobian to ``z``
         (with ``residuals="hard"`` its smooth run is made on the first call only)."""
@@ -129,7 +134,7 @@ def calibrate(targets, packing, *, stf, init, steps=20, optimizer=None, smooth=0
             state["simulations"] += n
             return r, J * (space.jacobian(z) * free)[None, :]  # fixed parameters get no step
 
-        if residuals == "smooth":
+        if not hard:
             r, Jz = smooth_run()
             return r, lambda: Jz
         r, _, n = evaluate(z, None)
@@ -141,6 +146,7 @@ def calibrate(targets, packing, *, stf, init, steps=20, optimizer=None, smooth=0
     bar = tqdm(total=steps, desc="calibrate", disable=not progress)
     r, jacobian = run(z)
     Jz = jacobian()
+    fresh = True  # Jz is the smooth model's at z (not a secant update)
     if not state["loss"]:
         state["loss"].append(0.5 * float(r @ r))
         state["params"].append(space.to_params(z))
@@ -148,17 +154,22 @@ def calibrate(targets, packing, *, stf, init, steps=20, optimizer=None, smooth=0
     for _ in range(steps):
         current = 0.5 * float(r @ r)
         if optimizer is None:
-            z_new, r_new, Jz_new, accepted = _levenberg_marquardt_step(z, r, Jz, state, run)
+            z_new, r_new, Jz_new, jacobian_new, accepted = _levenberg_marquardt_step(z, r, Jz, state, run,
+                                                                                    secant=hard)
+            if not accepted and not fresh:  # a secant-updated Jacobian that led nowhere: renew it
+                Jz, fresh = jacobian(), True
+                continue
+            fresh_new = not hard
         else:
             import optax
 
             updates, opt_state = opt.update(Jz.T @ r, opt_state, z)
             z_new = np.asarray(optax.apply_updates(z, updates))
-            r_new, jacobian = run(z_new)
-            Jz_new = jacobian()
+            r_new, jacobian_new = run(z_new)
+            Jz_new, fresh_new = jacobian_new(), True
             accepted = True  # a first-order step is taken whatever it does to the loss
         if accepted:
-            z, r, Jz = z_new, r_new, Jz_new
+            z, r, Jz, jacobian, fresh = z_new, r_new, Jz_new, jacobian_new, fresh_new
             state["loss"].append(0.5 * float(r @ r))
             state["params"].append(space.to_params(z))
         state["z"] = z.tolist()
@@ -172,7 +183,8 @@ def calibrate(targets, packing, *, stf, init, steps=20, optimizer=None, smooth=0
         if not accepted:  # no damping found a lower loss: the (slightly noisy) model's floor
             break
     bar.close()
-    return _summarise(space, z, r, Jz, state, free)
+    # The uncertainty is the surrogate's Gauss-Newton covariance at the optimum, not a secant's.
+    return _summarise(space, z, r, Jz if fresh else jacobian(), state, free)
 
 
 def _values(space, z) -> np.ndarray:
@@ -192,9 +204,14 @@ def _per_blend(name, value, blends) -> dict:
     return {blends[0]: float(value)}
 
 
-def _levenberg_marquardt_step(z, r, Jz, state, run):
+def _levenberg_marquardt_step(z, r, Jz, state, run, secant=False):
     """One damped Gauss-Newton step: ``(J^T J + lam diag(J^T J)) dz = -J^T r``; the damping
-    shrinks after a step that lowers the loss and grows (with a retry) after one that does not."""
+    shrinks after a step that lowers the loss and grows (with a retry) after one that does not.
+    Returns ``(z, r, J, jacobian, accepted)``, ``jacobian`` giving the smooth Jacobian at ``z``.
+
+    ``secant``: ``J`` is corrected after every trial by Broyden's rank-one update
+    ``J += (dr - J dz) dz^T / |dz|^2`` from the residuals' actual change (the hard model's, with
+    ``residuals="hard"``), and that, not a new smooth run, is the next step's Jacobian."""
     normal = Jz.T @ Jz
     scale = np.diag(normal) + 1e-12 * np.trace(normal) + 1e-300
     current = float(r @ r)
@@ -204,11 +221,13 @@ def _levenberg_marquardt_step(z, r, Jz, state, run):
         dz *= min(1.0, 1.0 / max(np.abs(dz).max(), 1e-300))
         z_try = z + dz
         r_try, jacobian = run(z_try)
+        if secant:
+            Jz = Jz + np.outer(r_try - r - Jz @ dz, dz) / max(float(dz @ dz), 1e-300)
         if float(r_try @ r_try) < current:
             state["lam"] = max(state["lam"] / 3.0, 1e-9)
-            return z_try, r_try, jacobian(), True
+            return z_try, r_try, Jz if secant else jacobian(), jacobian, True
         state["lam"] *= 4.0
-    return z, r, Jz, False
+    return z, r, Jz, None, False
 
 
 def _summarise(space, z, r, Jz, state, free) -> Fit:
