@@ -7,12 +7,14 @@
    combination of targets, the relative standard deviation of A, B and rn from the Gauss-Newton
    covariance with those targets, each parameter marked identifiable where it is below 0.5
    and the normal matrix is well conditioned.
-3. Fits from A, B a factor 2 off (and rn = 1.25 where it is free): tension modulus + peak with
-   rn held; tension, all three figures, all free; tension + bending modulus and peak, all free;
-   tension's three figures + bending modulus, all free.
+3. Fits from A, B a factor 2 off (and rn = ``--start-rn`` where it is free): tension modulus +
+   peak with rn held; tension, all three figures; tension + bending modulus and peak; tension's
+   three figures + bending modulus; all six figures. ``--residuals hard`` (the default) fits the
+   hard model (``calibrate(residuals="hard")``), ``smooth`` the surrogate; ``--staged`` first fits
+   A and B to the tension modulus and peak at the start's rn, then all from there.
 
-Prints and writes ``twin_3d.json`` to ``--out``. Usage: ``python benchmarks/twin_3d.py [--cases tension-all]
-[--no-map]`` (smooth width 0.01 and load step 0.1 by default).
+Prints and writes ``twin_3d.json`` to ``--out``. Usage: ``python benchmarks/twin_3d.py [--cases tension-peak]
+[--no-map] [--smooth 0.05]`` (smooth width 0.01 and load step 0.1 by default).
 """
 import argparse
 import itertools
@@ -35,6 +37,7 @@ CASES = {
     "tension-peak": ([("tension", "modulus"), ("tension", "max_stress")], ("rn",)),
     "tension-all": ([("tension", q) for q in FIGURES], ()),
     "tension+bending": ([(t, q) for t in ("tension", "bending") for q in ("modulus", "max_stress")], ()),
+    "tension+bending-all": ([(t, q) for t in ("tension", "bending") for q in FIGURES], ()),
     # The smooth model's bending peak and failure strain do not converge to the hard model's in
     # 3D (README), its bending modulus does (the exact tangent): this pairing is unbiased.
     "tension+bending-modulus": ([("tension", q) for q in FIGURES] + [("bending", "modulus")], ()),
@@ -49,6 +52,9 @@ def main():
     parser.add_argument("--step", type=float, default=0.1, help="load step of the smooth model (fraction of stf)")
     parser.add_argument("--cases", nargs="*", default=list(CASES), choices=list(CASES), help="which fits to run")
     parser.add_argument("--no-map", action="store_true", help="skip the identifiability map")
+    parser.add_argument("--start-rn", type=float, default=1.25, help="rn of the distant start")
+    parser.add_argument("--staged", action="store_true",
+                        help="fit A, B to the tension modulus and peak at the start's rn first, then all from there")
     parser.add_argument("--residuals", default="hard", choices=("smooth", "hard"),
                         help="fit the hard model (residuals from hard runs, Jacobian from smooth ones) or the surrogate")
     args = parser.parse_args()
@@ -98,21 +104,23 @@ def main():
                   flush=True)
 
     # 3. Fits from a distant start.
-    start = dict(A=2 * truth["A"], B=0.5 * truth["B"], rn=1.25)
+    start = dict(A=2 * truth["A"], B=0.5 * truth["B"], rn=args.start_rn)
     out["fits"] = []
     for name in args.cases:
         keys, fixed = CASES[name]
         t0 = time.perf_counter()
         init = dict(start, rn=truth["rn"]) if "rn" in fixed else start
-        fit = calibrate([targets[k] for k in keys], packing, stf=stf, init=init, fixed=fixed, steps=15,
-                        residuals=args.residuals, save=Path(args.out) / f"twin_3d_{name}_{args.residuals}_state.json",
-                        progress=False, **fit_options)
-        row = dict(case=name, residuals=args.residuals, params=fit.params, truth=truth,
-                   error={k: fit.params[k] / truth[k] - 1 for k in truth}, uncertainty=fit.uncertainty,
-                   identifiable=fit.identifiable, simulations=fit.simulations, loss=fit.loss_history,
-                   seconds=time.perf_counter() - t0)
+        fit = lambda keys, init, fixed, tag: calibrate(
+            [targets[k] for k in keys], packing, stf=stf, init=init, fixed=fixed, steps=15, residuals=args.residuals,
+            save=Path(args.out) / f"twin_3d_{name}{tag}_{args.residuals}_state.json", progress=False, **fit_options)
+        first = fit(CASES["tension-peak"][0], init, ("rn",), "-stage1") if args.staged and not fixed else None
+        last = fit(keys, init if first is None else first.params, fixed, "")
+        row = dict(case=name, residuals=args.residuals, staged=first is not None, start=init, params=last.params,
+                   truth=truth, error={k: last.params[k] / truth[k] - 1 for k in truth}, uncertainty=last.uncertainty,
+                   identifiable=last.identifiable, simulations=last.simulations + (first.simulations if first else 0),
+                   loss=(first.loss_history if first else []) + last.loss_history, seconds=time.perf_counter() - t0)
         out["fits"].append(row)
-        print(name, {k: f"{v:+.2%}" for k, v in row["error"].items()}, f"{fit.simulations} simulations",
+        print(name, {k: f"{v:+.2%}" for k, v in row["error"].items()}, f"{row['simulations']} simulations",
               f"{row['seconds']:.0f} s", flush=True)
     (Path(args.out) / "twin_3d.json").write_text(json.dumps(out, indent=1, default=float))
 
