@@ -27,3 +27,14 @@ def small_3d():
     from coatjax.packing import pack
 
     return pack(3, (20, 8, 8), seed=0)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _drop_compiled_programs():
+    """Each test module's compiled programs are dropped after it. XLA's CPU executables each hold
+    a few memory mappings, and a whole suite in one process compiles thousands of programs: the
+    process then reaches the kernel's limit of 65 530 mappings (``vm.max_map_count``), and the next
+    compilation's mmap fails inside LLVM as a segmentation fault (seen in clean-clone CI runs, in
+    test_tension, the last module). Modules share few programs, so little is recompiled."""
+    yield
+    jax.clear_caches()
