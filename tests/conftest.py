@@ -31,10 +31,12 @@ def small_3d():
 
 @pytest.fixture(scope="module", autouse=True)
 def _drop_compiled_programs():
-    """Each test module's compiled programs are dropped after it. XLA's CPU executables each hold
-    a few memory mappings, and a whole suite in one process compiles thousands of programs: the
-    process then reaches the kernel's limit of 65 530 mappings (``vm.max_map_count``), and the next
-    compilation's mmap fails inside LLVM as a segmentation fault (seen in clean-clone CI runs, in
-    test_tension, the last module). Modules share few programs, so little is recompiled."""
+    """Each test module's compiled programs are dropped after it. XLA's CPU executables hold
+    memory mappings (about 3 per small program), and the process's count grew to 6 300 over the
+    first three modules (test_bending, test_bonds, test_newton), toward the kernel's limit of 65 530
+    (``vm.max_map_count``) over the whole suite; clean-clone CI runs segfaulted inside XLA
+    compilations late in the suite (test_tension, the last module), as a failed mmap in LLVM
+    would. With the caches cleared after each module the count stays at 1 160. Modules share few
+    programs, so little is recompiled."""
     yield
     jax.clear_caches()
