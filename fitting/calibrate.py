@@ -48,7 +48,8 @@ class Fit:
       identifiable: per fitted parameter, whether the targets determine it (relative standard
         deviation below 1 and the normal matrix well conditioned); fixed ones have zero
         uncertainty and no entry.
-      simulations: full forward simulations run (each with its sensitivities).
+      simulations: full forward simulations run (smooth ones with their sensitivities, and with
+        ``residuals="hard"`` the hard ones too).
       residuals: weighted residuals at the optimum. params_history: parameters per step.
       labels: the fitted coordinates, ``("A", "B", "rn")`` or ``("A[blend]", "B[blend]", ..., "rn")``.
     """
@@ -66,7 +67,8 @@ class Fit:
 
 def calibrate(targets, packing, *, stf, init, steps=20, optimizer=None, smooth=0.05, residuals="smooth",
               rn_range=None, fixed=(), progress=True, save=None, resume=False, tol=1e-6, **options) -> Fit:
-    """Fit ``A``, ``B`` and ``rn`` so that the smooth model reproduces ``targets``.
+    """Fit ``A``, ``B`` and ``rn`` so that the smooth model (with ``residuals="hard"``, the hard
+    model) reproduces ``targets``.
 
     Args:
       targets: a list of ``Target``; targets of several ``blend``s make a multi-blend fit.
