@@ -15,7 +15,10 @@ from fitting.loss import simulate
 warnings.simplefilter("ignore")
 packing = cj.pack(3, (40., 6., 6.), seed=0)
 stf = 0.41
-T = {"tension": {"modulus": 14195.778776090614, "max_stress": 9.362581932927506, "strain_at_failure": 0.020626138253066358}, "bending": {"modulus": 475734.61219117395, "max_stress": 76.4555390718652, "strain_at_failure": 0.021993721489046606}}
+truth = dict(A=15.5, B=29.0, rn=1.0)
+# The twin's targets: the hard model at the truth (as in twin_3d.py).
+T = {test: dict(zip(FIGURES, map(float, simulate(test, packing, truth, stf=stf, smooth=None)[0])))
+     for test in ("tension", "bending")}
 targets = [Target("tension", q, T["tension"][q], 0.02 * T["tension"][q]) for q in ("modulus", "max_stress")]
 rows = []
 for rn in map(float, sys.argv[1:]):
