@@ -7,7 +7,6 @@ Usage: ``python benchmarks/twin_profile.py 1.0 1.1 0.9``.
 """
 import json, time, warnings, sys
 from pathlib import Path
-import numpy as np
 import coatjax as cj
 from coatjax.summary import FIGURES
 from fitting import Target, calibrate
