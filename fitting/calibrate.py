@@ -154,6 +154,8 @@ def calibrate(targets, packing, *, stf, init, steps=20, optimizer=None, smooth=0
         state["params"].append(space.to_params(z))
     opt, opt_state = (None, None) if optimizer is None else (optimizer, optimizer.init(z))
     for _ in range(steps):
+        if np.abs(r).max() < 1e-2:  # every residual within 1 % of its sigma: nothing left to fit
+            break
         current = 0.5 * float(r @ r)
         if optimizer is None:
             z_new, r_new, Jz_new, jacobian_new, accepted = _levenberg_marquardt_step(z, r, Jz, state, run,
@@ -180,7 +182,7 @@ def calibrate(targets, packing, *, stf, init, steps=20, optimizer=None, smooth=0
         bar.update(1)
         bar.set_postfix(loss=f"{state['loss'][-1]:.4g}", **{k: f"{v:.4g}" for k, v in zip(space.labels, _values(space, z))})
         decrease = current - state["loss"][-1]
-        if accepted and ((0 <= decrease <= tol * max(current, 1e-300)) or np.abs(r).max() < 1e-2):
+        if accepted and 0 <= decrease <= tol * max(current, 1e-300):
             break
         if not accepted:  # no damping found a lower loss: the (slightly noisy) model's floor
             break

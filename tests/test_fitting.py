@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 import coatjax as cj
-from fitting import Space, Target, calibrate, film_figures, fit_film, read_targets, write_targets
+from fitting import Space, Target, calibrate, film_figures, fit_film, profile_rn, read_targets, write_targets
 from fitting.loss import simulate
 
 
@@ -146,19 +146,76 @@ def test_multi_blend_calibration_shares_rn_and_fits_each_blend(tmp_path):
     assert fit.covariance.shape == (5, 5) and fit.simulations % 2 == 0  # one run per blend and evaluation
 
 
+def _stand_in(test, packing, params, *, stf, **options):
+    """A stand-in for ``loss.simulate`` with known figures and derivatives: modulus ``A B rn``,
+    peak ``A rn^2 stf``, failure strain ``stf / rn``."""
+    A, B, rn = params["A"], params["B"], params["rn"]
+    value = np.array([A * B * rn, A * rn**2 * stf, stf / rn])
+    jac = np.array([[B * rn, A * rn, A * B], [rn**2 * stf, 0.0, 2 * A * rn * stf], [0.0, 0.0, -stf / rn**2]])
+    return value, jac, True
+
+
+def test_profile_search_finds_rn_and_its_uncertainty(monkeypatch, tmp_path):
+    """``profile_rn`` on the stand-in model, where the profile is known: A, B always meet the
+    modulus and peak, so ``L_p(rn) = ((stf/rn - stf/rn0) / sigma)^2 / 2``, minimal at rn0 with
+    ``sigma_rn = sigma rn0^2 / stf``. Also: warm starts, resume without rerunning, a flat profile
+    flagged, bad bounds rejected."""
+    from fitting import loss, profile
+
+    monkeypatch.setattr(loss, "simulate", _stand_in)
+    starts = []
+    real = profile.calibrate
+    monkeypatch.setattr(profile, "calibrate", lambda *a, **k: starts.append(dict(k["init"])) or real(*a, **k))
+    packing = cj.pack(2, (24, 8), seed=0)
+    stf, truth, sigma = 0.4, dict(A=2.0, B=5.0, rn=1.2), 0.002
+    value = _stand_in("tension", None, truth, stf=stf)[0]
+    targets = [Target("tension", q, v, s) for q, v, s in zip(("modulus", "max_stress", "strain_at_failure"), value,
+                                                             (0.01 * value[0], 0.01 * value[1], sigma))]
+    save = tmp_path / "profile.json"
+    run = lambda resume=False, targets=targets: profile_rn(targets, packing, stf=stf, init=dict(A=4.0, B=2.5, rn=9.0),
+                                                           bounds=(0.5, 1.9), xtol=1e-3, steps=30, progress=False,
+                                                           save=save, resume=resume)
+    prof = run()
+    assert abs(prof.fit.params["rn"] - truth["rn"]) < 2e-3
+    for k in ("A", "B"):
+        assert abs(prof.fit.params[k] / truth[k] - 1) < 5e-3
+    assert prof.fit.uncertainty["rn"] == pytest.approx(sigma * truth["rn"] ** 2 / stf, rel=0.05)
+    assert prof.fit.identifiable == dict(A=True, B=True, rn=True)
+    assert min(prof.loss) == prof.fit.loss_history[-1] and len(prof.rn) == len(starts) <= 12
+    # The first inner fit starts from init (its rn replaced), later ones from the nearest rn's fit.
+    assert starts[0] == dict(A=4.0, B=2.5, rn=prof.rn[0])
+    nearest = min(prof.rn[:2], key=lambda x: abs(x - prof.rn[2]))
+    assert starts[2]["A"] == prof.params[prof.rn.index(nearest)]["A"]
+    assert prof.fit.simulations == sum(prof.simulations)
+    # Resumed: the same path through the saved rn, and only the best point's inner fit rerun.
+    starts.clear()
+    again = run(resume=True)
+    assert again.rn == prof.rn and again.loss == prof.loss and len(starts) == 1
+    with pytest.raises(ValueError, match="holds a profile of other targets"):
+        run(resume=True, targets=targets[:2])
+    # A, B fitted to the modulus and peak alone (which they meet exactly at any rn), the failure
+    # strain added at that A, B: the same curve here, one run more per rn.
+    staged = profile_rn(targets, packing, stf=stf, init=dict(A=4.0, B=2.5), inner=targets[:2], bounds=(0.5, 1.9),
+                        xtol=1e-3, steps=30, progress=False)
+    assert abs(staged.fit.params["rn"] - truth["rn"]) < 2e-3
+    assert staged.fit.loss_history[-1] == min(staged.loss) > 0 and staged.fit.identifiable["rn"]
+    with pytest.raises(ValueError, match="inner must be a non-empty sublist"):
+        profile_rn(targets[:2], packing, stf=stf, init=truth, inner=targets[1:], progress=False)
+    # Without the failure strain, A and B absorb any rn: the profile is flat and rn undetermined.
+    with pytest.warns(RuntimeWarning, match="do not determine rn"):
+        flat = profile_rn(targets[:2], packing, stf=stf, init=truth, bounds=(0.5, 1.9), maxiter=6, progress=False)
+    assert not flat.fit.identifiable["rn"]
+    with pytest.raises(ValueError, match="bounds must satisfy"):
+        profile_rn(targets, packing, stf=stf, init=truth, bounds=(1.5, 1.0), progress=False)
+
+
 def test_multi_blend_jacobian_puts_each_blend_in_its_columns(monkeypatch):
     """The residual Jacobian: a blend's A, B columns hold its own sensitivities, the shared rn
     column every blend's; checked against a stand-in simulation with known derivatives."""
     from fitting import loss
     from fitting.parameters import Space
 
-    def fake(test, packing, params, *, stf, **options):
-        A, B, rn = params["A"], params["B"], params["rn"]
-        value = np.array([A * B * rn, A * rn**2 * stf, stf / rn])
-        jac = np.array([[B * rn, A * rn, A * B], [rn**2 * stf, 0.0, 2 * A * rn * stf], [0.0, 0.0, -stf / rn**2]])
-        return value, jac, True
-
-    monkeypatch.setattr(loss, "simulate", fake)
+    monkeypatch.setattr(loss, "simulate", _stand_in)
     targets = [Target("tension", "modulus", 1.0, 0.5, blend="a"), Target("tension", "max_stress", 1.0, 2.0, blend="b"),
                Target("tension", "strain_at_failure", 0.1, 0.1, blend="b")]
     space = Space((0.1, 2.0), ("a", "b"))
