@@ -37,6 +37,8 @@ def _drop_compiled_programs():
     (``vm.max_map_count``) over the whole suite; clean-clone CI runs segfaulted inside XLA
     compilations late in the suite (test_tension, the last module), as a failed mmap in LLVM
     would. With the caches cleared after each module the count stays at 1 160. Modules share few
-    programs, so little is recompiled."""
+    programs, so little is recompiled. (README's test command runs the modules on pytest-xdist
+    workers, one process per core and each module whole on one worker, ``--dist loadfile``, so
+    that a module's tests still share its compiled programs.)"""
     yield
     jax.clear_caches()
