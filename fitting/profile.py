@@ -46,7 +46,8 @@ class Profile:
     Attributes:
       fit: the inner ``Fit`` at the best rn (its ``params`` hold the fitted A, B and that rn); its
         ``uncertainty["rn"]`` and ``identifiable["rn"]`` (standard deviation below rn) are the
-        profile's, and ``simulations`` counts the whole search.
+        profile's, the last entry of its ``loss_history`` is the profile loss there (with the
+        targets outside ``inner``), and ``simulations`` counts the whole search.
       rn: the rn evaluated, in the order they were, (mean radii).
       loss: the profile loss ``min_{A,B} sum r^2 / 2`` at each.
       params: the inner fit's parameters at each.
@@ -153,8 +154,9 @@ def profile_rn(targets, packing, *, stf, init, inner=None, bounds=None, xtol=0.0
                                       progress=False, **options)
     sigma = _curvature_sigma(order, loss)
     if not sigma < abs(best):
-        warnings.warn(f"the profile loss is flat around rn = {best:.4g} (standard deviation {sigma:.3g}): the targets "
-                      "do not determine rn; add targets that depend on it (another test or quantity) or hold it",
+        warnings.warn(f"the profile loss is flat or not convex around rn = {best:.4g} (its three lowest points give "
+                      f"a standard deviation of {sigma:.3g}): the targets do not determine rn there; add targets that "
+                      "depend on it (another test or quantity), or hold it",
                       RuntimeWarning, stacklevel=2)
     total = sum(done[x][2] for x in dict.fromkeys(order)) + (0 if best in fits else fit.simulations)
     fit = dataclasses.replace(fit, uncertainty=dict(fit.uncertainty, rn=sigma), simulations=total,
