@@ -3,12 +3,12 @@ scene and targets).
 
 Targets: the hard model's tension and bending modulus, peak stress and failure strain at the
 truth (Zhu 58 %: A = 15.5 MPa, B = 29, rn = 1.0), sigma 2 % of each. The search runs over rn in
-``--bounds`` (default 0.5 to 2 mean radii) with, at each rn, A and B fitted to the tension modulus
+``--bounds`` (default 0.8 to 1.5 mean radii, to 0.02 wide, 9 evaluations at most: README's run) with, at each rn, A and B fitted to the tension modulus
 and peak (``calibrate(residuals="hard")``, rn held: two figures, two unknowns) and the other four
 figures evaluated there (``--inner all``: A and B fitted to all six); the first inner fit starts
 from A = 31, B = 14.5.
 Prints the profile and writes ``twin_profile.json`` (and the profile's plot) to ``--out``.
-Usage: ``python benchmarks/twin_profile.py [--bounds 0.5 2.0] [--xtol 0.01]``.
+Usage: ``python benchmarks/twin_profile.py [--bounds 0.8 1.5] [--xtol 0.02] [--maxiter 9]``.
 """
 import argparse
 import json
@@ -26,9 +26,9 @@ from fitting.loss import simulate
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="runs/bench")
-    parser.add_argument("--bounds", type=float, nargs=2, default=(0.5, 2.0))
-    parser.add_argument("--xtol", type=float, default=0.01)
-    parser.add_argument("--maxiter", type=int, default=12)
+    parser.add_argument("--bounds", type=float, nargs=2, default=(0.8, 1.5))
+    parser.add_argument("--xtol", type=float, default=0.02)
+    parser.add_argument("--maxiter", type=int, default=9)
     parser.add_argument("--inner", default="tension", choices=("tension", "all"))
     args = parser.parse_args()
     warnings.simplefilter("ignore", RuntimeWarning)
