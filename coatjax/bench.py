@@ -19,7 +19,8 @@ compile; that run's extra time is reported as ``compile_seconds``), medians of `
 
 Writes ``bench.csv`` (one row per run) and ``bench.png`` (error against time per scene, the
 Pareto front drawn and the default marked), and prints the default's error and whether it sits
-on the front. ``coatjax bench --out runs/bench`` (``--quick`` for a smoke run).
+on the front. ``coatjax bench --out runs/bench`` (``--quick`` for a smoke run; ``--knobs step
+force_tol`` reruns those knobs only and keeps the other rows of ``bench.csv``).
 """
 from __future__ import annotations
 
@@ -64,7 +65,7 @@ def variants(quick=False, dim=2) -> list[Variant]:
 
     qs, dyn = QuasiStatic(), Dynamics()
     steps = (0.4, 0.2, qs.step) if quick else (0.4, 0.2, qs.step, 0.05)
-    tols = (1e-4, qs.force_tol) if quick else (1e-3, 1e-4, 1e-5, qs.force_tol, 1e-8)
+    tols = (1e-2, qs.force_tol) if quick else (1e-2, 3e-3, qs.force_tol, 1e-4, 1e-6, 1e-8)
     breaks = (0.02, qs.break_tol) if quick else (0.02, 0.01, 0.005, qs.break_tol, 1e-3)
     rates = (0.02,) if quick else (0.02, 0.01, 0.005, dyn.rate)[:4 if dim == 2 else 3]
     out = [Variant("step", s, options=(("step", s),)) for s in steps]
@@ -125,14 +126,30 @@ def _run(test, packing, binder, variant: Variant | None, repeats):
     return result, statistics.median(times), times[0]
 
 
-def run(out, quick=False, repeats=3, dims=(2, 3), tests=("tension", "bending"), progress=True) -> list[dict]:
-    """Run the benchmark, write ``bench.csv`` and ``bench.png`` to ``out``; return the rows."""
+KNOBS = ("step", "force_tol", "break_tol", "dynamics_rate", "size")
+
+
+def run(out, quick=False, repeats=3, dims=(2, 3), tests=("tension", "bending"), knobs=None,
+        progress=True) -> list[dict]:
+    """Run the benchmark, write ``bench.csv`` and ``bench.png`` to ``out``; return the rows.
+
+    ``knobs``: run only these (names in ``KNOBS``; None: all). The rows of a ``bench.csv``
+    already in ``out`` that this call does not rerun (other knobs, dims or tests) are kept, so
+    that, e.g., the hour of dynamics runs need not be redone after a change to the quasi-static
+    solver; the fronts are marked over all rows.
+    """
     import coatjax as cj
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     binder = cj.parse_binder(BINDER)
     say = print if progress else (lambda *a, **k: None)
+    if knobs is not None:
+        unknown = sorted(set(knobs) - set(KNOBS))
+        if unknown:
+            raise ValueError(f"knobs must be among {KNOBS}, got {unknown}")
+    rerun = lambda r: (knobs is None or r["knob"] in knobs) and r["dim"] in dims and r["test"] in tests
+    kept = [r for r in read_csv(out / "bench.csv") if not rerun(r)] if (out / "bench.csv").exists() else []
     rows = []
     for dim in dims:
         base = (QUICK_SIZES if quick else SIZES)[dim]
@@ -147,6 +164,8 @@ def run(out, quick=False, repeats=3, dims=(2, 3), tests=("tension", "bending"), 
         for test in tests:
             references, compiled = {}, set()
             for variant in variants(quick, dim):
+                if knobs is not None and variant.knob not in knobs:
+                    continue
                 for scale in {variant.scale, variant.reference_scale}:
                     if scale not in references:
                         references[scale] = _run(test, packing(scale)[0], binder, None, 1)[0]
@@ -168,11 +187,14 @@ def run(out, quick=False, repeats=3, dims=(2, 3), tests=("tension", "bending"), 
                 row = rows[-1]
                 say(f"{dim}D {test:<7} {variant.knob}={variant.value:g}: {seconds:.3g} s, error {row['error']:.2e}",
                     flush=True)
+            rows += [r for r in kept if (r["dim"], r["test"]) == (dim, test)]
             mark_front(rows, dim, test)
             scene = [r for r in rows if r["dim"] == dim and r["test"] == test]
-            default = next(r for r in scene if r["default"])
-            say(f"{dim}D {test}: default error {default['error']:.2e} in {default['seconds']:.3g} s; "
-                f"{'on' if default['on_front'] else 'not on'} the Pareto front", flush=True)
+            for default in (r for r in scene if r["default"]):
+                say(f"{dim}D {test}: default ({default['knob']} range) error {default['error']:.2e} in "
+                    f"{default['seconds']:.3g} s; {'on' if default['on_front'] else 'not on'} the Pareto front",
+                    flush=True)
+    rows += [r for r in kept if (r["dim"], r["test"]) not in {(r2["dim"], r2["test"]) for r2 in rows}]
     write_csv(rows, out / "bench.csv")
     plot(rows, out / "bench.png")
     say(f"wrote {out / 'bench.csv'} and {out / 'bench.png'}")
@@ -185,6 +207,15 @@ def write_csv(rows, path) -> Path:
         writer.writeheader()
         writer.writerows(rows)
     return Path(path)
+
+
+def read_csv(path) -> list[dict]:
+    """The rows of a ``bench.csv``, with numbers and flags as ``run`` returns them."""
+    text = {"test", "size", "knob"}
+    flags = {"default", "on_front"}
+    with open(path, newline="") as fh:
+        return [{k: (v if k in text else v == "True" if k in flags else int(v) if k in ("dim", "runs") else float(v))
+                 for k, v in r.items()} for r in csv.DictReader(fh)]
 
 
 def plot(rows, path) -> Path:

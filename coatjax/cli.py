@@ -161,6 +161,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
     p.set_defaults(func=_cmd_sweep)
 
+    from coatjax.bench import KNOBS  # (numpy only: cheap)
+
     p = sub.add_parser("bench", help="error against run time of every accuracy knob (the Pareto front)",
                        description="For tension and bending in 2D and 3D: each solver knob (quasi-static step and "
                        "tolerance, dynamics rate, sample size) against a tightly converged reference. Writes "
@@ -170,6 +172,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--repeats", type=int, default=3, help="timed runs per point, median reported (default 3)")
     p.add_argument("--dims", type=int, nargs="+", choices=(2, 3), default=[2, 3], help="dimensions (default 2 3)")
     p.add_argument("--tests", nargs="+", choices=("tension", "bending"), default=["tension", "bending"])
+    p.add_argument("--knobs", nargs="+", choices=KNOBS, default=None,
+                   help="rerun only these knobs; the other rows of DIR/bench.csv are kept (default: all)")
     p.set_defaults(func=_cmd_bench)
 
     p = sub.add_parser("example", help="built-in example: zhu-77, 2D 60x12, tension and bending",
@@ -387,7 +391,8 @@ def _cmd_bench(args):
 
     if not 1 <= args.repeats <= 100:
         fail(f"--repeats must be an integer in [1, 100], got {args.repeats}")
-    bench.run(args.out, quick=args.quick, repeats=args.repeats, dims=tuple(args.dims), tests=tuple(args.tests))
+    bench.run(args.out, quick=args.quick, repeats=args.repeats, dims=tuple(args.dims), tests=tuple(args.tests),
+              knobs=args.knobs)
     return 0
 
 

@@ -219,7 +219,9 @@ def prepare(name, make_setup, packing, binder, *, rn, rb, C, contact, compressio
     if not np.any(np.asarray(scene.bond_mask) > 0):
         raise ValueError(f"rn={rn} bonds no pair of this packing; rn must exceed the smallest gap "
                          f"({_smallest_gap(x, radii, box) / r_mean:.3g} mean radii)")
-    if width is not None or solver == "quasistatic":
+    if width is not None:
+        options = solver_options or quasistatic.SMOOTH
+    elif solver == "quasistatic":
         options = solver_options or quasistatic.QuasiStatic()
     else:
         from coatjax.solvers import dynamics

@@ -58,7 +58,7 @@ def tension(packing, binder, rn=1.0, rb=1.0, *, grip=5.0, C=None, contact=True, 
       compression: ``"bridge"`` (default) or ``"literal"``, see ``scene.Structure``.
       strain: ``"gap"`` (default) or ``"center"``, see ``bonds.bond_strain``.
       solver: ``"quasistatic"`` (default) or ``"dynamics"``; ``solver_options`` a
-        ``QuasiStatic`` or ``Dynamics``.
+        ``QuasiStatic`` or ``Dynamics`` (default: theirs; with ``smooth``, ``quasistatic.SMOOTH``).
       max_strain: stop loading at this sample strain (default: 100x the strain of the first break
         predicted by the initial tangent).
       failure_drop: the sample has failed once stress falls to this fraction of the peak.

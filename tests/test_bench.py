@@ -2,6 +2,7 @@
 import csv
 
 import numpy as np
+import pytest
 
 from coatjax import bench, cli
 
@@ -46,3 +47,16 @@ def test_reduced_benchmark_writes_csv_and_plot(tmp_path, monkeypatch):
     # Only the scene's first point carries a warm-up run (it compiles, unless an earlier test did).
     assert float(rows[0]["compile_seconds"]) >= 0 and [float(r["compile_seconds"]) for r in rows[1:]] == [0.0, 0.0]
     assert (tmp_path / "bench.png").read_bytes().startswith(PNG_MAGIC)
+
+    # Rerunning one knob keeps the other rows as they were and replaces that knob's.
+    kept = [r for r in rows if r["knob"] == "step"]
+    rerun = bench.run(tmp_path, quick=True, repeats=1, dims=(2,), tests=("tension",), knobs=["force_tol"],
+                      progress=False)
+    with open(tmp_path / "bench.csv", newline="") as fh:
+        again = list(csv.DictReader(fh))
+    assert [r["knob"] for r in again] == ["force_tol", "step", "step"] and [r["runs"] for r in again] == ["1", "2", "2"]
+    for old, new in zip(kept, again[1:]):
+        assert {k: v for k, v in old.items() if k != "on_front"} == {k: v for k, v in new.items() if k != "on_front"}
+    assert sum(r["on_front"] for r in rerun) >= 1  # the front is marked over kept and new rows
+    with pytest.raises(ValueError, match="knobs must be among"):
+        bench.run(tmp_path, quick=True, dims=(2,), tests=("tension",), knobs=["rate"], progress=False)

@@ -39,7 +39,10 @@ class QuasiStatic:
       break_tol: the first failure of a step is located to within ``break_tol * stf``.
       force_tol: equilibrium tolerance on every free force component, relative to a bridge's
         maximum force ``A pi Rb^2`` (never below what float round-off of the positions allows,
-        ``16 eps k_max |x|_max`` with ``k_max`` the stiffest pair).
+        ``16 eps k_max |x|_max`` with ``k_max`` the stiffest pair). The default 1e-3 is on the
+        error-time front of ``coatjax.bench`` (figures within 1e-4 of 1e-6's, about 25 % faster
+        in 3D); the smooth model's runs default to ``SMOOTH.force_tol`` = 1e-6, since their
+        derivatives are those of an exact equilibrium.
       max_steps: load steps at most (a warning says if the sample had not failed by then).
       stop_fraction: the run ends once the load after a break falls below this fraction of peak.
       cg_rtol: relative residual at which each Newton step's conjugate-gradient solve stops.
@@ -53,7 +56,7 @@ class QuasiStatic:
 
     step: float = 0.1
     break_tol: float = 0.002
-    force_tol: float = 1e-6
+    force_tol: float = 1e-3
     max_steps: int = 4000
     stop_fraction: float = 0.02
     cg_rtol: float = 1e-2
@@ -69,6 +72,11 @@ class QuasiStatic:
         _validate.in_range("stop_fraction", self.stop_fraction, 0.0, 0.5)
         _validate.in_range("tail", self.tail, 1.0, 100.0)
         _validate.positive("cg_rtol", self.cg_rtol, upper=0.5)
+
+
+# The smooth model's default options (``coatjax.smooth``): implicit derivatives of a loose
+# equilibrium are off by about its residual over the forces (3.7e-4 at force_tol 1e-3, 3D bending).
+SMOOTH = QuasiStatic(force_tol=1e-6)
 
 
 @dataclasses.dataclass(frozen=True)

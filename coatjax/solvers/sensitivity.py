@@ -161,7 +161,7 @@ class SmoothPath:
     x_failure: np.ndarray | None = None
 
 
-def run(base, theta, options=quasistatic.QuasiStatic(), *, contact_factor=None, derivatives=True, u_max=None,
+def run(base, theta, options=quasistatic.SMOOTH, *, contact_factor=None, derivatives=True, u_max=None,
         failure_drop=0.5, progress=False, label="") -> SmoothPath:
     """Load the smooth scene ``base`` at ``theta`` until its load has fallen well below
     ``failure_drop`` times the peak (or ``u_max`` / ``options.max_steps``).
