@@ -188,7 +188,7 @@ def child(n_target, search, repeat_base, equilibrium_upto):
 
     # Uniform stretch along x: a nearest x-gap (0.05) opens by 10 % of the failure strain.
     e = 0.1 * float(binder.stf) * (SPACING - 2.0) / SPACING
-    x_st = scene.x0.at[:, 0].multiply(1.0 + e)
+    x_st = jnp.zeros_like(scene.x0).at[:, 0].set(e * scene.x0[:, 0])  # displacements
     alive = jnp.ones(m_cap)
     v = jnp.asarray(np.random.default_rng(1).standard_normal(x.shape))
     del x, r

@@ -62,7 +62,7 @@ def measure(size, repeat):
         alive = jnp.ones(scene.bond_i.shape)
         free = jnp.asarray(1.0 - np.asarray(scene.prescribed, float))
         u = 0.1 * float(binder.stf) * float(jnp.min(scene.h0))  # a small load: every bond stretched a little
-        x = scene.x0 + u * scene.drive
+        x = u * scene.drive  # displacements
         grad = jax.jit(jax.grad(scene_lib.energy))
         hvp = jax.jit(lambda y, v, s: newton.pair_hessian(y, alive, s).matvec(v))
         eq = lambda: quasistatic._equilibrium(x, free, alive, scene, 1e-6 * float(scene.A * scene.area), 1e-2)[0]

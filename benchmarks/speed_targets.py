@@ -1,9 +1,11 @@
-"""Issue 4's speed targets: 3D tension of 100 x 10 x 10 radii and 2D bending of 300 x 30 to failure.
+"""Issue 4's speed targets: 3D tension of 100 x 10 x 10 radii and 2D bending of 300 x 30 to failure,
+and the numpy damped-dynamics peer's scene (3D 82 x 10 x 10, 1 253 spheres, the stiffest binder).
 
-For each scene (Zhu 77 %, rn = rb = 1, seed 0) and each linear solver of the quasi-static solver
-(``direct``: CG preconditioned by a reused sparse LU; ``iterative``: the two-level
-preconditioner), the first run (compilation included) and the median of ``--repeat`` later runs,
-with the solver's counters. Writes ``speed_targets.json`` to ``--out``.
+For each scene (rn = rb = 1, seed 0) and each variant of the quasi-static solver (``direct``: CG
+preconditioned by a reused sparse LU; ``iterative``: the two-level preconditioner; ``float32``:
+the direct one in float32), the first run (compilation included) and the median of
+``--repeat`` later runs (one for the slow iterative variant), with the solver's counters, all
+at the solver's default tolerances. Writes ``speed_targets.json`` to ``--out``.
 Usage: ``python benchmarks/speed_targets.py --out runs/bench [--repeat 3]``.
 """
 import argparse
@@ -15,14 +17,19 @@ from pathlib import Path
 import coatjax as cj
 from coatjax.solvers.quasistatic import QuasiStatic
 
-SCENES = {"3D 100x10x10 tension": (3, (100, 10, 10), "tension"), "2D 300x30 bending": (2, (300, 30), "bending")}
+VARIANTS = {"direct": QuasiStatic(linear_solver="direct"), "iterative": QuasiStatic(linear_solver="iterative"),
+            "float32": QuasiStatic(linear_solver="direct", dtype="float32")}
+# name: (dim, size, test, binder (source, latex %), variants)
+SCENES = {"3D 100x10x10 tension": (3, (100, 10, 10), "tension", ("zhu", 77), ("direct", "float32", "iterative")),
+          "2D 300x30 bending": (2, (300, 30), "bending", ("zhu", 77), ("direct", "float32", "iterative")),
+          "3D 82x10x10 tension, zhu-38 (numpy peer's scene)": (3, (82, 10, 10), "tension", ("zhu", 38),
+                                                               ("direct", "float32"))}
 
 
-def measure(dim, size, test, solver, repeat):
+def measure(dim, size, test, binder, options, repeat):
     packing = cj.pack(dim, size, pvc=0.63, seed=0)
-    binder = cj.binder_from_table("zhu", 77)
-    run = lambda: getattr(cj, test)(packing, binder, rn=1.0, rb=1.0,
-                                    solver_options=QuasiStatic(linear_solver=solver))
+    binder = cj.binder_from_table(*binder)
+    run = lambda: getattr(cj, test)(packing, binder, rn=1.0, rb=1.0, solver_options=options)
     t0 = time.perf_counter()
     first = run()
     first_s = time.perf_counter() - t0
@@ -33,8 +40,9 @@ def measure(dim, size, test, solver, repeat):
         times.append(time.perf_counter() - t0)
     stats = res.info["solver_stats"]
     return dict(first_s=first_s, median_s=statistics.median(times), times_s=times, modulus=res.modulus,
-                max_stress=res.max_stress, strain_at_failure=res.strain_at_failure,
-                particles=res.info["particles"], **{k: stats[k] for k in ("minimisations", "newton_steps", "cg_steps")})
+                max_stress=res.max_stress, strain_at_failure=res.strain_at_failure, particles=res.info["particles"],
+                bonds=res.info["bonds"], force_balance_error=res.info["force_balance_error"],
+                **{k: stats[k] for k in ("minimisations", "newton_steps", "cg_steps", "force_tol")})
 
 
 def main():
@@ -44,16 +52,20 @@ def main():
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     out = {}
-    for name, (dim, size, test) in SCENES.items():
-        for solver in ("direct", "iterative"):
-            r = measure(dim, size, test, solver, args.repeat if solver == "direct" else 1)
-            out.setdefault(name, {})[solver] = r
-            print(f"{name:22s} {solver:9s} first {r['first_s']:6.1f} s, then {r['median_s']:6.1f} s; "
-                  f"{r['minimisations']} equilibria, {r['newton_steps']} Newton steps, {r['cg_steps']} CG iterations; "
-                  f"max stress {r['max_stress']:.6g} MPa, strain at failure {r['strain_at_failure']:.6g}", flush=True)
-        d, i = out[name]["direct"], out[name]["iterative"]
-        print(f"{name:22s} iterative / direct: {i['median_s'] / d['median_s']:.2f}x", flush=True)
-    (args.out / "speed_targets.json").write_text(json.dumps(out, indent=1))
+    for name, (dim, size, test, binder, variants) in SCENES.items():
+        for variant in variants:
+            r = measure(dim, size, test, binder, VARIANTS[variant], 1 if variant == "iterative" else args.repeat)
+            out.setdefault(name, {})[variant] = r
+            print(f"{name}: {variant:9s} first {r['first_s']:6.1f} s, then {r['median_s']:6.1f} s "
+                  f"{[round(t, 2) for t in r['times_s']]}; {r['minimisations']} equilibria, {r['newton_steps']} Newton "
+                  f"steps, {r['cg_steps']} CG iterations; modulus {r['modulus']:.7g} MPa, max stress "
+                  f"{r['max_stress']:.7g} MPa, strain at failure {r['strain_at_failure']:.7g}", flush=True)
+        base = out[name]["direct"]
+        for variant in variants[1:]:
+            r = out[name][variant]
+            errors = ", ".join(f"{q} {r[q] / base[q] - 1:+.1e}" for q in ("modulus", "max_stress", "strain_at_failure"))
+            print(f"{name}: {variant} / direct: {r['median_s'] / base['median_s']:.2f}x the time; {errors}", flush=True)
+        (args.out / "speed_targets.json").write_text(json.dumps(out, indent=1))
 
 
 if __name__ == "__main__":

@@ -40,7 +40,7 @@ def cg_iteration_per_row(packing, A, B, stf, iterations=2000):
     def iterate(scene):
         # The solver's own CG (newton._pcg) with no tolerance: it runs ``iterations`` iterations
         # unless it meets negative curvature, so it returns its count too.
-        x = scene.x0 * 1.001
+        x = scene.x0 * 0.001  # displacements
         hessian = newton.pair_hessian(x, scene.bond_mask.astype(x.dtype), scene)
         hvp, precond = newton._masked_system(hessian, jnp.ones_like(x), scene)
         return newton._pcg(hvp, jnp.ones_like(x), precond, 0.0, iterations)

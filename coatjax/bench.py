@@ -7,14 +7,16 @@ strain are compared with a tightly converged *reference* of the same scene:
 - quasi-static ``step`` (largest strain increment of a bond per load step, in units of stf),
 - quasi-static ``force_tol`` (equilibrium tolerance) and ``break_tol`` (how closely the first
   failure of a step is located),
+- ``dtype``: the quasi-static solver in float32 (value 32) against the default float64,
 - ``dynamics`` against quasi-static, over the dynamics solver's loading ``rate``,
 - sample ``size``: the default run on samples of 0.7 and 1 times the length against a reference
   on a sample twice as long (the finite-size error; the other knobs' references share their scene).
 
 The reference is the quasi-static solver with ``step = 0.02``, ``break_tol = 5e-4`` and
 ``force_tol = 1e-9``. The error of a run is the largest relative error of its three figures.
-Times are wall-clock seconds of the run after compilation (each scene is run once first to
-compile; that run's extra time is reported as ``compile_seconds``), medians of ``repeats``
+Times are wall-clock seconds of the run after compilation (each variant is run once first to
+compile, since the solver's options are static in its compiled loop; that run's extra time is
+reported as ``compile_seconds``), medians of ``repeats``
 (one run for the dynamics solver, whose runs are long).
 
 Writes ``bench.csv`` (one row per run) and ``bench.png`` (error against time per scene, the
@@ -71,6 +73,7 @@ def variants(quick=False, dim=2) -> list[Variant]:
     out = [Variant("step", s, options=(("step", s),)) for s in steps]
     out += [Variant("force_tol", t, options=(("force_tol", t),)) for t in tols]
     out += [Variant("break_tol", b, options=(("break_tol", b),)) for b in breaks]
+    out += [Variant("dtype", 32.0, options=(("dtype", "float32"),))]
     out += [Variant("dynamics_rate", r, solver="dynamics", options=(("rate", r),)) for r in rates]
     if not quick:
         out += [Variant("size", s, scale=s, reference_scale=2.0) for s in (0.7, 1.0)]
@@ -126,7 +129,7 @@ def _run(test, packing, binder, variant: Variant | None, repeats):
     return result, statistics.median(times), times[0]
 
 
-KNOBS = ("step", "force_tol", "break_tol", "dynamics_rate", "size")
+KNOBS = ("step", "force_tol", "break_tol", "dtype", "dynamics_rate", "size")
 
 
 def run(out, quick=False, repeats=3, dims=(2, 3), tests=("tension", "bending"), knobs=None,
@@ -170,7 +173,8 @@ def run(out, quick=False, repeats=3, dims=(2, 3), tests=("tension", "bending"), 
                     if scale not in references:
                         references[scale] = _run(test, packing(scale)[0], binder, None, 1)[0]
                 p, size = packing(variant.scale)
-                key = (variant.solver, variant.scale)
+                # The solver's options are static in its compiled loop: each variant compiles.
+                key = (variant.solver, variant.scale, variant.options)
                 first = None
                 if key not in compiled:  # compile outside the timed runs
                     first = _run(test, p, binder, variant, 1)[1]
@@ -228,7 +232,7 @@ def plot(rows, path) -> Path:
 
     scenes = sorted({(r["dim"], r["test"]) for r in rows})
     fig, axes = plt.subplots(1, len(scenes), figsize=(4.2 * len(scenes), 3.8), squeeze=False)
-    markers = dict(step="o", force_tol="s", break_tol="v", dynamics_rate="^", size="D")
+    markers = dict(step="o", force_tol="s", break_tol="v", dtype="P", dynamics_rate="^", size="D")
     for ax, (dim, test) in zip(axes[0], scenes):
         scene = [r for r in rows if (r["dim"], r["test"]) == (dim, test)]
         floor = 1e-8  # an error of exactly 0 (the reference's own settings) cannot sit on a log axis

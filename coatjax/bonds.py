@@ -144,28 +144,36 @@ def pair_columns(x, i, j):
     return [x[:, c][j] - x[:, c][i] for c in range(x.shape[1])]
 
 
-def pair_distance(x, i, j):
-    """``|x[j] - x[i]|`` of pairs, with a finite gradient at 0 (``safe_norm``)."""
-    sq = sum(w * w for w in pair_columns(x, i, j))
-    positive = sq > 0
-    return jnp.where(positive, jnp.sqrt(jnp.where(positive, sq, 1.0)), 0.0)
+def pair_stretch(disp, i, j, sep0, d0):
+    """Separation and stretch of pairs from the particles' displacements ``disp`` (N, dim).
 
-
-def safe_norm(dx):
-    """``|dx|`` along the last axis with a finite gradient at 0 (the double-where trick)."""
-    sq = jnp.sum(dx**2, axis=-1)
-    positive = sq > 0
-    return jnp.where(positive, jnp.sqrt(jnp.where(positive, sq, 1.0)), 0.0)
-
-
-def bond_strain(d, h, h0, d0, strain: str = "gap"):
-    """Local strain of a bridge.
-
-    ``"gap"`` (default): ``eps = (h - h0) / h0`` with ``h`` the current surface gap, i.e. the
-    strain of a bridge spanning the gap. ``"center"``: ``eps = (d - d0) / d0`` on the
-    centre-to-centre distance, the strain of a spring between centres (much softer: the same
-    separation change is divided by ``d0 ~ 2`` radii instead of ``h0 ~ 0.01 - 1``).
+    ``sep0`` (P, dim) and ``d0`` (P,) are the pairs' reference separation ``x0[j] - x0[i]`` and
+    distance. Returns ``(sep, d, s)``: the current separation as a list of its ``dim`` columns,
+    the distance ``d = |sep|`` (0 with a finite gradient for a self-pair, ``safe_norm``) and the
+    stretch ``s = d - d0``, written as ``(2 sep0 + w).w / (d + d0)`` with ``w = disp[j] - disp[i]``
+    so that it carries the relative precision of ``w``: in float32 a gap of 0.005 radii at 100
+    radii from the origin keeps its strain to about 1e-4, where ``d - d0`` of positions would
+    leave none (a position's round-off is 1e-5 radii there).
     """
-    if strain == "gap":
-        return (h - h0) / h0
-    return (d - d0) / d0
+    w = pair_columns(disp, i, j)
+    sep = [s0 + wc for s0, wc in zip(_columns(sep0), w)]
+    sq = sum(c * c for c in sep)
+    positive = sq > 0
+    d = jnp.where(positive, jnp.sqrt(jnp.where(positive, sq, 1.0)), 0.0)
+    s = sum((2.0 * s0 + wc) * wc for s0, wc in zip(_columns(sep0), w)) / (d + d0)
+    return sep, d, s
+
+
+def _columns(a):
+    return [a[:, c] for c in range(a.shape[1])]
+
+
+def bond_strain(s, h0, d0, strain: str = "gap"):
+    """Local strain of a bridge whose pair is stretched by ``s = d - d0`` (``pair_stretch``).
+
+    ``"gap"`` (default): ``eps = (h - h0) / h0 = s / h0`` with ``h`` the current surface gap,
+    i.e. the strain of a bridge spanning the gap. ``"center"``: ``eps = (d - d0) / d0 = s / d0``
+    on the centre-to-centre distance, the strain of a spring between centres (much softer: the
+    same separation change is divided by ``d0 ~ 2`` radii instead of ``h0 ~ 0.01 - 1``).
+    """
+    return s / (h0 if strain == "gap" else d0)

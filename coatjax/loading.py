@@ -221,6 +221,9 @@ def prepare(name, make_setup, packing, binder, *, rn, rb, C, contact, compressio
                          f"({_smallest_gap(x, radii, box) / r_mean:.3g} mean radii)")
     if width is not None:
         options = solver_options or quasistatic.SMOOTH
+        if getattr(options, "dtype", "float64") != "float64":
+            raise ValueError("smooth requires solver_options.dtype='float64' (its derivatives need the "
+                             "equilibria to far below float32's round-off)")
     elif solver == "quasistatic":
         options = solver_options or quasistatic.QuasiStatic()
     else:

@@ -1,5 +1,9 @@
 """A scene: a packing with its bonds, boundary conditions and binder, ready for a solver.
 
+The state a solver moves is the particles' displacement from the reference, ``disp`` (N, dim),
+not their positions: each pair's stretch is computed from the difference of its displacements
+(``bonds.pair_stretch``), so a gap of 0.005 radii keeps its strain in float32 too (``astype``).
+
 A scene has two parts. ``Structure`` is static (hashable, part of the traced program): the
 dimension, whether overlap contacts exist, the compression law and the strain definition. A
 scene that leaves contacts out compiles a program with no contact term at all. ``Scene``
@@ -62,15 +66,17 @@ class Scene:
     """Arrays of a scene. Lengths in the packing's unit, forces in MPa * length^2.
 
     Attributes:
-      x0: (N, dim) reference positions.
+      x0: (N, dim) reference positions (where ``disp = 0``).
       radii: (N,) radii as simulated.
-      bond_i, bond_j: (M,) bonded pairs; h0, d0: their initial surface gap and centre distance.
-        ``M`` is the capacity: the real bonds first, then padding.
+      bond_i, bond_j: (M,) bonded pairs; h0, d0: their initial surface gap and centre distance;
+        sep0: (M, dim) their reference separation ``x0[j] - x0[i]``. ``M`` is the capacity: the
+        real bonds first, then padding.
       bond_mask: (M,) 1.0 for a real bond, 0.0 for a padded slot.
       contact_i, contact_j: (K,) candidate pairs for overlap repulsion (empty without contact);
         the bond slots come first (``contact_i[:M] == bond_i``, padding included), so a solver
-        can hold one Hessian block per pair. contact_mask: (K,) as ``bond_mask``. contact_reach:
-        (K,) ``r_i + r_j`` of each candidate (kept, not gathered: XLA's CPU gathers are slow).
+        can hold one Hessian block per pair. contact_mask: (K,) as ``bond_mask``. contact_sep0,
+        contact_d0, contact_h0: as ``sep0``, ``d0``, ``h0`` for the candidates (kept, not
+        gathered: XLA's CPU gathers are slow).
       prescribed: (N, dim) bool, displacement components set by the test (grips, pull-up zone).
       drive: (N, dim) displacement of each prescribed component per unit load displacement ``u``.
       support: (N,) bool, particles that a one-sided support keeps from moving up (+y).
@@ -88,11 +94,14 @@ class Scene:
     bond_j: jax.Array
     h0: jax.Array
     d0: jax.Array
+    sep0: jax.Array
     bond_mask: jax.Array
     contact_i: jax.Array
     contact_j: jax.Array
     contact_mask: jax.Array
-    contact_reach: jax.Array
+    contact_sep0: jax.Array
+    contact_d0: jax.Array
+    contact_h0: jax.Array
     prescribed: jax.Array
     drive: jax.Array
     support: jax.Array
@@ -181,12 +190,12 @@ def build_scene(packing, binder, *, rn, rb, C, prescribed, drive, support, struc
     that does not depend on ``rn`` within one bucket (see below).
 
     A padded slot is the self-pair ``(0, 0)`` with mask 0, not a copy of a real pair: a copy's
-    terms would count twice wherever the mask is forgotten, whereas a self-pair has ``d = 0``
-    whatever the positions, so ``safe_norm`` gives it no force, no Hessian block (``n = 0``) and
-    no strain rate even before masking. Its overlap is ``2 r_0``, so the contact energy is masked
-    (``contact_pair_energy``), and the bond energy too (the literal law's compression term is not
-    weighted by ``alive``). Its ``h0 = d0 = r_mean`` are a harmless positive rest length, so no
-    strain or ``1/L0`` divides by zero; stiffness bounds skip padded slots.
+    terms would count twice wherever the mask is forgotten, whereas a self-pair has no
+    separation (``sep0 = 0``) and no stretch whatever the displacements, so it has no force, no
+    Hessian block (``n = 0``) and no strain rate even before masking. Its ``h0 = d0 = r_mean``
+    are a harmless positive rest length and gap, so no strain or ``1/L0`` divides by zero and
+    nothing overlaps; its energies are masked all the same (``bond_mask``, ``contact_mask``), and
+    stiffness bounds skip padded slots.
     """
     radii = np.asarray(packing.radii, dtype=float)
     x0 = np.asarray(packing.positions, dtype=float)
@@ -209,7 +218,8 @@ def build_scene(packing, binder, *, rn, rb, C, prescribed, drive, support, struc
         capacity, below = int(capacity), 0
     bond_mask = _padded(np.ones(m), capacity, 0.0)
     bi, bj = _padded(table.i, capacity, 0), _padded(table.j, capacity, 0)
-    d0 = np.linalg.norm(x0[table.j] - x0[table.i], axis=1)
+    sep0 = np.concatenate([x0[table.j] - x0[table.i], np.zeros((capacity - m, x0.shape[1]))])
+    d0 = np.linalg.norm(sep0[:m], axis=1)
     h0, d0 = _padded(table.h0, capacity, r_mean), _padded(d0, capacity, r_mean)
     if structure.contact:
         # Bond slots first: the candidate list then starts with the bond list (see ``Scene``).
@@ -222,14 +232,19 @@ def build_scene(packing, binder, *, rn, rb, C, prescribed, drive, support, struc
         ci = np.concatenate([bi, _padded(other_i, extra, 0)])
         cj = np.concatenate([bj, _padded(other_j, extra, 0)])
         contact_mask = np.concatenate([bond_mask, _padded(np.ones(other_i.size), extra, 0.0)])
+        contact_h0 = np.concatenate([h0, _padded(h[~bonded], extra, r_mean)])
     else:
-        ci, cj, contact_mask = np.zeros(0, dtype=int), np.zeros(0, dtype=int), np.zeros(0)
+        ci, cj, contact_mask, contact_h0 = np.zeros(0, dtype=int), np.zeros(0, dtype=int), np.zeros(0), np.zeros(0)
+    real = contact_mask > 0
+    contact_sep0 = np.where(real[:, None], x0[cj] - x0[ci], 0.0)
+    contact_d0 = np.where(real, np.linalg.norm(contact_sep0, axis=1), r_mean)
     aggregate, n_coarse = aggregates(x0)
     structure = dataclasses.replace(structure, coarse_cells=n_coarse if n_coarse > 1 else 0)
     f = jnp.asarray
     return Scene(
-        x0=f(x0), radii=f(radii), bond_i=f(bi), bond_j=f(bj), h0=f(h0), d0=f(d0), bond_mask=f(bond_mask),
-        contact_i=f(ci), contact_j=f(cj), contact_mask=f(contact_mask), contact_reach=f(radii[ci] + radii[cj]),
+        x0=f(x0), radii=f(radii), bond_i=f(bi), bond_j=f(bj), h0=f(h0), d0=f(d0), sep0=f(sep0),
+        bond_mask=f(bond_mask), contact_i=f(ci), contact_j=f(cj), contact_mask=f(contact_mask),
+        contact_sep0=f(contact_sep0), contact_d0=f(contact_d0), contact_h0=f(contact_h0),
         prescribed=f(prescribed), drive=f(drive),
         support=f(support),
         aggregate=f(aggregate), A=f(binder.A, dtype=float), B=f(binder.B, dtype=float), stf=f(binder.stf, dtype=float),
@@ -239,24 +254,24 @@ def build_scene(packing, binder, *, rn, rb, C, prescribed, drive, support, struc
     )
 
 
-def bond_gap(d, scene: Scene):
-    """Surface gap of every bond slot at centre distance ``d``: ``h = d - (d0 - h0)``."""
-    return d - (scene.d0 - scene.h0)
+def bond_gap(s, scene: Scene):
+    """Surface gap of every bond slot stretched by ``s``: ``h = h0 + s``."""
+    return scene.h0 + s
 
 
-def strains(x, scene: Scene):
-    """(M,) local strain of every bond at positions ``x`` (0 in padded slots)."""
-    d = bonds_lib.pair_distance(x, scene.bond_i, scene.bond_j)
-    return scene.bond_mask * bonds_lib.bond_strain(d, bond_gap(d, scene), scene.h0, scene.d0, scene.structure.strain)
+def strains(disp, scene: Scene):
+    """(M,) local strain of every bond at displacements ``disp`` (0 in padded slots)."""
+    _, _, s = bonds_lib.pair_stretch(disp, scene.bond_i, scene.bond_j, scene.sep0, scene.d0)
+    return scene.bond_mask * bonds_lib.bond_strain(s, scene.h0, scene.d0, scene.structure.strain)
 
 
-def bond_pair_energy(d, alive, scene: Scene):
-    """(M,) energy of each bond as a function of its centre distance ``d`` (MPa * length^3).
+def bond_pair_energy(s, alive, scene: Scene):
+    """(M,) energy of each bond as a function of its stretch ``s = d - d0`` (MPa * length^3).
 
     ``alive`` (M,) weights each bond (1 intact, 0 broken; fractional values are allowed).
     Padded slots give 0 whatever ``alive`` says (``bond_mask``).
     """
-    eps = bonds_lib.bond_strain(d, bond_gap(d, scene), scene.h0, scene.d0, scene.structure.strain)
+    eps = bonds_lib.bond_strain(s, scene.h0, scene.d0, scene.structure.strain)
     L0 = scene.rest_length
     if scene.structure.smooth:
         return scene.bond_mask * alive * smooth_lib.damage_energy(eps, scene.kappa, L0, scene.A, scene.B, scene.stf,
@@ -270,27 +285,47 @@ def bond_pair_energy(d, alive, scene: Scene):
     return scene.bond_mask * alive * bonds_lib.bond_energy(eps, L0, scene.A, scene.B, scene.area)
 
 
-def contact_pair_energy(d, scene: Scene):
-    """(K,) overlap repulsion of each contact candidate as a function of its centre distance
-    (0 in padded slots, whose self-pair "overlaps" by a diameter)."""
-    return scene.contact_mask * bonds_lib.contact_energy(d - scene.contact_reach, scene.C, scene.r_mean)
+def contact_pair_energy(s, scene: Scene):
+    """(K,) overlap repulsion of each contact candidate as a function of its stretch (0 in
+    padded slots)."""
+    return scene.contact_mask * bonds_lib.contact_energy(scene.contact_h0 + s, scene.C, scene.r_mean)
 
 
-def pair_distances(x, scene: Scene):
-    """Centre distances of the bonds and (if the scene has contacts) of the contact pairs."""
-    d_bond = bonds_lib.pair_distance(x, scene.bond_i, scene.bond_j)
-    if not scene.structure.contact:
-        return d_bond, None
-    return d_bond, bonds_lib.pair_distance(x, scene.contact_i, scene.contact_j)
+def bond_stretch(disp, scene: Scene):
+    """``(sep, d, s)`` of the bond slots (``bonds.pair_stretch``)."""
+    return bonds_lib.pair_stretch(disp, scene.bond_i, scene.bond_j, scene.sep0, scene.d0)
 
 
-def energy(x, alive, scene: Scene):
-    """Total elastic energy (MPa * length^3) of the scene at positions ``x``."""
-    d_bond, d_contact = pair_distances(x, scene)
-    total = jnp.sum(bond_pair_energy(d_bond, alive, scene))
-    if d_contact is not None:
-        total = total + jnp.sum(contact_pair_energy(d_contact, scene))
+def contact_stretch(disp, scene: Scene):
+    """``(sep, d, s)`` of the contact candidates (``bonds.pair_stretch``)."""
+    return bonds_lib.pair_stretch(disp, scene.contact_i, scene.contact_j, scene.contact_sep0, scene.contact_d0)
+
+
+def energy(disp, alive, scene: Scene):
+    """Total elastic energy (MPa * length^3) of the scene at displacements ``disp``."""
+    total = jnp.sum(bond_pair_energy(bond_stretch(disp, scene)[2], alive, scene))
+    if scene.structure.contact:
+        total = total + jnp.sum(contact_pair_energy(contact_stretch(disp, scene)[2], scene))
     return total
+
+
+def astype(scene: Scene, dtype) -> Scene:
+    """The scene with its floating-point arrays in ``dtype`` (e.g. ``jnp.float32``); index and
+    boolean arrays stay as they are."""
+    cast = lambda a: a.astype(dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a
+    return jax.tree.map(cast, scene)
+
+
+def pad_contacts(scene: Scene, length: int) -> Scene:
+    """The scene with its contact candidate list padded (masked self-pairs) to ``length``."""
+    extra = length - scene.contact_i.shape[0]
+    if extra == 0:
+        return scene
+    pad = lambda a, fill: jnp.concatenate([a, jnp.full((extra, *a.shape[1:]), fill, a.dtype)])
+    r = scene.r_mean
+    return dataclasses.replace(scene, contact_i=pad(scene.contact_i, 0), contact_j=pad(scene.contact_j, 0),
+                               contact_mask=pad(scene.contact_mask, 0.0), contact_sep0=pad(scene.contact_sep0, 0.0),
+                               contact_d0=pad(scene.contact_d0, r), contact_h0=pad(scene.contact_h0, r))
 
 
 def bond_stiffness_bound(scene: Scene):

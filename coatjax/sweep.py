@@ -34,6 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from coatjax import _validate
+from coatjax import scene as scene_lib
 from coatjax.binder import Binder
 from coatjax.loading import prepare
 from coatjax.solvers import quasistatic
@@ -204,7 +205,7 @@ def _sweep_rows(test, packings, rows, options, progress=False, vectorize=False) 
             if jobs[k].scene.bond_i.shape[0] != capacity:
                 jobs[k] = job(rows[k], capacity)
         n_contact = max(jobs[k].scene.contact_i.shape[0] for k in members)
-        scenes = [_pad_contacts(jobs[k].scene, n_contact) for k in members]
+        scenes = [scene_lib.pad_contacts(jobs[k].scene, n_contact) for k in members]
         jobs_g = [dataclasses.replace(jobs[k], scene=s) for k, s in zip(members, scenes)]
         for k, r in zip(members, _run_batch(jobs_g, solver_options, progress, t_start, vectorize)):
             results[k] = r
@@ -214,17 +215,6 @@ def _sweep_rows(test, packings, rows, options, progress=False, vectorize=False) 
     columns["failed"] = np.array([bool(res.failed) for res in results])
     columns["bonds"] = np.array([res.info["bonds"] for res in results])
     return Table(columns=columns, results=results, seconds=time.perf_counter() - t_start)
-
-
-def _pad_contacts(scene, length):
-    """The scene with its contact candidate list padded (masked self-pairs) to ``length``."""
-    extra = length - scene.contact_i.shape[0]
-    if extra == 0:
-        return scene
-    pad = lambda a, fill: jnp.concatenate([a, jnp.full(extra, fill, a.dtype)])
-    return dataclasses.replace(scene, contact_i=pad(scene.contact_i, 0), contact_j=pad(scene.contact_j, 0),
-                               contact_mask=pad(scene.contact_mask, 0.0),
-                               contact_reach=pad(scene.contact_reach, 2 * float(scene.radii[0])))
 
 
 def _run_batch(jobs, options, progress, t_start, vectorize):

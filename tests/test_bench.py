@@ -44,8 +44,8 @@ def test_reduced_benchmark_writes_csv_and_plot(tmp_path, monkeypatch):
         assert float(r["error"]) == max(errors) and 0 <= max(errors) < 0.05  # close to the reference
         assert float(r["seconds"]) > 0 and r["runs"] == "2"
     assert any(r["on_front"] == "True" for r in rows)
-    # Only the scene's first point carries a warm-up run (it compiles, unless an earlier test did).
-    assert float(rows[0]["compile_seconds"]) >= 0 and [float(r["compile_seconds"]) for r in rows[1:]] == [0.0, 0.0]
+    # Every variant is warmed up outside its timed runs (its options are static: it compiles).
+    assert all(float(r["compile_seconds"]) >= 0 for r in rows)
     assert (tmp_path / "bench.png").read_bytes().startswith(PNG_MAGIC)
 
     # Rerunning one knob keeps the other rows as they were and replaces that knob's.

@@ -58,6 +58,26 @@ def test_find_bonds_matches_brute_force():
     np.testing.assert_allclose(table.h0, d[table.i, table.j])
 
 
-def test_safe_norm_has_finite_gradient_at_zero():
-    g = jax.grad(lambda v: bonds.safe_norm(v))(jnp.zeros(3))
-    assert np.all(np.isfinite(g))
+def test_pair_stretch_is_d_minus_d0_and_keeps_float32_precision():
+    rng = np.random.default_rng(2)
+    x0 = rng.uniform(0, 100, (40, 3))
+    i, j = np.arange(0, 40, 2), np.arange(1, 40, 2)
+    disp = 1e-3 * rng.normal(size=x0.shape)
+    sep0 = x0[j] - x0[i]
+    d0 = np.linalg.norm(sep0, axis=1)
+    exact = np.linalg.norm(sep0 + disp[j] - disp[i], axis=1) - d0
+    sep, d, s = bonds.pair_stretch(jnp.asarray(disp), i, j, jnp.asarray(sep0), jnp.asarray(d0))
+    np.testing.assert_allclose(np.asarray(s), exact, rtol=1e-9)
+    np.testing.assert_allclose(np.asarray(d), d0 + exact, rtol=1e-12)
+    np.testing.assert_allclose(np.stack(sep, axis=1), sep0 + disp[j] - disp[i], rtol=1e-12)
+    # Float32: the stretch keeps the displacements' relative precision (about 1e-7), where
+    # differencing float32 positions near 100 would leave errors of 1e-5, as large as the stretch.
+    f32 = lambda a: jnp.asarray(a, jnp.float32)
+    s32 = np.asarray(bonds.pair_stretch(f32(disp), i, j, f32(sep0), f32(d0))[2], float)
+    assert np.max(np.abs(s32 - exact)) < 1e-4 * np.max(np.abs(exact))
+    naive = np.linalg.norm(np.asarray(f32(x0 + disp), float)[j] - np.asarray(f32(x0 + disp), float)[i], axis=1) - d0
+    assert np.max(np.abs(naive - exact)) > 100 * np.max(np.abs(s32 - exact))
+    # A self-pair (a padded slot) has no separation, no stretch and a finite gradient.
+    g = jax.grad(lambda u: bonds.pair_stretch(u, np.array([0]), np.array([0]), jnp.zeros((1, 3)),
+                                              jnp.ones(1))[2].sum())(jnp.zeros((2, 3)))
+    assert np.all(np.isfinite(g)) and np.all(g == 0)

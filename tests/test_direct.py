@@ -16,7 +16,7 @@ from test_newton import _scene
 def test_assembled_matrix_is_the_masked_pair_hessian(small_3d):
     scene = _scene(small_3d, True, "bridge")
     rng = np.random.default_rng(2)
-    x = scene.x0 + 0.02 * jnp.asarray(rng.standard_normal(scene.x0.shape))
+    x = 0.02 * jnp.asarray(rng.standard_normal(scene.x0.shape))  # displacements
     hessian = newton.pair_hessian(x, jnp.ones(scene.bond_i.shape), scene)
     free = np.ones(scene.x0.shape)
     free[:7] = 0.0
@@ -50,7 +50,7 @@ def test_newton_direction_solves_and_renews_its_factor(small_2d, monkeypatch):
 
     monkeypatch.setattr(direct.sparse_linalg, "splu", lambda *a, **k: Tracked(splu(*a, **k)))
     scene = _scene(small_2d, False, "bridge")
-    x = scene.x0 * 1.001  # every bridge stretched: H positive definite (up to floppy modes)
+    x = scene.x0 * 0.001  # displacements: every bridge stretched: H positive definite (up to floppy modes)
     hessian = newton.pair_hessian(x, jnp.ones(scene.bond_i.shape), scene)
     free = jnp.ones(scene.x0.shape).at[:4].set(0.0)
     b = jnp.asarray(np.random.default_rng(4).standard_normal(scene.x0.shape)) * free
@@ -79,8 +79,10 @@ def test_newton_direction_solves_and_renews_its_factor(small_2d, monkeypatch):
 def test_direct_and_iterative_runs_agree(small_2d):
     binder = cj.binder_from_table("zhu", 58)
     before = direct.held()
+    # At a force tolerance well below the default's, so that the linear solvers, not where each
+    # Newton iteration happens to stop, decide the agreement.
     runs = {solver: cj.tension(small_2d, binder, rn=1.0,
-                               solver_options=quasistatic.QuasiStatic(linear_solver=solver))
+                               solver_options=quasistatic.QuasiStatic(linear_solver=solver, force_tol=1e-6))
             for solver in ("direct", "iterative")}
     a, b = runs["direct"], runs["iterative"]
     assert a.info["broken"] > 0

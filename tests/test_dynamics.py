@@ -96,7 +96,7 @@ def test_undamped_integrator_conserves_energy_to_second_order():
     omega_max = dynamics._omega_max(scene, mass)
     rng = np.random.default_rng(1)
     free = ~np.asarray(scene.prescribed)
-    x_start = np.asarray(scene.x0) + np.where(free, rng.normal(0.0, 2e-3, free.shape), 0.0)
+    x_start = np.where(free, rng.normal(0.0, 2e-3, free.shape), 0.0)  # displacements
     t_end = 30 * 2 * np.pi / omega_max
     dt = 0.04 / omega_max
     coarse = _energy_error(scene, x_start, mass, dt, t_end)
@@ -112,7 +112,7 @@ def test_time_step_bound_holds_on_the_true_spectrum():
     free = jnp.asarray(~np.asarray(scene.prescribed), float)
     alive = jnp.ones(scene.bond_i.shape)
     grad = lambda y: dynamics._grad(y, alive, scene)
-    op = jax.jit(lambda v: jax.jvp(grad, (scene.x0,), (v * free,))[1] * free / jnp.asarray(mass)[:, None])
+    op = jax.jit(lambda v: jax.jvp(grad, (jnp.zeros_like(scene.x0),), (v * free,))[1] * free / jnp.asarray(mass)[:, None])
     v = jnp.asarray(np.random.default_rng(0).normal(size=scene.x0.shape)) * free
     for _ in range(300):
         w = op(v)

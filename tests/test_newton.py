@@ -29,7 +29,7 @@ def test_pair_hessian_is_the_energy_hessian(dim, contact, compression, small_2d,
         np.testing.assert_array_equal(np.asarray(scene.contact_j[:m]), np.asarray(scene.bond_j))
     rng = np.random.default_rng(0)
     # Large enough that bonds stretch, compress and some surfaces overlap.
-    x = scene.x0 + 0.05 * jnp.asarray(rng.standard_normal(scene.x0.shape))
+    x = 0.05 * jnp.asarray(rng.standard_normal(scene.x0.shape))  # displacements
     alive = jnp.asarray((rng.random(scene.bond_i.shape[0]) > 0.2).astype(float))
     v = jnp.asarray(rng.standard_normal(scene.x0.shape))
     grad = lambda y: jax.grad(scene_lib.energy)(y, alive, scene)
@@ -42,7 +42,7 @@ def test_pair_hessian_is_the_energy_hessian(dim, contact, compression, small_2d,
 
 def test_preconditioner_is_symmetric_positive(small_3d):
     scene = _scene(small_3d, True, "bridge")
-    x = scene.x0 + 0.02 * jnp.asarray(np.random.default_rng(1).standard_normal(scene.x0.shape))
+    x = 0.02 * jnp.asarray(np.random.default_rng(1).standard_normal(scene.x0.shape))  # displacements
     free = jnp.ones(scene.x0.shape).at[:5].set(0.0)
     _, precond = newton._masked_system(newton.pair_hessian(x, jnp.ones(scene.bond_i.shape), scene), free, scene)
     n = scene.x0.size

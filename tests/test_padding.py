@@ -62,7 +62,7 @@ def test_padded_slots_contribute_exactly_nothing(packing, contact, compression, 
         np.testing.assert_array_equal(np.asarray(padded.contact_mask[:2 * m]), np.asarray(padded.bond_mask))
         assert int(np.sum(np.asarray(padded.contact_mask))) == int(np.sum(np.asarray(tight.contact_mask))) > m
     rng = np.random.default_rng(0)
-    x = tight.x0 + 0.05 * jnp.asarray(rng.standard_normal(tight.x0.shape))  # stretched, squeezed, overlapping
+    x = 0.05 * jnp.asarray(rng.standard_normal(tight.x0.shape))  # displacements: stretched, squeezed, overlapping
     alive = jnp.asarray((rng.random(m) > 0.2).astype(float))
     # Padding weighted 1 on purpose: the mask, not alive, must silence it.
     alive_padded = jnp.concatenate([alive, jnp.ones(m)])

@@ -30,6 +30,31 @@ def test_bad_solver_options():
         cj.QuasiStatic(step=0.0)
     with pytest.raises(ValueError, match="force_tol"):
         cj.QuasiStatic(force_tol=1.0)
+    with pytest.raises(ValueError, match="dtype"):
+        cj.QuasiStatic(dtype="float16")
+
+
+@pytest.mark.parametrize("test", ["tension", "bending"])
+def test_float32_agrees_with_float64(small_2d, test):
+    """The state is displacements, so float32 keeps the strain of 0.005-radius gaps at 40 radii
+    from the origin (positions there round off by 4e-6 radii, a strain of 8e-4 on such a gap)."""
+    run = getattr(cj, test)
+    binder = cj.binder_from_table("zhu", 58)
+    kw = dict(support=4.0, zone=8.0) if test == "bending" else {}
+    f64 = run(small_2d, binder, **kw)
+    f32 = run(small_2d, binder, solver_options=cj.QuasiStatic(dtype="float32"), **kw)
+    assert f32.info["broken"] > 0 and f32.info["solver_stats"]["unconverged"] == 0
+    assert f32.info["force_balance_error"] < 1e-3
+    assert f32.stress.dtype == np.float64 and f32.positions.dtype == np.float64
+    for q in ("modulus", "max_stress", "strain_at_failure"):
+        # Not the float64 program run again (that would agree to the last bit), and close to it.
+        assert getattr(f32, q) != getattr(f64, q), q
+        assert getattr(f32, q) == pytest.approx(getattr(f64, q), rel=1e-3), q
+
+
+def test_smooth_model_refuses_float32(small_2d):
+    with pytest.raises(ValueError, match="dtype"):
+        cj.tension(small_2d, cj.binder_from_table("zhu", 58), smooth=0.05, solver_options=cj.QuasiStatic(dtype="float32"))
 
 
 def test_literal_law_tangent_takes_each_bond_on_its_loading_side(small_2d):

@@ -19,8 +19,9 @@ def _scene(packing, contact=True, compression="bridge"):
 
 
 def _deformed(scene, seed=0, amplitude=0.02):
+    """Random displacements (what the scene's functions take) of up to a few ``amplitude``."""
     rng = np.random.default_rng(seed)
-    return scene.x0 + amplitude * jnp.asarray(rng.standard_normal(scene.x0.shape))
+    return amplitude * jnp.asarray(rng.standard_normal(scene.x0.shape))
 
 
 def _rotation(dim, seed=3):
@@ -49,8 +50,10 @@ def test_energy_and_forces_invariant_under_translation_and_rotation(scene):
     shift = jnp.asarray(np.linspace(3.0, -7.0, scene.x0.shape[1]))
     rot = jnp.asarray(_rotation(scene.x0.shape[1]))
     e_t = scene_lib.energy(x + shift, alive, scene)
-    e_r = scene_lib.energy(x @ rot.T, alive, scene)
-    f_r = jax.grad(scene_lib.energy)(x @ rot.T, alive, scene)
+    # Rotating the deformed sample about the origin: positions x0 + x go to (x0 + x) R^T.
+    rotated = (scene.x0 + x) @ rot.T - scene.x0
+    e_r = scene_lib.energy(rotated, alive, scene)
+    f_r = jax.grad(scene_lib.energy)(rotated, alive, scene)
     assert float(e) > 0
     assert float(e_t) == pytest.approx(float(e), rel=1e-9)
     assert float(e_r) == pytest.approx(float(e), rel=1e-9)
@@ -73,10 +76,10 @@ def test_broken_bonds_carry_no_force_and_contacts_repel_overlaps(small_2d):
     scene = _scene(small_2d)
     nothing = jnp.zeros(scene.bond_i.shape)
     # pull everything apart by 10 %: with every bond broken, no force remains
-    x = scene.x0 * 1.1
+    x = 0.1 * scene.x0  # (displacements)
     assert float(jnp.max(jnp.abs(jax.grad(scene_lib.energy)(x, nothing, scene)))) == 0.0
     # squeeze by 10 %: overlaps appear and only contacts resist
-    x = scene.x0 * 0.9
+    x = -0.1 * scene.x0
     assert float(scene_lib.energy(x, nothing, scene)) > 0.0
     no_contact = _scene(small_2d, contact=False)
     assert float(scene_lib.energy(x, nothing, no_contact)) == 0.0
@@ -85,8 +88,8 @@ def test_broken_bonds_carry_no_force_and_contacts_repel_overlaps(small_2d):
 def test_literal_law_repels_broken_neighbours(small_2d):
     scene = _scene(small_2d, contact=False, compression="literal")
     nothing = jnp.zeros(scene.bond_i.shape)
-    assert float(scene_lib.energy(scene.x0 * 0.999, nothing, scene)) > 0.0
-    assert float(scene_lib.energy(scene.x0 * 1.001, nothing, scene)) == 0.0
+    assert float(scene_lib.energy(-0.001 * scene.x0, nothing, scene)) > 0.0
+    assert float(scene_lib.energy(0.001 * scene.x0, nothing, scene)) == 0.0
 
 
 def _unused_fields(fn, scene):
@@ -105,9 +108,9 @@ def test_programs_leave_out_what_the_structure_does_not_have(small_2d):
 
     plain, with_contact = _scene(small_2d, contact=False), _scene(small_2d, contact=True)
     alive = jnp.ones(plain.bond_i.shape)
-    programs = dict(energy=lambda s: scene_lib.energy(s.x0 * 1.01, alive, s),
-                    gradient=lambda s: jax.grad(scene_lib.energy)(s.x0 * 1.01, alive, s),
-                    hessian=lambda s: newton.pair_hessian(s.x0 * 1.01, alive, s).matvec(s.x0))
+    programs = dict(energy=lambda s: scene_lib.energy(s.x0 * 0.01, alive, s),
+                    gradient=lambda s: jax.grad(scene_lib.energy)(s.x0 * 0.01, alive, s),
+                    hessian=lambda s: newton.pair_hessian(s.x0 * 0.01, alive, s).matvec(s.x0))
     for name, fn in programs.items():
         unused = _unused_fields(fn, plain)
         assert {"contact_i", "contact_j", "kappa", "width"} <= unused, name

@@ -18,11 +18,15 @@ A, B, STF, RN = [15.5, 9.4, 4.9], [29.0, 24.0, 15.0], [0.41, 2.0, 0.8], [1.0, 0.
 
 @pytest.mark.parametrize("vectorize", [False, True])
 def test_tension_rows_equal_single_runs(packing, vectorize):
-    table = cj.sweep("tension", packing, A=A, B=B, stf=STF, rn=RN, progress=False, vectorize=vectorize)
+    # The vmapped program rounds differently from the single one, and at the default force_tol
+    # (1e-3) where a Newton iteration stops can move a figure by a few 1e-6 (measured 4e-6): so
+    # the vmapped rows are compared at a tolerance where the solver, not the stop, decides.
+    options = dict(solver_options=cj.QuasiStatic(force_tol=1e-6)) if vectorize else {}
+    table = cj.sweep("tension", packing, A=A, B=B, stf=STF, rn=RN, progress=False, vectorize=vectorize, **options)
     assert len(table) == 3 and list(table["rn"]) == RN
     assert len(set(table["bonds"])) == 3  # the rows really do differ in their bonds
     for k in range(3):
-        single = cj.tension(packing, cj.Binder(A[k], B[k], STF[k]), rn=RN[k])
+        single = cj.tension(packing, cj.Binder(A[k], B[k], STF[k]), rn=RN[k], **options)
         for q in FIGURES:
             assert table[q][k] == pytest.approx(getattr(single, q), rel=1e-6), (k, q)
         assert table["failed"][k] == single.failed and table["bonds"][k] == single.info["bonds"]

@@ -168,7 +168,7 @@ def _integer(name, value, upper):
 
 
 class _State(NamedTuple):
-    x: jax.Array  # (N, dim) positions
+    x: jax.Array  # (N, dim) displacements from scene.x0
     v: jax.Array  # (N, dim) velocities
     g: jax.Array  # (N, dim) grad E at x (minus the elastic force)
     alive: jax.Array  # (M,) 1 intact, 0 broken
@@ -235,10 +235,9 @@ def _step(state: _State, params: _Params, scene) -> _State:
     u = params.v_grip * (step * dt)
     v_half = state.v + 0.5 * dt * (-state.g * inv_m - gamma * state.v)
     x = state.x + dt * v_half
-    x = jnp.where(prescribed, scene.x0 + u * scene.drive, x)
-    y0 = scene.x0[:, 1]
-    at_support = scene.support & (x[:, 1] >= y0)
-    x = x.at[:, 1].set(jnp.where(at_support, y0, x[:, 1]))
+    x = jnp.where(prescribed, u * scene.drive, x)  # displacements, as every x here
+    at_support = scene.support & (x[:, 1] >= 0.0)
+    x = x.at[:, 1].set(jnp.where(at_support, 0.0, x[:, 1]))
     eps = scene_lib.strains(x, scene)
     alive = jnp.where(eps > params.break_strain, 0.0, state.alive)
     g = _grad(x, alive, scene)
@@ -255,7 +254,7 @@ def _measure(state: _State, params: _Params, scene):
     g_axis = g @ e
     constrained = jnp.any(scene.prescribed & (e > 0), axis=1) & (scene.drive @ e == 0)
     # Supports push along y: they count when the load axis is y (bending).
-    held = scene.support & (state.x[:, 1] >= scene.x0[:, 1]) & (e[1] > 0)
+    held = scene.support & (state.x[:, 1] >= 0.0) & (e[1] > 0)
     counter = jnp.sum(jnp.where(constrained | held, g_axis, 0.0))
     broken = jnp.sum((state.alive <= 0) & (scene.bond_mask > 0))
     return load, counter, broken
@@ -306,9 +305,10 @@ def _start_deflection(free, scene, rhs, shift_mass):
     (``shift_mass = shift * m``, (N,)) by Jacobi-preconditioned CG."""
     alive = scene.bond_mask
     grad = lambda y: _grad(y, alive, scene)
-    diag = newton.hessian_diagonal(scene.x0, alive, scene) * free + shift_mass[:, None]
+    rest = jnp.zeros_like(scene.x0)
+    diag = newton.hessian_diagonal(rest, alive, scene) * free + shift_mass[:, None]
     minv = free / jnp.where(free > 0, diag, 1.0)
-    op = lambda d: (jax.jvp(grad, (scene.x0,), (d * free,))[1] + shift_mass[:, None] * d) * free
+    op = lambda d: (jax.jvp(grad, (rest,), (d * free,))[1] + shift_mass[:, None] * d) * free
     b = rhs * free
     bnorm = jnp.linalg.norm(b)
 
@@ -390,7 +390,7 @@ def run(scene, options: Dynamics = Dynamics(), *, u_max=None, failure_drop=0.5, 
 
     # Steady state of the linearised scene at grip speed v: velocity v p, damping deflection delta.
     v0 = np.where(prescribed, v_grip * np.asarray(scene.drive), v_grip * path * free)
-    x_start = np.asarray(scene.x0).copy()
+    x_start = np.zeros(np.shape(scene.x0))
     cg_steps = 0
     if gamma > 0:
         rhs = -gamma * mass[:, None] * v0 * free
@@ -470,7 +470,7 @@ def run(scene, options: Dynamics = Dynamics(), *, u_max=None, failure_drop=0.5, 
                  start_cg_steps=cg_steps, failed=u_failed is not None or ended, u_failed=u_failed,
                  seconds=time.perf_counter() - t_start)
     return quasistatic.LoadPath(u=u, load=load, counter=np.array(rec["counter"]), broken=np.array(rec["broken"]),
-                                tangent=tangent, x=np.asarray(state.x), alive=np.asarray(state.alive), stats=stats)
+                                tangent=tangent, x=np.asarray(scene.x0) + np.asarray(state.x), alive=np.asarray(state.alive), stats=stats)
 
 
 def _progress(enabled, label):

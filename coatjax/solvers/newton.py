@@ -18,7 +18,6 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from coatjax import bonds as bonds_lib
 from coatjax import scene as scene_lib
 from coatjax.solvers import direct
 
@@ -70,26 +69,27 @@ class PairHessian(NamedTuple):
         return jnp.zeros((n_particles, self.n.shape[1]), d.dtype).at[self.i].add(d).at[self.j].add(d)
 
 
-def _pair_terms(x, i, j, pair_energy):
-    dx = jnp.stack(bonds_lib.pair_columns(x, i, j), axis=1)
-    d = bonds_lib.safe_norm(dx)
+def _pair_terms(geometry, pair_energy):
+    """``(n, k, f/d)`` of pairs with ``geometry = (sep, d, s)`` (``bonds.pair_stretch``) whose
+    energy is ``pair_energy(s)``: ``U'(s)`` and ``U''(s)`` are the force and axial stiffness."""
+    sep, d, s = geometry
     safe_d = jnp.where(d > 0, d, 1.0)
-    first = lambda r: jax.grad(lambda s: jnp.sum(pair_energy(s)))(r)
-    f, k = jax.jvp(first, (d,), (jnp.ones_like(d),))
-    return dx / safe_d[:, None], k, f / safe_d
+    first = lambda r: jax.grad(lambda t: jnp.sum(pair_energy(t)))(r)
+    f, k = jax.jvp(first, (s,), (jnp.ones_like(s),))
+    return jnp.stack(sep, axis=1) / safe_d[:, None], k, f / safe_d
 
 
-def pair_hessian(x, alive, scene) -> PairHessian:
-    """The exact Hessian of ``scene.energy`` at ``x``, as pair blocks.
+def pair_hessian(disp, alive, scene) -> PairHessian:
+    """The exact Hessian of ``scene.energy`` at displacements ``disp``, as pair blocks.
 
     With contacts, the bonds are the first candidates (``Scene``), so a bonded pair's bridge and
     contact terms share one block: a matvec then touches each pair once, not twice.
     """
-    n, k, fd = _pair_terms(x, scene.bond_i, scene.bond_j, lambda d: scene_lib.bond_pair_energy(d, alive, scene))
+    n, k, fd = _pair_terms(scene_lib.bond_stretch(disp, scene), lambda s: scene_lib.bond_pair_energy(s, alive, scene))
     if not scene.structure.contact:
         return PairHessian(scene.bond_i, scene.bond_j, n, k, fd)
     m = scene.bond_i.shape[0]
-    n, k_c, fd_c = _pair_terms(x, scene.contact_i, scene.contact_j, lambda d: scene_lib.contact_pair_energy(d, scene))
+    n, k_c, fd_c = _pair_terms(scene_lib.contact_stretch(disp, scene), lambda s: scene_lib.contact_pair_energy(s, scene))
     return PairHessian(scene.contact_i, scene.contact_j, n, k_c.at[:m].add(k), fd_c.at[:m].add(fd))
 
 
@@ -174,7 +174,7 @@ def _pcg(hvp, b, precond, rtol, max_iter):
     return p, k
 
 
-def minimise(x, free, alive, scene, *, force_tol, max_newton=60, max_cg=4000, cg_rtol=1e-6, max_move=None,
+def minimise(disp, free, alive, scene, *, force_tol, max_newton=60, max_cg=4000, cg_rtol=1e-6, max_move=None,
              factor=None):
     """Minimise the scene's energy over the components where ``free`` is 1.
 
@@ -183,7 +183,8 @@ def minimise(x, free, alive, scene, *, force_tol, max_newton=60, max_cg=4000, cg
     renewed when CG needs more than ``direct.REFACTOR_AFTER`` iterations with it.
 
     Args:
-      x: (N, dim) start; prescribed components keep their values.
+      disp: (N, dim) start, displacements from ``scene.x0``; prescribed components keep their
+        values.
       free: (N, dim) 1.0 where a component may move, 0.0 where it is held.
       alive: (M,) bond weights.
       force_tol: stop when every free force component is below this (MPa * length^2).
@@ -192,7 +193,7 @@ def minimise(x, free, alive, scene, *, force_tol, max_newton=60, max_cg=4000, cg
       factor: handle (int32 scalar) of the direct factor to start from, ``-1`` for none yet;
         ``None`` for the iterative solver.
 
-    Returns ``(x, MinimiseInfo)``.
+    Returns ``(disp, MinimiseInfo)``.
     """
     energy = lambda y: scene_lib.energy(y, alive, scene)
     grad = jax.grad(energy)
@@ -220,7 +221,7 @@ def minimise(x, free, alive, scene, *, force_tol, max_newton=60, max_cg=4000, cg
         p = p * jnp.minimum(1.0, max_move / jnp.maximum(jnp.max(jnp.abs(p)), 1e-300))
         slope = jnp.vdot(g, p)
         # Backtracking on the energy, with slack for its round-off near the minimum.
-        slack = 1e-13 * (jnp.abs(e) + 1.0)
+        slack = max(1e-13, 16 * float(jnp.finfo(e.dtype).eps)) * (jnp.abs(e) + 1.0)
 
         def ls_cond(c):
             a, e_try = c
@@ -239,23 +240,25 @@ def minimise(x, free, alive, scene, *, force_tol, max_newton=60, max_cg=4000, cg
         # A rejected step leaves y as it was, and the next iteration would repeat it exactly.
         return it + 1, y_new, masked_grad(y_new), e_new, cg_total + k, ~accept, handle
 
-    g0 = masked_grad(x)
+    g0 = masked_grad(disp)
     handle = jnp.asarray(-1 if factor is None else factor, jnp.int32)
     zero = jnp.zeros((), jnp.int32)
-    init = (zero, x, g0, energy(x), zero, jnp.zeros((), bool), handle)
-    it, x, g, _, cg_total, _, handle = jax.lax.while_loop(cond, body, init)
+    init = (zero, disp, g0, energy(disp), zero, jnp.zeros((), bool), handle)
+    it, disp, g, _, cg_total, _, handle = jax.lax.while_loop(cond, body, init)
     residual = jnp.max(jnp.abs(g))
-    return x, MinimiseInfo(it, cg_total, residual, residual <= force_tol, handle)
+    return disp, MinimiseInfo(it, cg_total, residual, residual <= force_tol, handle)
 
 
-def linear_response(x, free, alive, scene, direction, *, rtol=1e-10, max_cg=20000, use_direct=False):
+def linear_response(disp, free, alive, scene, direction, *, rtol=1e-10, max_cg=20000, use_direct=False):
     """Free displacement ``v`` that balances a prescribed displacement ``direction`` to first order.
 
-    Solves ``H_ff v = -(H direction)_f`` at ``x``; ``direction + v`` is the tangent of the
+    Solves ``H_ff v = -(H direction)_f`` at displacements ``disp``; ``direction + v`` is the tangent of the
     equilibrium path, so ``d(reaction)/du`` comes out exactly (no fitted slope). ``use_direct``:
     CG preconditioned by a one-off sparse LU (``solvers.direct``) instead of the two-level one.
+    ``rtol`` is floored at 100 times the precision's epsilon (1.2e-5 in float32).
     """
-    hessian = pair_hessian(x, alive, scene)
+    rtol = max(rtol, 100 * float(jnp.finfo(disp.dtype).eps))
+    hessian = pair_hessian(disp, alive, scene)
     rhs = -hessian.matvec(direction) * free
     if use_direct:
         v, k, _ = direct.newton_direction(-1, hessian, free, rhs, rtol, max_cg, keep=False)
@@ -265,6 +268,6 @@ def linear_response(x, free, alive, scene, direction, *, rtol=1e-10, max_cg=2000
     return v * free, k
 
 
-def hessian_diagonal(x, alive, scene):
+def hessian_diagonal(disp, alive, scene):
     """(N, dim) positive approximation of the Hessian diagonal of the scene's energy."""
-    return pair_hessian(x, alive, scene).diagonal(x.shape[0])
+    return pair_hessian(disp, alive, scene).diagonal(disp.shape[0])

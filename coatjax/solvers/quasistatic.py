@@ -23,7 +23,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from coatjax import bonds as bonds_lib
 from coatjax import scene as scene_lib
 from coatjax import _validate
 from coatjax.solvers import direct, newton
@@ -52,6 +51,11 @@ class QuasiStatic:
         ``"iterative"`` (CG with the two-level preconditioner: no host callbacks, vmaps) or
         ``"auto"`` (the default): direct for a single run of at least ``DIRECT_FROM`` position
         components, iterative for smaller scenes and for vmapped batches.
+      dtype: ``"float64"`` (default) or ``"float32"``: the precision the scene is solved in
+        (the hard model only; results come back as float64). Float32 works because the state is
+        displacements (``scene``); its force tolerance is floored at ``0.1 eps k_max r_mean`` (``k_max``
+        the stiffest pair, eps = 1.2e-7 in float32), where round-off of the displacements stops
+        Newton's method: 7e-5 of a bridge's strength at B = 29 and 0.005-radius gaps.
     """
 
     step: float = 0.1
@@ -62,9 +66,11 @@ class QuasiStatic:
     cg_rtol: float = 1e-2
     tail: float = 1.2
     linear_solver: str = "auto"
+    dtype: str = "float64"
 
     def __post_init__(self):
         _validate.choice("linear_solver", self.linear_solver, ("auto", "direct", "iterative"))
+        _validate.choice("dtype", self.dtype, ("float64", "float32"))
         _validate.positive("step", self.step, upper=1.0)
         _validate.positive("break_tol", self.break_tol, upper=1.0)
         _validate.positive("force_tol", self.force_tol, upper=1e-2)
@@ -129,8 +135,8 @@ def _equilibrium(x, free, alive, scene, force_tol, cg_rtol, factor=None, max_new
     x, info = newton.minimise(x, free, alive, scene, force_tol=force_tol, cg_rtol=cg_rtol, max_newton=max_newton,
                               max_cg=max_cg, factor=factor)
     g = jax.grad(scene_lib.energy)(x, alive, scene)
-    # (XLA merges the distances computed here and in ``strains``.)
-    gap = scene_lib.bond_gap(bonds_lib.pair_distance(x, scene.bond_i, scene.bond_j), scene)
+    # (XLA merges the stretches computed here and in ``strains``.)
+    gap = scene_lib.bond_gap(scene_lib.bond_stretch(x, scene)[2], scene)
     gap = jnp.where(scene.bond_mask > 0, gap, jnp.inf)  # padded slots: no overlap
     return x, g, scene_lib.strains(x, scene), jnp.min(gap, initial=jnp.inf), info
 
@@ -143,7 +149,7 @@ def _initial_tangent(free, scene, probe, alive, use_direct=False):
     the compressive and tensile stiffness of a bond differ (the literal law), it puts each bond
     on the branch that loading takes it to; elsewhere it changes nothing.
     """
-    x = scene.x0 + probe
+    x = probe  # displacements
     v, _ = newton.linear_response(x, free, alive, scene, scene.drive, use_direct=use_direct)
     path = scene.drive + v
     grad = jax.grad(scene_lib.energy)
@@ -202,7 +208,6 @@ class Constraints:
 
     def __init__(self, scene, options: QuasiStatic, counters: dict):
         options = resolved(options, scene)
-        self.x0 = np.asarray(scene.x0)
         self.factor = -1
         self.prescribed = np.asarray(scene.prescribed)
         self.drive = np.asarray(scene.drive)
@@ -210,9 +215,11 @@ class Constraints:
         self.held = self.support.copy()
         self.axis = load_axis(scene)
         self.options, self.counters = options, counters
-        # Forces cannot be resolved below the round-off of positions times the stiffest pair.
-        resolution = (16 * np.finfo(self.x0.dtype).eps * float(scene_lib.bond_stiffness_bound(scene))
-                      * float(np.abs(self.x0).max()))
+        # Forces cannot be resolved below the round-off of the displacements times the stiffest
+        # pair. Measured in float32 (2D 60 x 12 tension, displacements of up to 0.05 radii): Newton
+        # reaches about 0.01 eps k_max r_mean and stalls below it; the floor leaves room to grow.
+        resolution = (0.1 * np.finfo(scene.x0.dtype).eps * float(scene_lib.bond_stiffness_bound(scene))
+                      * float(scene.r_mean))
         self.force_tol = max(options.force_tol * float(scene.A * scene.area), resolution)
 
     def free_mask(self):
@@ -221,8 +228,9 @@ class Constraints:
         return free
 
     def place(self, x, u):
-        x = np.where(self.prescribed, self.x0 + u * self.drive, x)
-        x[self.held, 1] = self.x0[self.held, 1]
+        """Displacements ``x`` with the prescribed components set for load ``u``."""
+        x = np.where(self.prescribed, u * self.drive, x)
+        x[self.held, 1] = 0.0
         return x
 
     def equilibrate(self, scene, x, alive, u):
@@ -268,7 +276,7 @@ class _Loop(NamedTuple):
     """The loading loop's state: one iteration is one equilibrium (a trial step, a cut-back
     retrial or one round of a breakage cascade)."""
 
-    x: jax.Array          # last completed step's equilibrium
+    x: jax.Array          # last completed step's equilibrium (displacements, as every x here)
     eps_prev: jax.Array   # and its bond strains
     alive: jax.Array
     held: jax.Array
@@ -296,8 +304,8 @@ class _Loop(NamedTuple):
 
 
 def _place(x, u, held, scene):
-    x = jnp.where(scene.prescribed, scene.x0 + u * scene.drive, x)
-    return x.at[:, 1].set(jnp.where(held, scene.x0[:, 1], x[:, 1]))
+    x = jnp.where(scene.prescribed, u * scene.drive, x)
+    return x.at[:, 1].set(jnp.where(held, 0.0, x[:, 1]))
 
 
 def _free(held, scene):
@@ -320,7 +328,7 @@ def _equilibrate(x, alive, u, held, scene, force_tol, options, axis, factor):
                                                 factor if use_direct else None)
         counts = counts + jnp.stack([1, info.newton_steps, info.cg_steps, 1 - info.converged.astype(int), 0])
         release = held & (g[:, 1] > force_tol)
-        rehold = scene.support & ~held & (x[:, 1] > scene.x0[:, 1] + 1e-12)
+        rehold = scene.support & ~held & (x[:, 1] > 1e-12)
         change = jnp.any(release | rehold)
         new_held = (held & ~release) | rehold
         x = jnp.where(change, _place(x, u, new_held, scene), x)
@@ -414,11 +422,11 @@ def _iterate(c: _Loop, lane: Lane, options: QuasiStatic, failure_drop, axis) -> 
 
 def _start(lane: Lane, options: QuasiStatic) -> _Loop:
     scene = lane.scene
-    x0, dtype = scene.x0, scene.x0.dtype
+    rest, dtype = jnp.zeros_like(scene.x0), scene.x0.dtype  # displacements
     n_rec = 2 * int(options.max_steps) + 1  # one record per step and one per cascade at most
     inf, zero = jnp.asarray(jnp.inf, dtype), jnp.zeros((), dtype)
-    return _Loop(x=x0, eps_prev=jnp.zeros_like(scene.h0), alive=scene.bond_mask.astype(dtype), held=lane.held,
-                 velocity=lane.path, x_new=x0, x_failed=x0, u=zero, du=lane.du, u_try=zero, peak=zero, u_failed=inf,
+    return _Loop(x=rest, eps_prev=jnp.zeros_like(scene.h0), alive=scene.bond_mask.astype(dtype), held=lane.held,
+                 velocity=lane.path, x_new=rest, x_failed=rest, u=zero, du=lane.du, u_try=zero, peak=zero, u_failed=inf,
                  deps=zero, dforce=zero, first_overlap=inf, steps=0, refinements=0, cascade=False, ended=False,
                  iterations=0, n_records=1, records=jnp.zeros((n_rec, 4), dtype), counts=jnp.zeros(5, int),
                  max_residual=zero, factor=jnp.asarray(-1, jnp.int32))
@@ -443,6 +451,7 @@ def prepare(scene, options: QuasiStatic = QuasiStatic(), u_max=None):
     every bond within both step limits there (``d force/d eps = B`` at ``eps = 0``).
     """
     t0 = time.perf_counter()
+    scene = scene_lib.astype(scene, options.dtype)
     constraints = Constraints(scene, options, {})
     tangent, deps_du, path, held = initial_tangent(scene, constraints.free_mask(), constraints.held,
                                                    options=options)
@@ -499,9 +508,12 @@ def path_of(state: _Loop, lane: Lane, tangent, options, *, u_max_chosen, label="
                  newton_steps=counts[1], cg_steps=counts[2], unconverged=counts[3], max_residual=float(state.max_residual),
                  refinements=counts[4], steps=steps, failed=ended, tangent_seconds=t_tangent,
                  seconds=0.0 if t_start is None else time.perf_counter() - t_start, force_tol=float(lane.force_tol))
-    return LoadPath(u=records[:, 0], load=records[:, 1], counter=records[:, 2], broken=records[:, 3].astype(int),
-                    tangent=tangent, x=np.asarray(state.x), alive=np.asarray(state.alive), stats=stats,
-                    x_failure=np.asarray(state.x_failed) if np.isfinite(float(state.u_failed)) else None)
+    x0 = np.asarray(lane.scene.x0, np.float64)
+    position = lambda disp: x0 + np.asarray(disp, np.float64)
+    return LoadPath(u=records[:, 0].astype(np.float64), load=records[:, 1].astype(np.float64),
+                    counter=records[:, 2].astype(np.float64), broken=records[:, 3].astype(int), tangent=tangent,
+                    x=position(state.x), alive=np.asarray(state.alive, np.float64), stats=stats,
+                    x_failure=position(state.x_failed) if np.isfinite(float(state.u_failed)) else None)
 
 
 def run(scene, options: QuasiStatic = QuasiStatic(), *, u_max=None, failure_drop=0.5, progress=False,

@@ -97,7 +97,7 @@ def _tangent_and_gradient(base, theta, free, path, contact_factor):
     def tangent(th):
         sc = scene_at(base, th, contact_factor)
         grad = lambda y: jax.grad(scene_lib.energy)(y, bond_weights(base, th), sc)
-        return jnp.vdot(path, jax.jvp(grad, (sc.x0,), (path,))[1])
+        return jnp.vdot(path, jax.jvp(grad, (jnp.zeros_like(sc.x0),), (path,))[1])
 
     return jax.value_and_grad(tangent)(theta)
 
@@ -200,7 +200,7 @@ def run(base, theta, options=quasistatic.SMOOTH, *, contact_factor=None, derivat
     # Bridges start failing at stf/(1+w); just below it every step's equilibrium is still stable.
     onset = float(scene.stf) / (1.0 + float(base.width)) * (1.0 - EVENT_MARGIN)
     donset = eye[PARAMS.index("stf")] * onset / float(scene.stf)
-    state = dict(x=np.asarray(scene.x0).copy(), u=0.0, kappa=jnp.zeros(n_bonds), dkappa=jnp.zeros((n_params, n_bonds)),
+    state = dict(x=np.zeros(np.shape(scene.x0)), u=0.0, kappa=jnp.zeros(n_bonds), dkappa=jnp.zeros((n_params, n_bonds)),
                  velocity=path)
     rec = dict(u=[0.0], load=[0.0], counter=[0.0], du=[np.zeros(n_params)], dload=[np.zeros(n_params)], event=[False])
     peak, ended, k = 0.0, False, 0
@@ -245,7 +245,10 @@ def run(base, theta, options=quasistatic.SMOOTH, *, contact_factor=None, derivat
                 dk = dk[:n_params] + np.outer(du_dtheta, dk[n_params])
                 dl = dl[:n_params] + du_dtheta * dl[n_params]
             state["dkappa"], dload = jnp.asarray(dk), dl
-        state["velocity"] = (x_new - state["x"]) / max(u - state["u"], 1e-300)
+        # An event located at the state's own u (a bracket that collapsed onto its lower end, where
+        # the network snaps at once) has no length to divide by: the last velocity stays.
+        if u - state["u"] > 1e-9 * du:
+            state["velocity"] = (x_new - state["x"]) / (u - state["u"])
         state.update(x=x_new, u=u, kappa=jnp.maximum(state["kappa"], jnp.asarray(eps)))
         for key, value in zip(rec, (u, load, counter, du_dtheta, dload, event)):
             rec[key].append(value)
@@ -272,7 +275,7 @@ def run(base, theta, options=quasistatic.SMOOTH, *, contact_factor=None, derivat
                 g_lo = g_lo / 2 if side == 1 else g_lo  # Illinois: only the secant's weight
                 side = 1
             # The stop looks at the lower point's own residual, not at the halved weight.
-            if lower is not None and (g_lower >= -1e-9 * onset or u_hi - u_lo <= 1e-13 * u_hi):
+            if (lower is not None and g_lower >= -1e-9 * onset) or u_hi - u_lo <= 1e-13 * u_hi:
                 break
         if lower is None:
             lower = solve(u_lo)
@@ -337,4 +340,4 @@ def run(base, theta, options=quasistatic.SMOOTH, *, contact_factor=None, derivat
                  force_tol=constraints.force_tol)
     return SmoothPath(u=np.array(rec["u"]), load=np.array(rec["load"]), counter=np.array(rec["counter"]),
                       du=np.array(rec["du"]), dload=np.array(rec["dload"]), event=np.array(rec["event"]), tangent=float(tangent), dtangent=dtangent,
-                      x=state["x"], kappa=np.asarray(state["kappa"]), weights=np.asarray(weights), stats=stats)
+                      x=np.asarray(scene.x0) + state["x"], kappa=np.asarray(state["kappa"]), weights=np.asarray(weights), stats=stats)
