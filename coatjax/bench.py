@@ -96,11 +96,29 @@ def pareto(seconds, errors) -> np.ndarray:
 
 
 def mark_front(rows, dim, test):
-    """Set ``on_front`` for the scene's rows. The size knob's points are measured against another
-    reference (the longer sample), so they stay off the front of the solver knobs."""
-    scene = [r for r in rows if r["dim"] == dim and r["test"] == test and r["knob"] != "size"]
-    for r, front in zip(scene, pareto([r["seconds"] for r in scene], [r["error"] for r in scene])):
-        r["on_front"] = bool(front)
+    """Set ``on_front`` for the scene's rows, the front taken over the float64 solver knobs.
+
+    The size knob's points are measured against another reference (the longer sample), so they
+    stay off it; the float32 point is another precision (float64 is the default by rule), so it
+    is marked as on the front if no float64 point beats it, without being part of it. The default is measured once in each knob's
+    range: those runs are one configuration, pooled into one point (their median time) so that
+    it is not beaten by its own noise."""
+    scene = [r for r in rows if r["dim"] == dim and r["test"] == test]
+    base = [r for r in scene if r["knob"] not in ("size", "dtype") and not r["default"]]
+    defaults = [r for r in scene if r["default"] and r["knob"] != "size"]
+    pooled = [dict(seconds=float(np.median([r["seconds"] for r in defaults])), error=defaults[0]["error"])] if defaults else []
+    points = base + pooled
+    front = pareto([r["seconds"] for r in points], [r["error"] for r in points])
+    for r, f in zip(base, front):
+        r["on_front"] = bool(f)
+    for r in defaults:
+        r["on_front"] = bool(front[-1])
+    for r in scene:
+        if r["knob"] == "size":
+            r["on_front"] = False
+        elif r["knob"] == "dtype":
+            r["on_front"] = bool(pareto([p["seconds"] for p in points] + [r["seconds"]],
+                                        [p["error"] for p in points] + [r["error"]])[-1])
 
 
 def relative_errors(result, reference) -> dict:
@@ -194,10 +212,14 @@ def run(out, quick=False, repeats=3, dims=(2, 3), tests=("tension", "bending"), 
             rows += [r for r in kept if (r["dim"], r["test"]) == (dim, test)]
             mark_front(rows, dim, test)
             scene = [r for r in rows if r["dim"] == dim and r["test"] == test]
-            for default in (r for r in scene if r["default"]):
-                say(f"{dim}D {test}: default ({default['knob']} range) error {default['error']:.2e} in "
-                    f"{default['seconds']:.3g} s; {'on' if default['on_front'] else 'not on'} the Pareto front",
-                    flush=True)
+            defaults = [r for r in scene if r["default"] and r["knob"] != "size"]
+            seconds = statistics.median(r["seconds"] for r in defaults)
+            say(f"{dim}D {test}: default error {defaults[0]['error']:.2e} in {seconds:.3g} s (median of its "
+                f"{len(defaults)} points); {'on' if defaults[0]['on_front'] else 'not on'} the float64 Pareto front",
+                flush=True)
+            for r in (r for r in scene if r["knob"] == "dtype"):
+                say(f"{dim}D {test}: float32 error {r['error']:.2e} in {r['seconds']:.3g} s; "
+                    f"{'not beaten' if r['on_front'] else 'beaten'} by the float64 front", flush=True)
     rows += [r for r in kept if (r["dim"], r["test"]) not in {(r2["dim"], r2["test"]) for r2 in rows}]
     write_csv(rows, out / "bench.csv")
     plot(rows, out / "bench.png")
@@ -241,12 +263,14 @@ def plot(rows, path) -> Path:
             if pts:
                 ax.scatter([r["seconds"] for r in pts], [max(r["error"], floor) for r in pts], marker=marker,
                            label=knob, alpha=0.8)
-        front = sorted((r for r in scene if r["on_front"]), key=lambda r: r["seconds"])
+        defaults = [r for r in scene if r["default"] and r["knob"] != "size"]
+        default = dict(defaults[0], seconds=float(np.median([r["seconds"] for r in defaults])))  # pooled
+        front = [r for r in scene if r["on_front"] and r["knob"] != "dtype" and not r["default"]]
+        front = sorted(front + ([default] if default["on_front"] else []), key=lambda r: r["seconds"])
         ax.step([r["seconds"] for r in front], [max(r["error"], floor) for r in front], where="post", color="k",
-                lw=0.8, label="Pareto front")
-        default = next(r for r in scene if r["default"])
+                lw=0.8, label="float64 Pareto front")
         ax.scatter([default["seconds"]], [max(default["error"], floor)], marker="*", s=220, facecolor="none",
-                   edgecolor="r", label="default")
+                   edgecolor="r", label="default (median of its runs)")
         ax.set(xscale="log", yscale="log", xlabel="run time after compilation (s)",
                ylabel="largest relative error", title=f"{dim}D {test} ({scene[0]['size']})")
         ax.grid(True, which="both", alpha=0.3)

@@ -22,6 +22,23 @@ def test_pareto_front_keeps_exactly_the_undominated_points():
         assert beaten != front[k]
 
 
+def test_front_pools_the_default_and_keeps_size_and_float32_out_of_it():
+    def rows(other_seconds):
+        row = lambda knob, seconds, error, default=False: dict(dim=2, test="tension", knob=knob, seconds=seconds,
+                                                               error=error, default=default, on_front=False)
+        return [row("step", 1.0, 1e-3, True), row("force_tol", 1.2, 1e-3, True), row("break_tol", 5.0, 1e-3, True),
+                row("step", other_seconds, 1e-3), row("dtype", 0.5, 1e-3), row("size", 0.1, 1e-9)]
+
+    beaten = rows(1.1)  # faster than the default's median (1.2 s), as accurate
+    bench.mark_front(beaten, 2, "tension")
+    assert [r["on_front"] for r in beaten] == [False, False, False, True, True, False]
+    kept = rows(1.3)  # slower than the median: the default (all three of its runs) is on the front
+    bench.mark_front(kept, 2, "tension")
+    assert [r["on_front"] for r in kept] == [True, True, True, False, True, False]
+    # The float32 point is not part of the float64 front: it does not push the default off.
+    assert kept[4]["seconds"] < 1.0 and kept[0]["on_front"]
+
+
 def test_default_variant_is_recognised():
     marks = [bench.is_default(v) for v in bench.variants()]
     assert sum(marks) == 4  # once in each quasi-static knob's range and once in the size range

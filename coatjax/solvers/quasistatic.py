@@ -37,11 +37,11 @@ class QuasiStatic:
         and largest increment of its force as a fraction of its strength ``A pi Rb^2``.
       break_tol: the first failure of a step is located to within ``break_tol * stf``.
       force_tol: equilibrium tolerance on every free force component, relative to a bridge's
-        maximum force ``A pi Rb^2`` (never below what float round-off of the positions allows,
-        ``16 eps k_max |x|_max`` with ``k_max`` the stiffest pair). The default 1e-3 is on the
-        error-time front of ``coatjax.bench`` (figures within 1e-4 of 1e-6's, about 25 % faster
-        in 3D); the smooth model's runs default to ``SMOOTH.force_tol`` = 1e-6, since their
-        derivatives are those of an exact equilibrium.
+        maximum force ``A pi Rb^2`` (never below what round-off of the displacements allows,
+        see ``dtype``). The default 1e-3 is on the error-time front of ``coatjax.bench``
+        (figures within 1e-4 of 1e-6's, about 25 % faster in 3D); the smooth model's runs
+        default to ``SMOOTH.force_tol`` = 1e-6, since their derivatives are those of an exact
+        equilibrium.
       max_steps: load steps at most (a warning says if the sample had not failed by then).
       stop_fraction: the run ends once the load after a break falls below this fraction of peak.
       cg_rtol: relative residual at which each Newton step's conjugate-gradient solve stops.
@@ -53,9 +53,10 @@ class QuasiStatic:
         components, iterative for smaller scenes and for vmapped batches.
       dtype: ``"float64"`` (default) or ``"float32"``: the precision the scene is solved in
         (the hard model only; results come back as float64). Float32 works because the state is
-        displacements (``scene``); its force tolerance is floored at ``0.1 eps k_max r_mean`` (``k_max``
-        the stiffest pair, eps = 1.2e-7 in float32), where round-off of the displacements stops
-        Newton's method: 7e-5 of a bridge's strength at B = 29 and 0.005-radius gaps.
+        displacements (``scene``); each equilibrium's force tolerance is raised to
+        ``eps k_max max|x|`` (``k_max`` the stiffest pair, ``eps`` = 1.2e-7, ``x`` the
+        displacements) where that is higher: round-off of the displacements stops Newton's
+        method near a fifth of it.
     """
 
     step: float = 0.1
@@ -215,12 +216,7 @@ class Constraints:
         self.held = self.support.copy()
         self.axis = load_axis(scene)
         self.options, self.counters = options, counters
-        # Forces cannot be resolved below the round-off of the displacements times the stiffest
-        # pair. Measured in float32 (2D 60 x 12 tension, displacements of up to 0.05 radii): Newton
-        # reaches about 0.01 eps k_max r_mean and stalls below it; the floor leaves room to grow.
-        resolution = (0.1 * np.finfo(scene.x0.dtype).eps * float(scene_lib.bond_stiffness_bound(scene))
-                      * float(scene.r_mean))
-        self.force_tol = max(options.force_tol * float(scene.A * scene.area), resolution)
+        self.force_tol = options.force_tol * float(scene.A * scene.area)
 
     def free_mask(self):
         free = (~self.prescribed).astype(float)
@@ -321,6 +317,11 @@ def _equilibrate(x, alive, u, held, scene, force_tol, options, axis, factor):
     factor)``."""
     zero = jnp.zeros((), scene.x0.dtype)
     use_direct = options.linear_solver == "direct"
+    # Forces cannot be resolved below the round-off of the displacements times the stiffest pair:
+    # in float32 Newton's method stalls near 0.2 eps k_max max|x| (2D 60 x 12 tension), so the
+    # tolerance rises to eps k_max max|x| where that is above it (never, in float64, at 1e-9).
+    force_tol = jnp.maximum(force_tol, jnp.finfo(scene.x0.dtype).eps * scene_lib.bond_stiffness_bound(scene)
+                            * jnp.max(jnp.abs(x)))
 
     def body(c):
         k, x, g, eps, held, _, counts, residual, overlap, factor = c
