@@ -247,14 +247,18 @@ def test_gradients_finite_on_extreme_cases(tiny, case):
 
 @pytest.mark.slow
 def test_gradient_finite_after_a_3d_bending_sample_comes_apart():
-    """A narrow surrogate (w = 0.01) on a small 3D bending sample: the network comes apart in one
-    snap, loose fragments drift off, and the tangent solve on them used to give NaN derivatives.
-    A sample that has come apart carries no load near these parameters, so its points' load
-    derivatives are 0, and the peak's A derivative is the peak over A (every force scales with A)."""
+    """A narrow surrogate (w = 0.01) on a small 3D bending sample, loaded until it comes apart:
+    loose fragments drift off, and the tangent solve on them used to give NaN derivatives. A
+    sample that has come apart carries no load near these parameters, so its points' load
+    derivatives are 0, and the peak's A derivative is the peak over A (every force scales with A).
+    (Until a zero-length step's velocity was fixed, the network snapped apart at 29 MPa; it now
+    follows the hard model to about 47 MPa.)"""
     packing = cj.pack(3, (20, 5, 5), seed=0)
 
     def max_stress(A):
-        return cj.bending(packing, cj.Binder(A, 29.0, 0.41), smooth=0.01, zone=6.0, support=3.0).max_stress
+        # (Load steps of 0.3 stf: this sample fails after about 300 of them, not 1 000.)
+        return cj.bending(packing, cj.Binder(A, 29.0, 0.41), smooth=0.01, zone=6.0, support=3.0,
+                          solver_options=cj.QuasiStatic(step=0.3, force_tol=1e-6)).max_stress
 
     with warnings.catch_warnings():  # loose fragments after failure: reported, expected here
         warnings.simplefilter("ignore", RuntimeWarning)
