@@ -100,9 +100,9 @@ def mark_front(rows, dim, test):
 
     The size knob's points are measured against another reference (the longer sample), so they
     stay off it; the float32 point is another precision (float64 is the default by rule), so it
-    is marked as on the front if no float64 point beats it, without being part of it. The default is measured once in each knob's
-    range: those runs are one configuration, pooled into one point (their median time) so that
-    it is not beaten by its own noise."""
+    is marked as on the front if no float64 point beats it, without being part of it. The
+    default is measured once in each knob's range: those runs are one configuration, pooled
+    into one point (their median time) so that it is not beaten by its own noise."""
     scene = [r for r in rows if r["dim"] == dim and r["test"] == test]
     base = [r for r in scene if r["knob"] not in ("size", "dtype") and not r["default"]]
     defaults = [r for r in scene if r["default"] and r["knob"] != "size"]
