@@ -31,11 +31,42 @@ def test_assembled_matrix_is_the_masked_pair_hessian(small_3d):
     np.testing.assert_allclose((k - k.T).toarray(), 0.0, atol=1e-12 * scale)
 
 
+def test_band_and_sparse_lu_factors_solve_the_assembled_matrix(small_3d, monkeypatch):
+    scene = _scene(small_3d, True, "bridge")
+    x = 0.02 * jnp.asarray(np.random.default_rng(5).standard_normal(scene.x0.shape))
+    hessian = newton.pair_hessian(x, jnp.ones(scene.bond_i.shape), scene)
+    i, j = np.asarray(hessian.i), np.asarray(hessian.j)
+    free = np.ones(scene.x0.shape)
+    free[:5] = 0.0
+    k = direct.assemble(i, j, np.asarray(hessian.blocks(positive=True)), free)
+    pattern = direct._pattern(i, j, *free.shape)
+    # The ordering is a permutation of the components, and every entry of the matrix lies in the band.
+    assert np.array_equal(np.sort(pattern.order), np.arange(pattern.size))
+    rank = np.argsort(pattern.order)
+    coo = k.tocoo()
+    assert np.abs(rank[coo.row] - rank[coo.col]).max() == pattern.bandwidth < pattern.size // 4
+    assert pattern.banded  # a thin sample
+    b = np.random.default_rng(6).standard_normal(pattern.size)
+    band, lu = direct.factorise(k, pattern), direct.sparse_linalg.splu(k.tocsc())
+    assert isinstance(band, direct._BandCholesky)
+    for factor in (band, lu):
+        np.testing.assert_allclose(k @ factor.solve(b), b, atol=1e-8 * np.abs(b).max())
+    # Where the band would be wide, or not definite in round-off, SuperLU takes it.
+    monkeypatch.setattr(pattern, "banded", False)
+    assert isinstance(direct.factorise(k, pattern), direct.sparse_linalg.SuperLU)
+    monkeypatch.setattr(pattern, "banded", True)
+    indefinite = k.copy()
+    indefinite.data[pattern.diagonal[-1]] = -1.0
+    factor = direct.factorise(indefinite, pattern)
+    assert isinstance(factor, direct.sparse_linalg.SuperLU)
+    np.testing.assert_allclose(indefinite @ factor.solve(b), b, atol=1e-6 * np.abs(b).max())
+
+
 def test_newton_direction_solves_and_renews_its_factor(small_2d, monkeypatch):
     # Every factor must be made and freed on the module's own host thread: SciPy never frees a
     # SuperLU factor dropped on another thread (scipy issue #15921), and XLA runs callbacks on
     # threads of its pool.
-    made, freed, splu = [], [], direct.sparse_linalg.splu
+    made, freed, factorise = [], [], direct.factorise
 
     class Tracked:
         def __init__(self, lu):
@@ -48,7 +79,7 @@ def test_newton_direction_solves_and_renews_its_factor(small_2d, monkeypatch):
         def __del__(self):
             freed.append(threading.current_thread().name)
 
-    monkeypatch.setattr(direct.sparse_linalg, "splu", lambda *a, **k: Tracked(splu(*a, **k)))
+    monkeypatch.setattr(direct, "factorise", lambda *a: Tracked(factorise(*a)))
     scene = _scene(small_2d, False, "bridge")
     x = scene.x0 * 0.001  # displacements: every bridge stretched: H positive definite (up to floppy modes)
     hessian = newton.pair_hessian(x, jnp.ones(scene.bond_i.shape), scene)
@@ -73,7 +104,7 @@ def test_newton_direction_solves_and_renews_its_factor(small_2d, monkeypatch):
     _, _, none = solve(jnp.int32(-1), hessian, free, b, 1e-10, 100, keep=False)
     assert int(none) == -1 and direct.held() == before
     assert len(made) == 3 and len(freed) == 3
-    assert all(name.startswith("coatjax-superlu") for name in made + freed), (made, freed)
+    assert all(name.startswith("coatjax-direct") for name in made + freed), (made, freed)
 
 
 def test_direct_and_iterative_runs_agree(small_2d):

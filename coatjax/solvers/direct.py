@@ -1,19 +1,28 @@
-"""A sparse direct factorisation of the Hessian, held on the host, as a reusable preconditioner.
+"""A direct factorisation of the Hessian, held on the host, as a reusable preconditioner.
 
 On samples of a few thousand particles CG needs about a hundred iterations per Newton step even
 with the two-level preconditioner (gaps of 0.005 radii make bridges ~200x stiffer than their
-neighbours, and a damaged network is nearly floppy). A sparse LU of the free-free Hessian
-(SuperLU through ``scipy.sparse.linalg.splu``, minimum degree on its symmetric graph, no
-pivoting) costs about as much as 60 to 90 such iterations (3D 100 x 10 x 10, 4 584 components:
-25 to 40 ms to factor, 0.6 to 1 ms per solve, 3 ms to assemble, measured on systems taken from a
-run; a two-level CG iteration there takes about 0.4 ms), so it pays only if it is kept: the
+neighbours, and a damaged network is nearly floppy). A direct factor of the free-free Hessian
+costs about as much as 40 CG iterations preconditioned by it, so it pays only if it is kept: the
 factor of one Newton step preconditions CG in the following steps and load steps, and is
 renewed only when CG starts to need more than a few iterations.
 
-XLA cannot hold a SuperLU object, so the factors live in a small host-side table and the traced
+Two factorisations, chosen once per scene from its pairs (``factorise``):
+
+- **Banded Cholesky** (LAPACK ``pbtrf``/``pbtrs`` through ``scipy.linalg``) after a reverse
+  Cuthill-McKee ordering of the particles. Coating samples are long and thin, so the band is
+  narrow: 191 components wide for 3D 100 x 10 x 10 (4 584 components), 91 for 2D 300 x 30. It
+  factors in 20 ms and solves in 0.55 ms there, against SuperLU's 51 and 1.12 ms, since LAPACK
+  works on dense blocks.
+- **Sparse LU** (SuperLU through ``scipy.sparse.linalg.splu``, minimum degree on the symmetric
+  graph, no pivoting) where the band would be wide (a cube-like sample: its band grows with
+  the sample's cross-section, a minimum-degree LU's fill more slowly; see ``BAND_LIMIT``), or
+  where round-off makes the band's Cholesky fail.
+
+XLA cannot hold a factor object, so the factors live in a small host-side table and the traced
 program carries an integer handle (``-1``: none yet). Each Newton step is one
 ``jax.pure_callback`` that runs the whole preconditioned CG on the host (Hessian products
-through the pairs' sparse incidence matrix, SuperLU solves), renewing the factor first if the
+through the pairs' sparse incidence matrix, solves with the factor), renewing the factor first if the
 last solve with it needed more than ``REFACTOR_AFTER`` iterations: one callback per step, not
 two per CG iteration (each callback costs about 0.5 ms besides its work). A run's handle is threaded through its loop state, so every
 solve depends on the factorisation it uses. The callback does not vectorise (``vmap`` would run
@@ -36,17 +45,19 @@ import threading
 import jax
 import jax.numpy as jnp
 import numpy as np
+import scipy.linalg as linalg
 import scipy.sparse as sparse
+import scipy.sparse.csgraph as csgraph
 import scipy.sparse.linalg as sparse_linalg
 
 # Live factors. Each run frees its previous factor when it makes a new one; the bound only guards
 # against runs abandoned mid-way (an exception, a KeyboardInterrupt), oldest dropped first.
 _CAPACITY = 64
-_factors: collections.OrderedDict[int, sparse_linalg.SuperLU] = collections.OrderedDict()
+_factors: collections.OrderedDict[int, object] = collections.OrderedDict()
 _lock = threading.Lock()
 _handles = itertools.count(1)
-# The one thread that touches SuperLU objects (see the module docstring).
-_host = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="coatjax-superlu")
+# The one thread that makes, uses and frees factors (see the module docstring).
+_host = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="coatjax-direct")
 
 
 class _Pattern:
@@ -75,6 +86,17 @@ class _Pattern:
         self.indices = (keys % self.size).astype(np.int32)
         self.indptr = np.searchsorted(keys // self.size, np.arange(self.size + 1)).astype(np.int32)
         self.diagonal = self.slot[-self.size:]
+        # Band form: particles in reverse Cuthill-McKee order, each particle's components together.
+        graph = sparse.csr_matrix((np.ones(self.i.size), (self.i, self.j)), shape=(n, n))
+        order = csgraph.reverse_cuthill_mckee((graph + graph.T).tocsr(), symmetric_mode=True)
+        self.order = (order.astype(np.int64)[:, None] * dim + comp).ravel()
+        rank = np.empty(self.size, np.int64)
+        rank[self.order] = np.arange(self.size)
+        row, col = rank[self.indices], rank[np.repeat(np.arange(self.size), np.diff(self.indptr))]
+        self.lower = row >= col
+        self.bandwidth = int((row - col)[self.lower].max(initial=0))
+        self.band_slot = ((row - col) * self.size + col)[self.lower]
+        self.banded = (self.bandwidth + 1) * self.size <= BAND_LIMIT * self.indices.size
 
     def matrix(self, blocks, free, diagonal):
         """``D H D + diag(diagonal)`` as CSC, ``H`` made of the pair ``blocks`` (P, dim, dim),
@@ -93,6 +115,43 @@ class _Pattern:
         along = np.einsum("pc,pc->p", n, w)
         return self.incidence_t @ (((k - f_over_d) * along)[:, None] * n + f_over_d[:, None] * w)
 
+
+class _BandCholesky:
+    """Cholesky factor of a pattern's matrix in band form (LAPACK ``pbtrf``), in the pattern's
+    reverse Cuthill-McKee order."""
+
+    def __init__(self, matrix, pattern):
+        band = np.zeros((pattern.bandwidth + 1) * pattern.size)
+        band[pattern.band_slot] = matrix.data[pattern.lower]
+        self.factor = linalg.cholesky_banded(band.reshape(-1, pattern.size), lower=True, check_finite=False)
+        self.order = pattern.order
+
+    def solve(self, r):
+        x = np.empty_like(r)
+        x[self.order] = linalg.cho_solve_banded((self.factor, True), r[self.order], check_finite=False)
+        return x
+
+
+def factorise(matrix, pattern):
+    """A factor of ``matrix`` (from ``assemble``) with a ``solve`` method: banded Cholesky where
+    the pattern's band is narrow, SuperLU otherwise."""
+    if pattern.banded:
+        try:
+            return _BandCholesky(matrix, pattern)
+        except linalg.LinAlgError:  # not definite in round-off: LU without pivoting still goes through
+            pass
+    # The matrix is symmetric positive definite: a minimum-degree ordering of its own graph
+    # and no pivoting (15-20 % less time to factor and to solve than COLAMD, 3D 100 x 10 x 10).
+    return sparse_linalg.splu(matrix, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                              options=dict(SymmetricMode=True))
+
+
+# The band is factored where it holds at most this many times the matrix's own entries. Band
+# against SuperLU, factor and solve (ms, Hessians of Zhu 77 % packings at rn = 1): 3D
+# 100 x 10 x 10 (ratio 5.1) 20/51 and 0.55/1.12; 2D 300 x 30 (6.8) 9.8/15.7 and 0.37/0.74;
+# 3D 30 x 30 x 10 (11.2) 50/73 and 1.55/1.63; 3D 20 x 20 x 20 (15.4) 64/94 and 2.30/2.04.
+# A band's fill grows faster with a sample's width than a minimum-degree LU's.
+BAND_LIMIT = 12
 
 _patterns: collections.OrderedDict[tuple, _Pattern] = collections.OrderedDict()
 
@@ -184,16 +243,13 @@ def _direction(handle, i, j, n, k, f_over_d, free, b, rtol, max_iter, keep):
         raise RuntimeError(f"coatjax: direct factor {handle} is no longer held: a handle is good until the "
                            f"factor is renewed or released, and at most {_CAPACITY} are held at once; "
                            "use linear_solver='iterative' to run without host factors")
+    pattern = _pattern(i, j, *free.shape)
     if renew:
-        # The matrix is symmetric positive definite: a minimum-degree ordering of its own graph
-        # and no pivoting (15-20 % less time to factor and to solve than COLAMD, 3D 100 x 10 x 10).
-        lu = sparse_linalg.splu(assemble(i, j, _blocks(n, k, f_over_d, positive=True), free),
-                                permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options=dict(SymmetricMode=True))
+        lu = factorise(assemble(i, j, _blocks(n, k, f_over_d, positive=True), free), pattern)
         handle = _store(lu, handle)
     # The operator of ``newton._masked_system``: H on the free components, with its whisper of
     # Levenberg damping.
     damping = 1e-12 * float(np.max(np.abs(k) + np.abs(f_over_d), initial=0.0))
-    pattern = _pattern(i, j, *free.shape)
     matvec = lambda v: pattern.matvec(v * free, n, k, f_over_d) * free + damping * v
     precond = lambda r: lu.solve(r.reshape(-1)).reshape(b.shape) * free
     p, its = _pcg(matvec, b * free, precond, float(rtol), int(max_iter))
