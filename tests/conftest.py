@@ -1,4 +1,6 @@
 """Shared fixtures: small scenes, built once per session so compiled programs are reused."""
+import os
+import pathlib
 import types
 
 import jax
@@ -6,6 +8,17 @@ import numpy as np
 import pytest
 
 jax.config.update("jax_enable_x64", True)
+# JAX's persistent compilation cache, shared by the pytest-xdist workers and by the processes the
+# tests start (CLI, notebook kernels: they inherit the variable), so that a program compiled in one
+# is loaded in the others. Programs with host callbacks (the direct solver) are never cached.
+# Clean-clone suite: 11.2 minutes with it, 14.5 without (one run each, same machine, same day).
+# Every program, however quick to compile: the small eager ones add up (a smooth 2D 40 x 10 CLI
+# run in a second process: 13.2 s with all cached, 22.3 s with only those over JAX's default 1 s,
+# 30.0 s with none).
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(pathlib.Path(__file__).parents[1] / ".pytest_cache" / "jax"))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+jax.config.update("jax_persistent_cache_min_compile_time_secs", float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))
 
 
 def lattice(shape, spacing=2.1, radius=1.0):

@@ -65,7 +65,8 @@ def test_reduced_benchmark_writes_csv_and_plot(tmp_path, monkeypatch):
     assert any(r["on_front"] == "True" for r in rows)
     # Every variant is warmed up outside its timed runs (its options are static: it compiles).
     # Each compiles anew (the reference runs other options), and on a scene this small compiling
-    # takes longer than a run: a timed run that compiled, or a missing warm-up, fails this.
+    # takes longer than a run: a timed run that compiled, or a missing warm-up, fails this. (So
+    # does tracing with a load from the suite's persistent cache: 0.40 to 0.45 s against 0.04 s.)
     assert all(float(r["compile_seconds"]) > float(r["seconds"]) for r in rows)
     assert (tmp_path / "bench.png").read_bytes().startswith(PNG_MAGIC)
 

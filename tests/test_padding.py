@@ -174,7 +174,9 @@ def test_dynamics_does_not_depend_on_the_capacity(packing, monkeypatch):
 
 
 def _compiles(run):
-    """Number of XLA compilations while ``run()`` runs (every jit, eager ops included)."""
+    """Number of XLA compilations while ``run()`` runs (every jit, eager ops included). A program
+    loaded from JAX's persistent compilation cache (the test session keeps one, ``conftest``)
+    counts too: it is a program the run needed anew."""
     count = collections.Counter()
 
     def listener(event, _seconds, **_):
@@ -185,7 +187,7 @@ def _compiles(run):
         run()
     finally:
         jax.monitoring.unregister_event_duration_listener(listener)
-    return sum(v for k, v in count.items() if "backend_compile" in k)
+    return sum(v for k, v in count.items() if "backend_compile" in k or "cache_retrieval" in k)
 
 
 SOLVER_JITS = (quasistatic._equilibrium, quasistatic._initial_tangent, sensitivity._tangent_and_gradient,
