@@ -3,7 +3,8 @@
 On samples of a few thousand particles CG needs about a hundred iterations per Newton step even
 with the two-level preconditioner (gaps of 0.005 radii make bridges ~200x stiffer than their
 neighbours, and a damaged network is nearly floppy). A direct factor of the free-free Hessian
-costs about as much as 40 CG iterations preconditioned by it, so it pays only if it is kept: the
+costs about as much as 15 to 20 CG iterations preconditioned by it (3D 100 x 10 x 10 tension: a
+renewal 26 ms, a CG iteration 1.6 ms), so it pays only if it is kept: the
 factor of one Newton step preconditions CG in the following steps and load steps, and is
 renewed only when CG starts to need more than a few iterations.
 
@@ -186,7 +187,7 @@ def assemble(i, j, blocks, free):
 
 
 # A factor is renewed once CG needs more than this many iterations with it: a factor costs
-# about as much as 40 CG iterations with one (3D 100 x 10 x 10), so one this far off pays for its
+# about as much as 16 CG iterations with one (3D 100 x 10 x 10), so one this far off pays for its
 # own replacement within a few Newton steps.
 REFACTOR_AFTER = 8
 
