@@ -124,7 +124,8 @@ class _BandCholesky:
     def __init__(self, matrix, pattern):
         band = np.zeros((pattern.bandwidth + 1) * pattern.size)
         band[pattern.band_slot] = matrix.data[pattern.lower]
-        self.factor = linalg.cholesky_banded(band.reshape(-1, pattern.size), lower=True, check_finite=False)
+        self.factor = linalg.cholesky_banded(band.reshape(-1, pattern.size), overwrite_ab=True, lower=True,
+                                             check_finite=False)
         self.order = pattern.order
 
     def solve(self, r):
