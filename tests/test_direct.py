@@ -67,6 +67,9 @@ def test_newton_direction_solves_and_renews_its_factor(small_2d, monkeypatch):
     # SuperLU factor dropped on another thread (scipy issue #15921), and XLA runs callbacks on
     # threads of its pool.
     made, freed, factorise = [], [], direct.factorise
+    # The invariant is SuperLU's: this scene's band is narrow, so band factors are turned off.
+    monkeypatch.setattr(direct, "BAND_LIMIT", 0)
+    monkeypatch.setattr(direct, "_patterns", type(direct._patterns)())
 
     class Tracked:
         def __init__(self, lu):

@@ -31,7 +31,7 @@ the lanes' host CGs one after another with no gain): batched runs use the two-le
 preconditioner instead (``solvers.newton``).
 
 Every SuperLU object is made, used and freed on one host thread of this module's own
-(``_host``): XLA runs callbacks on threads of its pool, and a SuperLU factor freed on a thread
+(``_host``; band factors, plain arrays, are used on XLA's callback thread): XLA runs callbacks on threads of its pool, and a SuperLU factor freed on a thread
 other than the one that made it is never freed at all (scipy issue #15921: SciPy tracks SuperLU's
 allocations per thread). Made on one callback thread and dropped on another, every factor leaked
 (3D 60 x 8 x 8 bending: 55 MB/s, the 3D paper study killed at 24 GB); on the one thread, none does.
@@ -57,7 +57,7 @@ _CAPACITY = 64
 _factors: collections.OrderedDict[int, object] = collections.OrderedDict()
 _lock = threading.Lock()
 _handles = itertools.count(1)
-# The one thread that makes, uses and frees factors (see the module docstring).
+# The one thread that makes, uses and frees SuperLU factors (see the module docstring).
 _host = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="coatjax-direct")
 
 
@@ -158,12 +158,16 @@ BAND_LIMIT = 12
 _patterns: collections.OrderedDict[tuple, _Pattern] = collections.OrderedDict()
 
 
+_patterns_lock = threading.Lock()
+
+
 def _pattern(i, j, n, dim):
     key = (n, dim, hash(i.tobytes()), hash(j.tobytes()))
-    pattern = _patterns.pop(key, None) or _Pattern(i, j, n, dim)
-    _patterns[key] = pattern
-    while len(_patterns) > 4:  # the scenes being run now
-        _patterns.popitem(last=False)
+    with _patterns_lock:  # XLA's callback threads and ``_host`` both look patterns up
+        pattern = _patterns.pop(key, None) or _Pattern(i, j, n, dim)
+        _patterns[key] = pattern
+        while len(_patterns) > 4:  # the scenes being run now
+            _patterns.popitem(last=False)
     return pattern
 
 
@@ -230,6 +234,13 @@ def _store(lu, old):
 
 
 def _direction_host(*args):
+    # SuperLU factors live on ``_host`` (module docstring). A band factor is plain NumPy arrays, so
+    # its steps run on the callback's own thread: the hand-over to another thread and back costs
+    # XLA time of its own after each step (whole runs inline against handed over, alternated:
+    # 0.95x the time in 3D 100 x 10 x 10 tension, 0.84x in 2D 300 x 30 bending).
+    i, j, free = (np.asarray(args[k]) for k in (1, 2, 6))
+    if _pattern(i, j, *free.shape).banded:
+        return _direction(*args)
     return _host.submit(_direction, *args).result()
 
 
