@@ -110,9 +110,9 @@ class LoadPath:
     x_failure: np.ndarray | None = None
 
 
-# Where the direct solver starts to win (after compilation, Zhu 77 % to failure): 2D 60 x 12
-# tension (398 components) 0.22 s direct against 0.15 s iterative, 3D 40 x 8 x 8 (1 173)
-# 4.05 against 4.49 s, 2D 150 x 20 (1 662) 0.69 against 0.87 s.
+# Where the direct solver starts to win (after compilation, Zhu 77 % tension to failure, medians
+# of 3, with the band factor): 2D 100 x 15 (830 components) 0.259 s direct against 0.237 s
+# iterative, 3D 30 x 8 x 8 (879) 2.40 against 1.95 s, 2D 150 x 20 (1 662) 0.90 against 1.96 s.
 DIRECT_FROM = 1000
 
 # Smallest step a cut-back may make, as a fraction of the first step (``_iterate``).
