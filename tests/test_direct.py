@@ -63,7 +63,7 @@ def test_band_and_sparse_lu_factors_solve_the_assembled_matrix(small_3d, monkeyp
 
 
 def test_newton_direction_solves_and_renews_its_factor(small_2d, monkeypatch):
-    # Every factor must be made and freed on the module's own host thread: SciPy never frees a
+    # Every SuperLU factor must be made and freed on the module's own host thread: SciPy never frees a
     # SuperLU factor dropped on another thread (scipy issue #15921), and XLA runs callbacks on
     # threads of its pool.
     made, freed, factorise = [], [], direct.factorise
