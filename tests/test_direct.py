@@ -57,9 +57,15 @@ def test_band_and_sparse_lu_factors_solve_the_assembled_matrix(small_3d, monkeyp
     monkeypatch.setattr(pattern, "banded", True)
     indefinite = k.copy()
     indefinite.data[pattern.diagonal[-1]] = -1.0
+    made = []
+    splu = direct.sparse_linalg.splu
+    monkeypatch.setattr(direct.sparse_linalg, "splu",
+                        lambda *a, **kw: made.append(threading.current_thread().name) or splu(*a, **kw))
     factor = direct.factorise(indefinite, pattern)
     assert isinstance(factor, direct.sparse_linalg.SuperLU)
     np.testing.assert_allclose(indefinite @ factor.solve(b), b, atol=1e-6 * np.abs(b).max())
+    # Made on the module's SuperLU thread (scipy #15921), and the scene's later steps go there too.
+    assert len(made) == 1 and made[0].startswith("coatjax-direct") and not pattern.banded
 
 
 def test_newton_direction_solves_and_renews_its_factor(small_2d, monkeypatch):

@@ -58,7 +58,8 @@ _factors: collections.OrderedDict[int, object] = collections.OrderedDict()
 _lock = threading.Lock()
 _handles = itertools.count(1)
 # The one thread that makes, uses and frees SuperLU factors (see the module docstring).
-_host = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="coatjax-direct")
+_HOST_THREAD = "coatjax-direct"
+_host = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix=_HOST_THREAD)
 
 
 class _Pattern:
@@ -140,12 +141,19 @@ def factorise(matrix, pattern):
     if pattern.banded:
         try:
             return _BandCholesky(matrix, pattern)
-        except linalg.LinAlgError:  # not definite in round-off: LU without pivoting still goes through
-            pass
-    # The matrix is symmetric positive definite: a minimum-degree ordering of its own graph
-    # and no pivoting (15-20 % less time to factor and to solve than COLAMD, 3D 100 x 10 x 10).
-    return sparse_linalg.splu(matrix, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-                              options=dict(SymmetricMode=True))
+        except linalg.LinAlgError:
+            # Not definite in round-off: LU without pivoting still goes through. The scene's later
+            # steps then go to ``_host``, where this SuperLU factor is made too (and so freed).
+            pattern.banded = False
+
+    def lu():
+        # The matrix is symmetric positive definite: a minimum-degree ordering of its own graph
+        # and no pivoting (15-20 % less time to factor and to solve than COLAMD, 3D 100 x 10 x 10).
+        return sparse_linalg.splu(matrix, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                                  options=dict(SymmetricMode=True))
+
+    on_host = threading.current_thread().name.startswith(_HOST_THREAD)
+    return lu() if on_host else _host.submit(lu).result()
 
 
 # The band is factored where it holds at most this many times the matrix's own entries. Band
