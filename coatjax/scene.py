@@ -301,12 +301,30 @@ def contact_stretch(disp, scene: Scene):
     return bonds_lib.pair_stretch(disp, scene.contact_i, scene.contact_j, scene.contact_sep0, scene.contact_d0)
 
 
+def pairs(scene: Scene):
+    """``(i, j)`` of the pair list every energy term lives on: the contact candidates where the
+    scene has contacts (their first ``M`` slots are the bond slots), else the bond slots."""
+    return (scene.contact_i, scene.contact_j) if scene.structure.contact else (scene.bond_i, scene.bond_j)
+
+
+def pair_stretch(disp, scene: Scene):
+    """``(sep, d, s)`` of the pairs of ``pairs`` (``bonds.pair_stretch``). A bonded pair's bridge
+    and overlap terms share its stretch, so each pair is gathered once (and, in the gradient,
+    scattered once)."""
+    return contact_stretch(disp, scene) if scene.structure.contact else bond_stretch(disp, scene)
+
+
+def pair_energy(s, alive, scene: Scene):
+    """(P,) energy of each pair of ``pairs`` as a function of its stretch ``s`` (MPa * length^3):
+    the bridge on the bond slots plus, with contacts, every candidate's overlap repulsion."""
+    m = scene.bond_i.shape[0]
+    bridges = bond_pair_energy(s[:m], alive, scene)
+    return contact_pair_energy(s, scene).at[:m].add(bridges) if scene.structure.contact else bridges
+
+
 def energy(disp, alive, scene: Scene):
     """Total elastic energy (MPa * length^3) of the scene at displacements ``disp``."""
-    total = jnp.sum(bond_pair_energy(bond_stretch(disp, scene)[2], alive, scene))
-    if scene.structure.contact:
-        total = total + jnp.sum(contact_pair_energy(contact_stretch(disp, scene)[2], scene))
-    return total
+    return jnp.sum(pair_energy(pair_stretch(disp, scene)[2], alive, scene))
 
 
 def astype(scene: Scene, dtype) -> Scene:

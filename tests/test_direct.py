@@ -48,9 +48,14 @@ def test_band_and_sparse_lu_factors_solve_the_assembled_matrix(small_3d, monkeyp
     assert pattern.banded  # a thin sample
     b = np.random.default_rng(6).standard_normal(pattern.size)
     band, lu = direct.factorise(k, pattern), direct.sparse_linalg.splu(k.tocsc())
-    assert isinstance(band, direct._BandCholesky)
-    for factor in (band, lu):
-        np.testing.assert_allclose(k @ factor.solve(b), b, atol=1e-8 * np.abs(b).max())
+    assert isinstance(band, direct._BandCholesky) and band.factor.dtype == np.float32
+    np.testing.assert_allclose(k @ lu.solve(b), b, atol=1e-8 * np.abs(b).max())
+    # The band factor is kept in float32: it solves to that precision (a misplaced entry would
+    # leave an error of order one), and as CG's preconditioner it still reaches 1e-10 at once.
+    np.testing.assert_allclose(k @ band.solve(b), b, atol=1e-3 * np.abs(b).max())
+    x, its = direct._pcg(lambda v: k @ v, b, band.solve, 1e-10, 50)
+    assert its <= 3, its
+    np.testing.assert_allclose(k @ x, b, atol=1e-9 * np.abs(b).max())
     # Where the band would be wide, or not definite in round-off, SuperLU takes it.
     monkeypatch.setattr(pattern, "banded", False)
     assert isinstance(direct.factorise(k, pattern), direct.sparse_linalg.SuperLU)

@@ -38,6 +38,16 @@ def test_pair_hessian_is_the_energy_hessian(dim, contact, compression, small_2d,
     scale = float(jnp.max(jnp.abs(expected)))
     assert scale > 0
     np.testing.assert_allclose(np.asarray(got), np.asarray(expected), atol=1e-9 * scale)
+    # The Newton loop's energy and gradient come with the Hessian, from one set of stretches.
+    e, g, _ = newton.pair_state(x, alive, scene)
+    g_expected = grad(x)
+    np.testing.assert_allclose(np.asarray(g), np.asarray(g_expected), atol=1e-10 * float(jnp.max(jnp.abs(g_expected))))
+    # Shared stretches give the energy of the bond and contact lists taken apart.
+    apart = jnp.sum(scene_lib.bond_pair_energy(scene_lib.bond_stretch(x, scene)[2], alive, scene))
+    if contact:
+        apart = apart + jnp.sum(scene_lib.contact_pair_energy(scene_lib.contact_stretch(x, scene)[2], scene))
+    assert float(e) == pytest.approx(float(apart), rel=1e-12) and float(e) == pytest.approx(float(
+        scene_lib.energy(x, alive, scene)), rel=1e-14)
 
 
 def test_preconditioner_is_symmetric_positive(small_3d):

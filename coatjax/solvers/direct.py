@@ -72,12 +72,12 @@ class _Pattern:
     the last bit, does not depend on the scene's capacity."""
 
     def __init__(self, i, j, n, dim):
-        p = np.arange(i.size)
-        self.incidence = sparse.csr_matrix((np.r_[np.ones(i.size), -np.ones(i.size)], (np.r_[p, p], np.r_[j, i])),
-                                           shape=(i.size, n))
-        self.incidence_t = self.incidence.T.tocsr()
         self.real = i != j
         self.i, self.j = i[self.real], j[self.real]
+        p = np.arange(self.i.size)
+        self.incidence = sparse.csr_matrix((np.r_[np.ones(p.size), -np.ones(p.size)], (np.r_[p, p],
+                                            np.r_[self.j, self.i])), shape=(p.size, n))
+        self.incidence_t = self.incidence.T.tocsr()
         self.size = n * dim
         comp = np.arange(dim)
         ri, rj = self.i[:, None] * dim + comp, self.j[:, None] * dim + comp
@@ -112,7 +112,8 @@ class _Pattern:
         return sparse.csc_matrix((data, self.indices, self.indptr), shape=(self.size, self.size))
 
     def matvec(self, v, n, k, f_over_d):
-        """``H v`` for the pair blocks ``k n n^T + (f/d)(I - n n^T)``, ``v`` (N, dim)."""
+        """``H v`` for the pair blocks ``k n n^T + (f/d)(I - n n^T)`` of the real pairs (``n``,
+        ``k``, ``f_over_d`` taken at ``real``), ``v`` (N, dim)."""
         w = self.incidence @ v
         along = np.einsum("pc,pc->p", n, w)
         return self.incidence_t @ (((k - f_over_d) * along)[:, None] * n + f_over_d[:, None] * w)
@@ -120,18 +121,28 @@ class _Pattern:
 
 class _BandCholesky:
     """Cholesky factor of a pattern's matrix in band form (LAPACK ``pbtrf``), in the pattern's
-    reverse Cuthill-McKee order."""
+    reverse Cuthill-McKee order, factored in float64 and kept in float32.
+
+    Why float32: a run's solves stream the whole factor from memory twice each (7 MB in float64
+    for 3D 100 x 10 x 10, where a solve took 1.0 ms inside a run against 0.55 ms back to back),
+    so halving it speeds them up, and the factor is only a preconditioner of CG, whose own
+    products stay in float64. ``L L^T`` of the rounded factor is still exactly symmetric positive
+    definite (the factoring itself is done in float64, where an ill-conditioned matrix still
+    factors). Measured, alternated in one run: 0.83x the time, 1.5 % more CG iterations.
+    """
 
     def __init__(self, matrix, pattern):
         band = np.zeros((pattern.bandwidth + 1) * pattern.size)
         band[pattern.band_slot] = matrix.data[pattern.lower]
-        self.factor = linalg.cholesky_banded(band.reshape(-1, pattern.size), overwrite_ab=True, lower=True,
-                                             check_finite=False)
+        factor = linalg.cholesky_banded(band.reshape(-1, pattern.size), overwrite_ab=True, lower=True,
+                                        check_finite=False)
+        self.factor = factor.astype(np.float32)
         self.order = pattern.order
 
     def solve(self, r):
         x = np.empty_like(r)
-        x[self.order] = linalg.cho_solve_banded((self.factor, True), r[self.order], check_finite=False)
+        x[self.order] = linalg.cho_solve_banded((self.factor, True), r[self.order].astype(np.float32),
+                                                check_finite=False)
         return x
 
 
@@ -271,6 +282,8 @@ def _direction(handle, i, j, n, k, f_over_d, free, b, rtol, max_iter, keep):
     # The operator of ``newton._masked_system``: H on the free components, with its whisper of
     # Levenberg damping.
     damping = 1e-12 * float(np.max(np.abs(k) + np.abs(f_over_d), initial=0.0))
+    # Padded slots (self-pairs, 15 % of the 3D 100 x 10 x 10 scene's) carry nothing: left out.
+    n, k, f_over_d = (a[pattern.real] for a in (n, k, f_over_d))
     matvec = lambda v: pattern.matvec(v * free, n, k, f_over_d) * free + damping * v
     precond = lambda r: lu.solve(r.reshape(-1)).reshape(b.shape) * free
     p, its = _pcg(matvec, b * free, precond, float(rtol), int(max_iter))

@@ -31,6 +31,7 @@ class MinimiseInfo(NamedTuple):
     residual: jax.Array  # max |force| on a free component at the end, MPa * length^2
     converged: jax.Array
     factor: jax.Array    # handle of the direct factor in use at the end (-1: iterative solver)
+    gradient: jax.Array  # (N, dim) energy gradient at the end, held components included
 
 
 class PairHessian(NamedTuple):
@@ -70,27 +71,41 @@ class PairHessian(NamedTuple):
 
 
 def _pair_terms(geometry, pair_energy):
-    """``(n, k, f/d)`` of pairs with ``geometry = (sep, d, s)`` (``bonds.pair_stretch``) whose
+    """``(n, f, k, f/d)`` of pairs with ``geometry = (sep, d, s)`` (``bonds.pair_stretch``) whose
     energy is ``pair_energy(s)``: ``U'(s)`` and ``U''(s)`` are the force and axial stiffness."""
     sep, d, s = geometry
     safe_d = jnp.where(d > 0, d, 1.0)
     first = lambda r: jax.grad(lambda t: jnp.sum(pair_energy(t)))(r)
     f, k = jax.jvp(first, (s,), (jnp.ones_like(s),))
-    return jnp.stack(sep, axis=1) / safe_d[:, None], k, f / safe_d
+    return jnp.stack(sep, axis=1) / safe_d[:, None], f, k, f / safe_d
 
 
 def pair_hessian(disp, alive, scene) -> PairHessian:
     """The exact Hessian of ``scene.energy`` at displacements ``disp``, as pair blocks.
 
-    With contacts, the bonds are the first candidates (``Scene``), so a bonded pair's bridge and
-    contact terms share one block: a matvec then touches each pair once, not twice.
+    A bonded pair's bridge and contact terms share one block (``scene.pairs``): a matvec then
+    touches each pair once, not twice.
     """
-    n, k, fd = _pair_terms(scene_lib.bond_stretch(disp, scene), lambda s: scene_lib.bond_pair_energy(s, alive, scene))
-    if not scene.structure.contact:
-        return PairHessian(scene.bond_i, scene.bond_j, n, k, fd)
-    m = scene.bond_i.shape[0]
-    n, k_c, fd_c = _pair_terms(scene_lib.contact_stretch(disp, scene), lambda s: scene_lib.contact_pair_energy(s, scene))
-    return PairHessian(scene.contact_i, scene.contact_j, n, k_c.at[:m].add(k), fd_c.at[:m].add(fd))
+    return pair_state(disp, alive, scene)[2]
+
+
+def pair_state(disp, alive, scene):
+    """``(energy, gradient, PairHessian)`` of the scene at displacements ``disp``, from one
+    evaluation of the pairs' stretches.
+
+    The gradient is ``sum_p U'(s_p) n_p`` scattered onto each pair's two particles
+    (``ds/dx_j = n``), equal to ``jax.grad(scene.energy)``; a Newton step needs all three at
+    each new point, and computing them apart gathered every pair three times (3D 100 x 10 x 10:
+    0.88 ms together against 1.97 ms apart).
+    """
+    i, j = scene_lib.pairs(scene)
+    geometry = scene_lib.pair_stretch(disp, scene)
+    pair_energy = lambda s: scene_lib.pair_energy(s, alive, scene)
+    n, f, k, f_over_d = _pair_terms(geometry, pair_energy)
+    fn = f[:, None] * n
+    # Rows, not columns: XLA's CPU scatter of 3-vectors is faster than three of scalars here.
+    gradient = jnp.zeros_like(disp).at[j].add(fn).at[i].add(-fn)
+    return jnp.sum(pair_energy(geometry[2])), gradient, PairHessian(i, j, n, k, f_over_d)
 
 
 def _masked_system(hessian, free, scene):
@@ -196,21 +211,18 @@ def minimise(disp, free, alive, scene, *, force_tol, max_newton=60, max_cg=4000,
     Returns ``(disp, MinimiseInfo)``.
     """
     energy = lambda y: scene_lib.energy(y, alive, scene)
-    grad = jax.grad(energy)
+    state = lambda y: pair_state(y, alive, scene)
     max_move = 0.1 * scene.r_mean if max_move is None else max_move
-
-    def masked_grad(y):
-        return grad(y) * free
-
     use_direct = factor is not None
 
     def cond(s):
-        it, _, g, _, _, stalled, _ = s
-        return (it < max_newton) & (jnp.max(jnp.abs(g)) > force_tol) & ~stalled
+        it, _, (_, g, _), _, stalled, _ = s
+        return (it < max_newton) & (jnp.max(jnp.abs(g * free)) > force_tol) & ~stalled
 
     def body(s):
-        it, y, g, e, cg_total, _, handle = s
-        hessian = pair_hessian(y, alive, scene)
+        it, y, current, cg_total, _, handle = s
+        e, g, hessian = current
+        g = g * free
         if use_direct:
             p, k, handle = direct.newton_direction(handle, hessian, free, -g, cg_rtol, min(max_cg, MAX_CG_DIRECT))
         else:
@@ -233,20 +245,23 @@ def minimise(disp, free, alive, scene, *, force_tol, max_newton=60, max_cg=4000,
             a, _ = c
             return a * 0.5, energy(y + 0.5 * a * p)
 
-        alpha, e_new = jax.lax.while_loop(ls_cond, ls_body, (jnp.ones((), y.dtype), energy(y + p)))
+        # The full step is nearly always taken, so the next step's gradient and Hessian are
+        # evaluated with its energy; only a backtracked step evaluates them again.
+        trial = state(y + p)
+        alpha, e_new = jax.lax.while_loop(ls_cond, ls_body, (jnp.ones((), y.dtype), trial[0]))
         accept = jnp.isfinite(e_new)
         y_new = jnp.where(accept, y + alpha * p, y)
-        e_new = jnp.where(accept, e_new, e)
+        new = jax.lax.cond(alpha < 1, lambda: state(y_new), lambda: trial)
+        new = jax.tree.map(lambda a, b: jnp.where(accept, a, b), new, current)
         # A rejected step leaves y as it was, and the next iteration would repeat it exactly.
-        return it + 1, y_new, masked_grad(y_new), e_new, cg_total + k, ~accept, handle
+        return it + 1, y_new, new, cg_total + k, ~accept, handle
 
-    g0 = masked_grad(disp)
     handle = jnp.asarray(-1 if factor is None else factor, jnp.int32)
     zero = jnp.zeros((), jnp.int32)
-    init = (zero, disp, g0, energy(disp), zero, jnp.zeros((), bool), handle)
-    it, disp, g, _, cg_total, _, handle = jax.lax.while_loop(cond, body, init)
-    residual = jnp.max(jnp.abs(g))
-    return disp, MinimiseInfo(it, cg_total, residual, residual <= force_tol, handle)
+    init = (zero, disp, state(disp), zero, jnp.zeros((), bool), handle)
+    it, disp, (_, g, _), cg_total, _, handle = jax.lax.while_loop(cond, body, init)
+    residual = jnp.max(jnp.abs(g * free))
+    return disp, MinimiseInfo(it, cg_total, residual, residual <= force_tol, handle, g)
 
 
 def linear_response(disp, free, alive, scene, direction, *, rtol=1e-10, max_cg=20000, use_direct=False):

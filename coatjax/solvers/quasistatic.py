@@ -135,7 +135,7 @@ def resolved(options: QuasiStatic, scene, batched=False) -> QuasiStatic:
 def _equilibrium(x, free, alive, scene, force_tol, cg_rtol, factor=None, max_newton=60, max_cg=4000):
     x, info = newton.minimise(x, free, alive, scene, force_tol=force_tol, cg_rtol=cg_rtol, max_newton=max_newton,
                               max_cg=max_cg, factor=factor)
-    g = jax.grad(scene_lib.energy)(x, alive, scene)
+    g = info.gradient
     # (XLA merges the stretches computed here and in ``strains``.)
     gap = scene_lib.bond_gap(scene_lib.bond_stretch(x, scene)[2], scene)
     gap = jnp.where(scene.bond_mask > 0, gap, jnp.inf)  # padded slots: no overlap
