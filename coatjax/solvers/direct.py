@@ -128,7 +128,8 @@ class _BandCholesky:
     so halving it speeds them up, and the factor is only a preconditioner of CG, whose own
     products stay in float64. ``L L^T`` of the rounded factor is still exactly symmetric positive
     definite (the factoring itself is done in float64, where an ill-conditioned matrix still
-    factors). Measured, alternated in one run: 0.83x the time, 1.5 % more CG iterations.
+    factors). Measured on 3D 100 x 10 x 10 tension, alternated with a float64 factor in one
+    process: 0.83x the time, 1.5 % more CG iterations.
     """
 
     def __init__(self, matrix, pattern):
