@@ -13,8 +13,8 @@ Two factorisations, chosen once per scene from its pairs (``factorise``):
 - **Banded Cholesky** (LAPACK ``pbtrf``/``pbtrs`` through ``scipy.linalg``) after a reverse
   Cuthill-McKee ordering of the particles. Coating samples are long and thin, so the band is
   narrow: 191 components wide for 3D 100 x 10 x 10 (4 584 components), 91 for 2D 300 x 30. It
-  factors in 20 ms and solves in 0.55 ms there, against SuperLU's 51 and 1.12 ms, since LAPACK
-  works on dense blocks.
+  factors in 20 ms and solves in 0.55 ms there (float64), against SuperLU's 51 and 1.12 ms, since
+  LAPACK works on dense blocks. It is factored in float64 and kept in float32 (``_BandCholesky``).
 - **Sparse LU** (SuperLU through ``scipy.sparse.linalg.splu``, minimum degree on the symmetric
   graph, no pivoting) where the band would be wide (a cube-like sample: its band grows with
   the sample's cross-section, a minimum-degree LU's fill more slowly; see ``BAND_LIMIT``), or
@@ -31,10 +31,11 @@ the lanes' host CGs one after another with no gain): batched runs use the two-le
 preconditioner instead (``solvers.newton``).
 
 Every SuperLU object is made, used and freed on one host thread of this module's own
-(``_host``; band factors, plain arrays, are used on XLA's callback thread): XLA runs callbacks on threads of its pool, and a SuperLU factor freed on a thread
-other than the one that made it is never freed at all (scipy issue #15921: SciPy tracks SuperLU's
-allocations per thread). Made on one callback thread and dropped on another, every factor leaked
-(3D 60 x 8 x 8 bending: 55 MB/s, the 3D paper study killed at 24 GB); on the one thread, none does.
+(``_host``; band factors, plain arrays, are used on XLA's callback thread): XLA runs callbacks
+on threads of its pool, and a SuperLU factor freed on a thread other than the one that made it
+is never freed at all (scipy issue #15921: SciPy tracks SuperLU's allocations per thread). Made
+on one callback thread and dropped on another, every factor leaked (3D 60 x 8 x 8 bending:
+55 MB/s, the 3D paper study killed at 24 GB); on the one thread, none does.
 """
 from __future__ import annotations
 
@@ -176,8 +177,6 @@ def factorise(matrix, pattern):
 BAND_LIMIT = 12
 
 _patterns: collections.OrderedDict[tuple, _Pattern] = collections.OrderedDict()
-
-
 _patterns_lock = threading.Lock()
 
 

@@ -39,8 +39,9 @@ class QuasiStatic:
       force_tol: equilibrium tolerance on every free force component, relative to a bridge's
         maximum force ``A pi Rb^2`` (never below what round-off of the displacements allows,
         see ``dtype``). The default 1e-3 is 1.6 to 2.0 times faster than 1e-6 in the 3D
-        scenes of ``coatjax.bench`` at the same error (within 1.2e-5); the smooth model's runs default to ``SMOOTH.force_tol`` = 1e-6, since their
-        derivatives are those of an exact equilibrium.
+        scenes of ``coatjax.bench`` at the same error (within 1.2e-5); the smooth model's
+        runs default to ``SMOOTH.force_tol`` = 1e-6, since their derivatives are those of an
+        exact equilibrium.
       max_steps: load steps at most (a warning says if the sample had not failed by then).
       stop_fraction: the run ends once the load after a break falls below this fraction of peak.
       cg_rtol: relative residual at which each Newton step's conjugate-gradient solve stops.
