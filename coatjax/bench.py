@@ -68,7 +68,7 @@ def variants(quick=False, dim=2) -> list[Variant]:
     qs, dyn = QuasiStatic(), Dynamics()
     steps = (0.4, 0.2, qs.step) if quick else (0.4, 0.2, qs.step, 0.05)
     tols = (1e-2, qs.force_tol) if quick else (1e-2, 3e-3, qs.force_tol, 1e-4, 1e-6, 1e-8)
-    breaks = (0.02, qs.break_tol) if quick else (0.02, 0.01, 0.005, qs.break_tol, 1e-3)
+    breaks = (0.02, qs.break_tol) if quick else (0.02, 0.01, 0.005, 0.002, qs.break_tol, 5e-4)
     rates = (0.02,) if quick else (0.02, 0.01, 0.005, dyn.rate)[:4 if dim == 2 else 3]
     out = [Variant("step", s, options=(("step", s),)) for s in steps]
     out += [Variant("force_tol", t, options=(("force_tol", t),)) for t in tols]

@@ -100,7 +100,7 @@ def test_newton_direction_solves_and_renews_its_factor(small_2d, monkeypatch):
     free = jnp.ones(scene.x0.shape).at[:4].set(0.0)
     b = jnp.asarray(np.random.default_rng(4).standard_normal(scene.x0.shape)) * free
     before = direct.held()
-    solve = jax.jit(direct.newton_direction, static_argnames="keep")
+    solve = jax.jit(direct.newton_direction, static_argnames=("max_iter", "keep"))
     p, its, handle = solve(jnp.int32(-1), hessian, free, b, 1e-10, 100)
     assert direct.held() == before + 1 and int(its) <= 3  # its own Hessian: (nearly) exact
     hvp, _ = newton._masked_system(hessian, free, scene)

@@ -11,7 +11,7 @@ def test_halving_the_step_changes_results_by_under_one_percent(small_2d, test):
     binder = cj.binder_from_table("najafi", 60)
     kw = dict(support=4.0, zone=8.0) if test == "bending" else {}
     coarse = run(small_2d, binder, **kw)
-    fine = run(small_2d, binder, solver_options=cj.QuasiStatic(step=0.05, break_tol=0.001), **kw)
+    fine = run(small_2d, binder, solver_options=cj.QuasiStatic(step=0.05, break_tol=5e-4), **kw)
     assert fine.info["solver_stats"]["steps"] > coarse.info["solver_stats"]["steps"]
     for q in ("modulus", "max_stress", "strain_at_failure"):
         assert getattr(fine, q) == pytest.approx(getattr(coarse, q), rel=0.01), q
@@ -100,6 +100,8 @@ start = qs._start(lane, options)
 far = 20.0 * float(lane.du)  # twice the strain at which the first bond fails: it overshoots
 for du in (float(lane.du), 0.5 * qs.MIN_STEP * float(lane.du)):
     state = iterate(start._replace(u=far - du, du=du), lane, options, 0.5, 0)
+    if bool(state.polish):  # an accepted trial is polished to force_tol before its bonds break
+        state = iterate(state, lane, options, 0.5, 0)
     broken = (np.asarray(job.scene.bond_mask) > 0) & (np.asarray(state.alive) < 1)
     print(int(state.refinements), int(broken.sum()))
 """
@@ -122,3 +124,31 @@ def test_cut_backs_stop_at_the_step_floor():
                                                              done.stdout.strip().splitlines()[-2:])
     assert (refined, broken_big) == (1, 0)  # an ordinary step is cut back, nothing breaks
     assert refined_small == 0 and broken_small > 0  # below the floor the overshoot is accepted
+
+
+@pytest.mark.parametrize("test", ["tension", "bending"])
+def test_loose_equilibria_are_polished_before_they_are_recorded(small_2d, test, monkeypatch):
+    """Equilibria that only decide the next move are solved to ``10 * force_tol``; recorded ones
+    are polished to ``force_tol`` first. Against the loop with every equilibrium at force_tol
+    (``LOOSE_TOL = 0``): the recorded curve keeps its force balance (a record taken before its
+    polish would be ten times worse) and the figures agree to within break_tol's error."""
+    import jax
+
+    from coatjax.solvers import quasistatic
+
+    run = getattr(cj, test)
+    binder = cj.binder_from_table("zhu", 58)
+    kw = dict(support=4.0, zone=8.0) if test == "bending" else {}
+    polished = run(small_2d, binder, **kw)
+    monkeypatch.setattr(quasistatic, "LOOSE_TOL", 0.0)
+    jax.clear_caches()  # the constant is read when the loop is traced
+    try:
+        tight = run(small_2d, binder, **kw)
+    finally:
+        jax.clear_caches()
+    p, t = polished.info["solver_stats"], tight.info["solver_stats"]
+    assert p["minimisations"] > t["minimisations"]  # the polishes ran
+    assert p["unconverged"] == 0 and p["max_residual"] <= p["force_tol"]
+    assert polished.info["force_balance_error"] <= 2 * tight.info["force_balance_error"] + 1e-9
+    for q in ("modulus", "max_stress", "strain_at_failure"):
+        assert getattr(polished, q) == pytest.approx(getattr(tight, q), rel=2e-3), q

@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import collections
 import concurrent.futures
+import functools
 import itertools
 import threading
 
@@ -73,8 +74,12 @@ class _Pattern:
     the last bit, does not depend on the scene's capacity."""
 
     def __init__(self, i, j, n, dim):
-        self.real = i != j
-        self.i, self.j = i[self.real], j[self.real]
+        real = np.flatnonzero(i != j)
+        # The real pairs as a slice where they are one run (the bonds of a scene without other
+        # contact candidates): taking them is then free, not a copy of every pair's terms.
+        one_run = real.size and real[-1] - real[0] + 1 == real.size
+        self.take = slice(real[0], real[-1] + 1) if one_run else real
+        self.i, self.j = i[self.take], j[self.take]
         p = np.arange(self.i.size)
         self.incidence = sparse.csr_matrix((np.r_[np.ones(p.size), -np.ones(p.size)], (np.r_[p, p],
                                             np.r_[self.j, self.i])), shape=(p.size, n))
@@ -102,9 +107,9 @@ class _Pattern:
         self.banded = (self.bandwidth + 1) * self.size <= BAND_LIMIT * self.indices.size
 
     def matrix(self, blocks, free, diagonal):
-        """``D H D + diag(diagonal)`` as CSC, ``H`` made of the pair ``blocks`` (P, dim, dim),
-        ``D = diag(free)``."""
-        blocks, free = blocks[self.real], free.reshape(-1, blocks.shape[-1])
+        """``D H D + diag(diagonal)`` as CSC, ``H`` made of the real pairs' ``blocks``
+        (P, dim, dim; taken at ``take``), ``D = diag(free)``."""
+        free = free.reshape(-1, blocks.shape[-1])
         fi, fj = free[self.i], free[self.j]
         masked = lambda a, b: (a[:, :, None] * blocks * b[:, None, :]).ravel()
         values = np.concatenate([masked(fi, fi), masked(fj, fj), -masked(fi, fj), -masked(fj, fi),
@@ -114,7 +119,7 @@ class _Pattern:
 
     def matvec(self, v, n, k, f_over_d):
         """``H v`` for the pair blocks ``k n n^T + (f/d)(I - n n^T)`` of the real pairs (``n``,
-        ``k``, ``f_over_d`` taken at ``real``), ``v`` (N, dim)."""
+        ``k``, ``f_over_d`` taken at ``take``), ``v`` (N, dim)."""
         w = self.incidence @ v
         along = np.einsum("pc,pc->p", n, w)
         return self.incidence_t @ (((k - f_over_d) * along)[:, None] * n + f_over_d[:, None] * w)
@@ -198,12 +203,18 @@ def _blocks(n, k, f_over_d, positive=False):
 
 
 def assemble(i, j, blocks, free):
-    """The free-free Hessian as a CSC matrix over all ``N * dim`` components, held components
-    replaced by identity rows and a relative shift of ``1e-10`` times the largest diagonal entry
-    on the free ones (floppy modes and particles without bonds stay factorable)."""
+    """The free-free Hessian of the pair ``blocks`` (P, dim, dim) of pairs ``(i, j)`` as a CSC
+    matrix over all ``N * dim`` components (``_assemble``)."""
     i, j, blocks, free = (np.asarray(a) for a in (i, j, blocks, free))
-    f = free.reshape(-1).astype(np.float64)
     pattern = _pattern(i, j, *free.shape)
+    return _assemble(pattern, blocks[pattern.take], free)
+
+
+def _assemble(pattern, blocks, free):
+    """``pattern``'s matrix of the real pairs' ``blocks``, held components replaced by identity
+    rows and a relative shift of ``1e-10`` times the largest diagonal entry on the free ones
+    (floppy modes and particles without bonds stay factorable)."""
+    f = free.reshape(-1).astype(np.float64)
     k = pattern.matrix(blocks, f, 0.0)
     scale = max(float(k.diagonal().max(initial=0.0)), 1e-300)
     k.data[pattern.diagonal] += np.where(f > 0, 1e-10 * scale, 1.0)
@@ -252,22 +263,21 @@ def _store(lu, old):
     return handle
 
 
-def _direction_host(*args):
+def _direction_host(handle, i, j, terms, vectors, rtol, *, max_iter, keep):
     # SuperLU factors live on ``_host`` (module docstring). A band factor is plain NumPy arrays, so
     # its steps run on the callback's own thread: the hand-over to another thread and back costs
     # XLA time of its own after each step (whole runs inline against handed over, alternated:
     # 0.95x the time in 3D 100 x 10 x 10 tension, 0.84x in 2D 300 x 30 bending).
-    i, j, free = (np.asarray(args[k]) for k in (1, 2, 6))
-    if _pattern(i, j, *free.shape).banded:
-        return _direction(*args)
-    return _host.submit(_direction, *args).result()
+    i, j, terms, vectors = (np.asarray(a) for a in (i, j, terms, vectors))
+    pattern = _pattern(i, j, *vectors.shape[1:])
+    args = (pattern, int(handle), terms, vectors, float(rtol), max_iter, keep)
+    return _direction(*args) if pattern.banded else _host.submit(_direction, *args).result()
 
 
-def _direction(handle, i, j, n, k, f_over_d, free, b, rtol, max_iter, keep):
-    dtype = np.asarray(b).dtype
-    i, j, free, b = np.asarray(i), np.asarray(j), np.asarray(free, np.float64), np.asarray(b, np.float64)
-    n, k, f_over_d = (np.asarray(a, np.float64) for a in (n, k, f_over_d))
-    handle = int(handle)
+def _direction(pattern, handle, terms, vectors, rtol, max_iter, keep):
+    dtype = vectors.dtype
+    dim = vectors.shape[-1]
+    terms, (free, b) = terms.astype(np.float64, copy=False), vectors.astype(np.float64, copy=False)
     with _lock:
         lu = _factors.get(handle)
         renew = handle < 0 or handle in _stale
@@ -275,18 +285,18 @@ def _direction(handle, i, j, n, k, f_over_d, free, b, rtol, max_iter, keep):
         raise RuntimeError(f"coatjax: direct factor {handle} is no longer held: a handle is good until the "
                            f"factor is renewed or released, and at most {_CAPACITY} are held at once; "
                            "use linear_solver='iterative' to run without host factors")
-    pattern = _pattern(i, j, *free.shape)
+    # Padded slots (self-pairs, 15 % of the 3D 100 x 10 x 10 scene's) carry nothing: left out.
+    real = terms[pattern.take]
+    n, k, f_over_d = (np.ascontiguousarray(a) for a in (real[:, :dim], real[:, dim], real[:, dim + 1]))
     if renew:
-        lu = factorise(assemble(i, j, _blocks(n, k, f_over_d, positive=True), free), pattern)
+        lu = factorise(_assemble(pattern, _blocks(n, k, f_over_d, positive=True), free), pattern)
         handle = _store(lu, handle)
     # The operator of ``newton._masked_system``: H on the free components, with its whisper of
     # Levenberg damping.
     damping = 1e-12 * float(np.max(np.abs(k) + np.abs(f_over_d), initial=0.0))
-    # Padded slots (self-pairs, 15 % of the 3D 100 x 10 x 10 scene's) carry nothing: left out.
-    n, k, f_over_d = (a[pattern.real] for a in (n, k, f_over_d))
     matvec = lambda v: pattern.matvec(v * free, n, k, f_over_d) * free + damping * v
     precond = lambda r: lu.solve(r.reshape(-1)).reshape(b.shape) * free
-    p, its = _pcg(matvec, b * free, precond, float(rtol), int(max_iter))
+    p, its = _pcg(matvec, b * free, precond, rtol, max_iter)
     if not keep:
         _drop(handle)
         handle = -1
@@ -301,12 +311,17 @@ def newton_direction(handle, hessian, free, b, rtol, max_iter, keep=True):
     preconditioned by the sparse LU of an earlier Hessian (both block terms in absolute value, so
     it is positive definite), ``handle``: ``-1`` for none yet. The factor is renewed before the
     solve if the last solve with it took more than ``REFACTOR_AFTER`` iterations (the old one is
-    freed). ``keep=False``: a one-off solve, the factor freed at once (handle ``-1`` returned).
-    One host callback per solve. Returns ``(p, iterations, handle)``."""
+    freed). ``max_iter`` (int) and ``keep`` are static; ``keep=False``: a one-off solve, the
+    factor freed at once (handle ``-1`` returned). One host callback per solve. Returns
+    ``(p, iterations, handle)``."""
     shapes = (jax.ShapeDtypeStruct(b.shape, b.dtype), jax.ShapeDtypeStruct((), jnp.int32),
               jax.ShapeDtypeStruct((), jnp.int32))
-    return jax.pure_callback(_direction_host, shapes, handle, hessian.i, hessian.j, hessian.n, hessian.k,
-                             hessian.f_over_d, free, b, rtol, max_iter, keep)
+    # XLA hands each callback argument over on its own (about 80 us apiece here, whatever its
+    # size), so the pair terms go as one (P, dim + 2) array and ``free``, ``b`` as one.
+    terms = jnp.concatenate([hessian.n, hessian.k[:, None], hessian.f_over_d[:, None]], axis=1)
+    vectors = jnp.stack([free.astype(b.dtype), b])
+    host = functools.partial(_direction_host, max_iter=int(max_iter), keep=bool(keep))
+    return jax.pure_callback(host, shapes, handle, hessian.i, hessian.j, terms, vectors, rtol)
 
 
 def release(handle):

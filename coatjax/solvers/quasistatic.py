@@ -38,29 +38,21 @@ class QuasiStatic:
       break_tol: the first failure of a step is located to within ``break_tol * stf``.
       force_tol: equilibrium tolerance on every free force component, relative to a bridge's
         maximum force ``A pi Rb^2`` (never below what round-off of the displacements allows,
-        see ``dtype``). The default 1e-3 is 1.6 to 2.0 times faster than 1e-6 in the 3D
-        scenes of ``coatjax.bench`` at the same error (within 1.2e-5); the smooth model's
-        runs default to ``SMOOTH.force_tol`` = 1e-6, since their derivatives are those of an
-        exact equilibrium.
-      max_steps: load steps at most (a warning says if the sample had not failed by then).
-      stop_fraction: the run ends once the load after a break falls below this fraction of peak.
-      cg_rtol: relative residual at which each Newton step's conjugate-gradient solve stops.
-      tail: after failure, loading goes on to ``tail`` times the failure displacement.
-      linear_solver: how each Newton step solves ``H p = -g``: ``"direct"`` (CG preconditioned by
-        a reused sparse LU on the host, ``solvers.direct``: 4-5x faster on full-size samples),
-        ``"iterative"`` (CG with the two-level preconditioner: no host callbacks, vmaps) or
-        ``"auto"`` (the default): direct for a single run of at least ``DIRECT_FROM`` position
-        components, iterative for smaller scenes and for vmapped batches.
-      dtype: ``"float64"`` (default) or ``"float32"``: the precision the scene is solved in
-        (the hard model only; results come back as float64). Float32 works because the state is
-        displacements (``scene``); each equilibrium's force tolerance is raised to
-        ``eps k_max max|x|`` (``k_max`` the stiffest pair, ``eps`` = 1.2e-7, ``x`` the
-        displacements) where that is higher: round-off of the displacements stops Newton's
-        method near a fifth of it.
+        see ``dtype``); the smooth model's runs default to ``SMOOTH.force_tol`` = 1e-6, since
+        their derivatives are those of an exact equilibrium.
+
+    Equilibria that are not recorded (a trial step that is cut back, a round of a cascade that
+    breaks more bonds) are solved to ``10 * force_tol`` (at most ``LOOSE_TOL`` of a bridge's
+    strength); one that is recorded is polished to ``force_tol`` before anything is decided on
+    it. On 3D 100 x 10 x 10 tension (Zhu 77 %) that takes 8 % fewer Newton steps (1 246 against
+    1 356) and 7 % fewer CG iterations, and moves the peak and failure strain by 1e-8 and 3e-6.
+    ``break_tol`` is 0.001 since stop 17 (0.002 before): on that scene, against a reference at
+    ``force_tol=1e-6, break_tol=2e-4``, 0.002 was off by 3.8e-4 (peak) and 7.0e-4 (failure
+    strain), 0.001 by 8.8e-5 and 1.1e-4.
     """
 
     step: float = 0.1
-    break_tol: float = 0.002
+    break_tol: float = 0.001
     force_tol: float = 1e-3
     max_steps: int = 4000
     stop_fraction: float = 0.02
@@ -117,6 +109,10 @@ DIRECT_FROM = 1000
 
 # Smallest step a cut-back may make, as a fraction of the first step (``_iterate``).
 MIN_STEP = 1e-3
+
+# Largest force tolerance of an equilibrium that is not recorded, relative to a bridge's strength
+# (``_loose_tol``): the loosest that ``coatjax.bench`` found as accurate as the default.
+LOOSE_TOL = 1e-2
 
 
 def resolved(options: QuasiStatic, scene, batched=False) -> QuasiStatic:
@@ -292,6 +288,7 @@ class _Loop(NamedTuple):
     steps: jax.Array
     refinements: jax.Array
     cascade: jax.Array    # bool: breaking bonds at fixed u
+    polish: jax.Array     # bool: this equilibrium redoes the last one (in x_new) at force_tol
     ended: jax.Array
     iterations: jax.Array
     n_records: jax.Array
@@ -364,7 +361,7 @@ def _running(c: _Loop, lane, options):
     # Between steps the run goes on while under max_steps and u_max; a step once begun (cut back
     # or cascading) is always finished.
     within = (c.steps < options.max_steps) & (c.u < lane.u_max)
-    return ~c.ended & (c.cascade | (c.refinements > 0) | within)
+    return ~c.ended & (c.cascade | c.polish | (c.refinements > 0) | within)
 
 
 def _iterate(c: _Loop, lane: Lane, options: QuasiStatic, failure_drop, axis) -> _Loop:
@@ -374,9 +371,13 @@ def _iterate(c: _Loop, lane: Lane, options: QuasiStatic, failure_drop, axis) -> 
     trial = ~c.cascade
     du = jnp.where(trial & (c.refinements == 0), jnp.minimum(c.du, lane.u_max - c.u), c.du)
     u_try = jnp.where(trial, c.u + du, c.u_try)
-    x_start = jnp.where(trial, _place(c.x + du * c.velocity, u_try, c.held, scene), c.x_new)
+    x_start = jnp.where(trial & ~c.polish, _place(c.x + du * c.velocity, u_try, c.held, scene), c.x_new)
+    # Equilibria that only decide what happens next (a trial that is cut back, a round of a
+    # cascade that breaks more bonds) are solved to a looser tolerance; one that is recorded is
+    # redone from there to force_tol (a polish, mostly one Newton step) and decided again.
+    loose = _loose_tol(lane.force_tol, scene)
     x_eq, eps, load, counter, held, counts, residual, overlap, factor = _equilibrate(
-        x_start, c.alive, u_try, c.held, scene, lane.force_tol, options, axis, c.factor)
+        x_start, c.alive, u_try, c.held, scene, jnp.where(c.polish, lane.force_tol, loose), options, axis, c.factor)
     # A trial that overshoots a bond's stf is cut back: a secant on each overshooting bond's
     # strain says where it would have crossed. Where a bond's strain jumps past the band at some
     # u* (a snap of the network), every cut-back lands short of u*, is accepted, and the next
@@ -387,7 +388,13 @@ def _iterate(c: _Loop, lane: Lane, options: QuasiStatic, failure_drop, axis) -> 
     refine = trial & jnp.any(over) & (c.refinements < 12) & (du > MIN_STEP * lane.du)
     rise = jnp.maximum(eps - c.eps_prev, 1e-300)
     t = jnp.min(jnp.where(over, (stf * (1 + 0.5 * tol) - c.eps_prev) / rise, 1.0))
-    accept = trial & ~refine
+    failing = _most_strained(eps, c.alive, stf, tol)
+    breaking = ~refine & jnp.any(failing)
+    # Would this equilibrium be recorded (an accepted trial, the end of a cascade)? Then polish it
+    # first, changing nothing else.
+    defer = ~c.polish & (loose > lane.force_tol) & (trial & ~refine | c.cascade & ~breaking)
+    breaking = breaking & ~defer
+    accept = trial & ~refine & ~defer
     # Eq. (1) saturates within a strain of a few 1/B: where B*stf is large the force, not the
     # strain, is what a step must resolve.
     saturation = lambda e: -jnp.expm1(-B * jnp.maximum(e, 0.0))
@@ -395,9 +402,7 @@ def _iterate(c: _Loop, lane: Lane, options: QuasiStatic, failure_drop, axis) -> 
     dforce = jnp.where(accept, jnp.max(jnp.where(c.alive > 0, saturation(eps) - saturation(c.eps_prev), 0.0)),
                        c.dforce)
     peak = jnp.where(accept, jnp.maximum(c.peak, load), c.peak)
-    failing = _most_strained(eps, c.alive, stf, tol)
-    breaking = ~refine & jnp.any(failing)
-    done = ~refine & ~breaking  # the step is complete
+    done = ~refine & ~breaking & ~defer  # the step is complete
     cascade_end = c.cascade & done
     # Records: the accepted trial (before its bonds break) and the end of a cascade.
     record = accept | cascade_end
@@ -415,12 +420,21 @@ def _iterate(c: _Loop, lane: Lane, options: QuasiStatic, failure_drop, axis) -> 
     return _Loop(
         x=jnp.where(done, x_eq, c.x), eps_prev=jnp.where(done, eps, c.eps_prev),
         alive=jnp.where(breaking & failing, 0.0, c.alive), held=held, velocity=velocity,
-        x_new=jnp.where(breaking, x_eq, c.x_new), x_failed=jnp.where(newly_failed, x_eq, c.x_failed),
+        x_new=jnp.where(breaking | defer, x_eq, c.x_new), x_failed=jnp.where(newly_failed, x_eq, c.x_failed),
         u=jnp.where(done, u_try, c.u), du=du_next, u_try=u_try, peak=peak, u_failed=u_failed, deps=deps,
         dforce=dforce, first_overlap=jnp.where(overlap & jnp.isinf(c.first_overlap), u_try, c.first_overlap),
         steps=c.steps + accept, refinements=jnp.where(refine, c.refinements + 1, jnp.where(done, 0, c.refinements)),
-        cascade=breaking, ended=ended, iterations=c.iterations + 1, n_records=c.n_records + record, records=records,
-        counts=counts.at[4].add(refine) + c.counts, max_residual=jnp.maximum(c.max_residual, residual), factor=factor)
+        cascade=jnp.where(defer, c.cascade, breaking), polish=defer, ended=ended, iterations=c.iterations + 1,
+        n_records=c.n_records + record, records=records, counts=counts.at[4].add(refine) + c.counts,
+        # (Of the equilibria solved to force_tol: a loose one that missed its own is ``unconverged``.)
+        max_residual=jnp.where(c.polish | (loose <= lane.force_tol), jnp.maximum(c.max_residual, residual),
+                               c.max_residual), factor=factor)
+
+
+def _loose_tol(force_tol, scene):
+    """The force tolerance of equilibria that are not recorded: ten times ``force_tol``, at most
+    ``LOOSE_TOL`` of a bridge's strength (never below ``force_tol``)."""
+    return jnp.maximum(force_tol, jnp.minimum(10.0 * force_tol, LOOSE_TOL * scene.A * scene.area))
 
 
 def _start(lane: Lane, options: QuasiStatic) -> _Loop:
@@ -430,7 +444,8 @@ def _start(lane: Lane, options: QuasiStatic) -> _Loop:
     inf, zero = jnp.asarray(jnp.inf, dtype), jnp.zeros((), dtype)
     return _Loop(x=rest, eps_prev=jnp.zeros_like(scene.h0), alive=scene.bond_mask.astype(dtype), held=lane.held,
                  velocity=lane.path, x_new=rest, x_failed=rest, u=zero, du=lane.du, u_try=zero, peak=zero, u_failed=inf,
-                 deps=zero, dforce=zero, first_overlap=inf, steps=0, refinements=0, cascade=False, ended=False,
+                 deps=zero, dforce=zero, first_overlap=inf, steps=0, refinements=0, cascade=False, polish=False,
+                 ended=False,
                  iterations=0, n_records=1, records=jnp.zeros((n_rec, 4), dtype), counts=jnp.zeros(5, int),
                  max_residual=zero, factor=jnp.asarray(-1, jnp.int32))
 
