@@ -9,7 +9,7 @@ equilibria. Rows whose scenes differ in structure (another packing size or dimen
 separate batches.
 
 Measured on this project's 2-core CPU (``benchmarks/sweep_throughput.py``, 64 tension runs of a
-2D 60 x 12 packing): the vmapped batch is about 18 times *slower* per run than running the rows
+2D 60 x 12 packing): the vmapped batch is 9 to 18 times *slower* per run than running the rows
 one after another. A batched Hessian-vector product costs a third of a single one per row, but
 the loading loop is adaptive at every level (cut-back steps, cascades, Newton steps, CG
 iterations) and a vmapped ``while_loop`` runs every level as long as its slowest row needs. So

@@ -79,7 +79,8 @@ class _Pattern:
         # contact candidates): taking them is then free, not a copy of every pair's terms.
         one_run = real.size and real[-1] - real[0] + 1 == real.size
         self.take = slice(real[0], real[-1] + 1) if one_run else real
-        self.i, self.j = i[self.take], j[self.take]
+        # Copies: a callback's arguments are XLA's buffers, reused once it returns.
+        self.i, self.j = np.array(i[self.take]), np.array(j[self.take])
         p = np.arange(self.i.size)
         self.incidence = sparse.csr_matrix((np.r_[np.ones(p.size), -np.ones(p.size)], (np.r_[p, p],
                                             np.r_[self.j, self.i])), shape=(p.size, n))
