@@ -40,12 +40,29 @@ class QuasiStatic:
         maximum force ``A pi Rb^2`` (never below what round-off of the displacements allows,
         see ``dtype``); the smooth model's runs default to ``SMOOTH.force_tol`` = 1e-6, since
         their derivatives are those of an exact equilibrium.
+      max_steps: load steps at most (a warning says if the sample had not failed by then).
+      stop_fraction: the run ends once the load after a break falls below this fraction of peak.
+      cg_rtol: relative residual at which each Newton step's conjugate-gradient solve stops.
+      tail: after failure, loading goes on to ``tail`` times the failure displacement.
+      linear_solver: how each Newton step solves ``H p = -g``: ``"direct"`` (CG preconditioned by
+        a reused sparse LU on the host, ``solvers.direct``: 4-5x faster on full-size samples),
+        ``"iterative"`` (CG with the two-level preconditioner: no host callbacks, vmaps) or
+        ``"auto"`` (the default): direct for a single run of at least ``DIRECT_FROM`` position
+        components, iterative for smaller scenes and for vmapped batches.
+      dtype: ``"float64"`` (default) or ``"float32"``: the precision the scene is solved in
+        (the hard model only; results come back as float64). Float32 works because the state is
+        displacements (``scene``); each equilibrium's force tolerance is raised to
+        ``eps k_max max|x|`` (``k_max`` the stiffest pair, ``eps`` = 1.2e-7, ``x`` the
+        displacements) where that is higher: round-off of the displacements stops Newton's
+        method near a fifth of it.
 
-    Equilibria that are not recorded (a trial step that is cut back, a round of a cascade that
-    breaks more bonds) are solved to ``10 * force_tol`` (at most ``LOOSE_TOL`` of a bridge's
-    strength); one that is recorded is polished to ``force_tol`` before anything is decided on
-    it. On 3D 100 x 10 x 10 tension (Zhu 77 %) that takes 8 % fewer Newton steps (1 246 against
-    1 356) and 7 % fewer CG iterations, and moves the peak and failure strain by 1e-8 and 3e-6.
+    ``force_tol`` 1e-3 is 2.0 and 2.2 times faster than 1e-6 in the 3D scenes of
+    ``coatjax.bench`` (stop 17), for errors within 1.4e-4 of its. Equilibria that are not
+    recorded (a trial step that is cut back, a round of a cascade that breaks more bonds) are
+    solved to ``10 * force_tol`` (at most ``LOOSE_TOL`` of a bridge's strength); one that is
+    recorded is polished to ``force_tol`` before anything is decided on it. On 3D
+    100 x 10 x 10 tension (Zhu 77 %) that takes 8 % fewer Newton steps (1 246 against 1 356)
+    and 7 % fewer CG iterations, and moves the peak and failure strain by 1e-8 and 3e-6.
     ``break_tol`` is 0.001 since stop 17 (0.002 before): on that scene, against a reference at
     ``force_tol=1e-6, break_tol=2e-4``, 0.002 was off by 3.8e-4 (peak) and 7.0e-4 (failure
     strain), 0.001 by 8.8e-5 and 1.1e-4.
@@ -445,8 +462,7 @@ def _start(lane: Lane, options: QuasiStatic) -> _Loop:
     return _Loop(x=rest, eps_prev=jnp.zeros_like(scene.h0), alive=scene.bond_mask.astype(dtype), held=lane.held,
                  velocity=lane.path, x_new=rest, x_failed=rest, u=zero, du=lane.du, u_try=zero, peak=zero, u_failed=inf,
                  deps=zero, dforce=zero, first_overlap=inf, steps=0, refinements=0, cascade=False, polish=False,
-                 ended=False,
-                 iterations=0, n_records=1, records=jnp.zeros((n_rec, 4), dtype), counts=jnp.zeros(5, int),
+                 ended=False, iterations=0, n_records=1, records=jnp.zeros((n_rec, 4), dtype), counts=jnp.zeros(5, int),
                  max_residual=zero, factor=jnp.asarray(-1, jnp.int32))
 
 
