@@ -128,7 +128,9 @@ DIRECT_FROM = 1000
 MIN_STEP = 1e-3
 
 # Largest force tolerance of an equilibrium that is not recorded, relative to a bridge's strength
-# (``_loose_tol``): the loosest that ``coatjax.bench`` found as accurate as the default.
+# (``_loose_tol``): the loosest ``force_tol`` accepts. With every equilibrium this loose,
+# ``coatjax.bench`` found errors of 4.6e-4 to 1.3e-3 (stop 17); used for unrecorded ones only
+# (the default), they are 6.3e-5 to 2.9e-4.
 LOOSE_TOL = 1e-2
 
 
