@@ -32,7 +32,8 @@ Lengths: the box is exactly the requested ``size``; the unit is the radius the p
 if the packing reached its nominal fraction, so ``r*`` comes out within ~1% of 1 (``N`` is an
 integer, and the jammed fraction is only known after the run). After generation the centres are
 wrapped into ``[0, box)``; users of a packing treat it in free space, i.e. the sample has cut ends
-and faces, and pairs that touched across a periodic face are no longer neighbours.
+and faces, and pairs that touched across a periodic face are no longer neighbours. Particles are
+numbered in order along the box's longest axis.
 
 Axes: 0 (x) = sample length (tension axis), 1 (y) = thickness (bending direction), 2 (z) = width.
 """
@@ -352,6 +353,9 @@ def _generate(dim: int, size: tuple, seed: int, min_gap: float) -> Packing:
     positions, d_min = _jam(start, box, progress=_PROGRESS.get())
     radius = d_min / (2.0 + min_gap)
     positions = _wrap(positions, box)
+    # Numbered along the longest axis, so that bonded particles have nearby numbers: the direct
+    # solver's band is then narrower than reverse Cuthill-McKee finds (``solvers.direct``).
+    positions = positions[np.argsort(positions[:, np.argmax(box)], kind="stable")]
     return Packing(positions=positions, radii=np.full(n, radius), box=box)
 
 

@@ -20,7 +20,7 @@ def test_assembled_matrix_is_the_masked_pair_hessian(small_3d):
     hessian = newton.pair_hessian(x, jnp.ones(scene.bond_i.shape), scene)
     free = np.ones(scene.x0.shape)
     free[:7] = 0.0
-    k = direct.assemble(hessian.i, hessian.j, hessian.blocks(positive=True), free)
+    k = direct.assemble(hessian.i, hessian.j, hessian.n, hessian.k, hessian.f_over_d, free)
     v = rng.standard_normal(scene.x0.shape)
     # The positive stand-in of H on the free components, identity on the held ones.
     positive = newton.PairHessian(hessian.i, hessian.j, hessian.n, jnp.abs(hessian.k), jnp.abs(hessian.f_over_d))
@@ -31,6 +31,28 @@ def test_assembled_matrix_is_the_masked_pair_hessian(small_3d):
     np.testing.assert_allclose((k - k.T).toarray(), 0.0, atol=1e-12 * scale)
 
 
+@pytest.mark.parametrize("dim", [2, 3])
+def test_host_product_is_the_masked_pair_hessian(dim, small_2d, small_3d):
+    """The host CG's compiled Hessian product against the traced one (``newton.PairHessian``),
+    with compressed bridges (negative ``f/d``) and held components."""
+    scene = _scene(small_2d if dim == 2 else small_3d, True, "bridge")
+    rng = np.random.default_rng(3)
+    x = 0.05 * jnp.asarray(rng.standard_normal(scene.x0.shape))
+    hessian = newton.pair_hessian(x, jnp.ones(scene.bond_i.shape), scene)
+    assert (np.asarray(hessian.f_over_d) < 0).any() and (np.asarray(hessian.f_over_d) > 0).any()
+    free = np.ones(scene.x0.shape)
+    free[:4] = 0.0
+    free[9, 0] = 0.0
+    v = rng.standard_normal(scene.x0.shape)
+    i, j = np.asarray(hessian.i), np.asarray(hessian.j)
+    pattern = direct._pattern(i, j, *free.shape)
+    take = lambda a: np.ascontiguousarray(np.asarray(a)[pattern.take])
+    got = direct._masked_product(v, free, pattern.i, pattern.j, take(hessian.n), take(hessian.k),
+                                 take(hessian.f_over_d), 0.25, np.full_like(v, np.nan))
+    expected = np.asarray(hessian.matvec(jnp.asarray(v * free))) * free + 0.25 * v
+    np.testing.assert_allclose(got, expected, rtol=1e-12, atol=1e-12 * np.abs(expected).max())
+
+
 def test_band_and_sparse_lu_factors_solve_the_assembled_matrix(small_3d, monkeypatch):
     scene = _scene(small_3d, True, "bridge")
     x = 0.02 * jnp.asarray(np.random.default_rng(5).standard_normal(scene.x0.shape))
@@ -38,7 +60,7 @@ def test_band_and_sparse_lu_factors_solve_the_assembled_matrix(small_3d, monkeyp
     i, j = np.asarray(hessian.i), np.asarray(hessian.j)
     free = np.ones(scene.x0.shape)
     free[:5] = 0.0
-    k = direct.assemble(i, j, np.asarray(hessian.blocks(positive=True)), free)
+    k = direct.assemble(i, j, hessian.n, hessian.k, hessian.f_over_d, free)
     pattern = direct._pattern(i, j, *free.shape)
     # The ordering is a permutation of the components, and every entry of the matrix lies in the band.
     assert np.array_equal(np.sort(pattern.order), np.arange(pattern.size))

@@ -10,11 +10,12 @@ renewed only when CG starts to need more than a few iterations.
 
 Two factorisations, chosen once per scene from its pairs (``factorise``):
 
-- **Banded Cholesky** (LAPACK ``pbtrf``/``pbtrs`` through ``scipy.linalg``) after a reverse
-  Cuthill-McKee ordering of the particles. Coating samples are long and thin, so the band is
-  narrow: 191 components wide for 3D 100 x 10 x 10 (4 584 components), 91 for 2D 300 x 30. It
-  factors in 20 ms and solves in 0.55 ms there (float64), against SuperLU's 51 and 1.12 ms, since
-  LAPACK works on dense blocks. It is factored in float64 and kept in float32 (``_BandCholesky``).
+- **Banded Cholesky** (LAPACK ``pbtrf``/``pbtrs`` through ``scipy.linalg``) with the particles
+  in their packing's order (along the sample) or in reverse Cuthill-McKee order, whichever band
+  is narrower. Coating samples are long and thin, so the band is narrow: 146 components wide for
+  3D 100 x 10 x 10 (4 584 components), 59 for 2D 300 x 30 (bonds at rn = 1). It factors in 7.0 ms
+  and solves in 0.28 ms there, against SuperLU's 33 and 0.82 ms, since LAPACK works on dense
+  blocks. It is factored in float64 and kept in float32 (``_BandCholesky``).
 - **Sparse LU** (SuperLU through ``scipy.sparse.linalg.splu``, minimum degree on the symmetric
   graph, no pivoting) where the band would be wide (a cube-like sample: its band grows with
   the sample's cross-section, a minimum-degree LU's fill more slowly; see ``BAND_LIMIT``), or
@@ -23,7 +24,7 @@ Two factorisations, chosen once per scene from its pairs (``factorise``):
 XLA cannot hold a factor object, so the factors live in a small host-side table and the traced
 program carries an integer handle (``-1``: none yet). Each Newton step is one
 ``jax.pure_callback`` that runs the whole preconditioned CG on the host (Hessian products
-through the pairs' sparse incidence matrix, solves with the factor), renewing the factor first if the
+in one compiled pass over the pairs, ``_masked_product``; solves with the factor), renewing the factor first if the
 last solve with it needed more than ``REFACTOR_AFTER`` iterations: one callback per step, not
 two per CG iteration (each callback costs about 0.5 ms besides its work). A run's handle is threaded through its loop state, so every
 solve depends on the factorisation it uses. The callback does not vectorise (``vmap`` would run
@@ -47,6 +48,7 @@ import threading
 
 import jax
 import jax.numpy as jnp
+import numba
 import numpy as np
 import scipy.linalg as linalg
 import scipy.sparse as sparse
@@ -67,11 +69,10 @@ _host = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix=
 class _Pattern:
     """What of a pair-block Hessian depends only on its pairs (a run's pairs never change): the
     CSC sparsity over ``n * dim`` components (each pair's four blocks and the whole diagonal)
-    with the slot every block entry lands in, so that filling a matrix is one weighted
-    ``bincount`` instead of a COO sort; and the pairs' incidence matrix ``G`` (row ``p``:
-    ``+1`` at ``j_p``, ``-1`` at ``i_p``), so that ``H v = G^T (blocks (G v))``.
-    Padded slots (self-pairs, zero blocks) are left out of the matrix: it, and so the factor to
-    the last bit, does not depend on the scene's capacity."""
+    with the slot every block entry lands in, so that filling a matrix is one pass (``_fill``)
+    instead of a COO sort; the real pairs' indices (for ``_masked_product``); and the band
+    form's particle order. Padded slots (self-pairs, zero blocks) are left out of the matrix:
+    it, and so the factor to the last bit, does not depend on the scene's capacity."""
 
     def __init__(self, i, j, n, dim):
         real = np.flatnonzero(i != j)
@@ -81,10 +82,6 @@ class _Pattern:
         self.take = slice(real[0], real[-1] + 1) if one_run else real
         # Copies: a callback's arguments are XLA's buffers, reused once it returns.
         self.i, self.j = np.array(i[self.take]), np.array(j[self.take])
-        p = np.arange(self.i.size)
-        self.incidence = sparse.csr_matrix((np.r_[np.ones(p.size), -np.ones(p.size)], (np.r_[p, p],
-                                            np.r_[self.j, self.i])), shape=(p.size, n))
-        self.incidence_t = self.incidence.T.tocsr()
         self.size = n * dim
         comp = np.arange(dim)
         ri, rj = self.i[:, None] * dim + comp, self.j[:, None] * dim + comp
@@ -95,10 +92,16 @@ class _Pattern:
         self.indices = (keys % self.size).astype(np.int32)
         self.indptr = np.searchsorted(keys // self.size, np.arange(self.size + 1)).astype(np.int32)
         self.diagonal = self.slot[-self.size:]
-        # Band form: particles in reverse Cuthill-McKee order, each particle's components together.
+        # Band form, each particle's components together: particles in their own order or in
+        # reverse Cuthill-McKee order, whichever band is narrower. A packing's own order runs along
+        # its length (``packing.pack``), which beats RCM's on long samples: 3D 100 x 10 x 10, 146
+        # against 191 components, factored in 0.77 and solved in 0.72 of the time.
         graph = sparse.csr_matrix((np.ones(self.i.size), (self.i, self.j)), shape=(n, n))
-        order = csgraph.reverse_cuthill_mckee((graph + graph.T).tocsr(), symmetric_mode=True)
-        self.order = (order.astype(np.int64)[:, None] * dim + comp).ravel()
+        rcm = csgraph.reverse_cuthill_mckee((graph + graph.T).tocsr(), symmetric_mode=True).astype(np.int64)
+        order = min((np.arange(n), rcm), key=lambda o: _particle_bandwidth(o, self.i, self.j))
+        self.order = (order[:, None] * dim + comp).ravel()
+        # In the particles' own order a solve permutes nothing: a slice, not two gathers.
+        self.permute = slice(None) if np.array_equal(order, np.arange(n)) else self.order
         rank = np.empty(self.size, np.int64)
         rank[self.order] = np.arange(self.size)
         row, col = rank[self.indices], rank[np.repeat(np.arange(self.size), np.diff(self.indptr))]
@@ -107,28 +110,68 @@ class _Pattern:
         self.band_slot = ((row - col) * self.size + col)[self.lower]
         self.banded = (self.bandwidth + 1) * self.size <= BAND_LIMIT * self.indices.size
 
-    def matrix(self, blocks, free, diagonal):
-        """``D H D + diag(diagonal)`` as CSC, ``H`` made of the real pairs' ``blocks``
-        (P, dim, dim; taken at ``take``), ``D = diag(free)``."""
-        free = free.reshape(-1, blocks.shape[-1])
-        fi, fj = free[self.i], free[self.j]
-        masked = lambda a, b: (a[:, :, None] * blocks * b[:, None, :]).ravel()
-        values = np.concatenate([masked(fi, fi), masked(fj, fj), -masked(fi, fj), -masked(fj, fi),
-                                 np.broadcast_to(diagonal, (self.size,))])
-        data = np.bincount(self.slot, weights=values, minlength=self.indices.size)
+    def matrix(self, n, k, f_over_d, free):
+        """``D H D`` as CSC, ``H`` made of the real pairs' blocks ``k n n^T + (f/d)(I - n n^T)``
+        (``n`` (P, dim), ``k``, ``f_over_d`` taken at ``take``), ``D = diag(free)`` (flat)."""
+        data = np.zeros(self.indices.size)
+        _fill(self.slot, self.i, self.j, n, k, f_over_d, free.reshape(-1, n.shape[1]), data)
         return sparse.csc_matrix((data, self.indices, self.indptr), shape=(self.size, self.size))
 
-    def matvec(self, v, n, k, f_over_d):
-        """``H v`` for the pair blocks ``k n n^T + (f/d)(I - n n^T)`` of the real pairs (``n``,
-        ``k``, ``f_over_d`` taken at ``take``), ``v`` (N, dim)."""
-        w = self.incidence @ v
-        along = np.einsum("pc,pc->p", n, w)
-        return self.incidence_t @ (((k - f_over_d) * along)[:, None] * n + f_over_d[:, None] * w)
+
+@numba.njit(cache=True, nogil=True)
+def _fill(slot, i, j, n, k, f_over_d, free, data):
+    """Add each pair's four masked blocks ``+-D_a B D_b`` to the CSC ``data`` at the pattern's
+    ``slot`` (its order: the (ii, jj, ij, ji) blocks of every pair, entry (a, b) of each at row
+    a). One pass, no (P, dim, dim) temporaries: the whole ``_assemble`` took 0.73 ms against 3.5 ms
+    with NumPy's blocks and a weighted ``bincount`` (the bonds of 3D 100 x 10 x 10, medians of 50)."""
+    dim = n.shape[1]
+    size = i.size * dim * dim
+    for p in range(i.size):
+        a, b = i[p], j[p]
+        for r in range(dim):
+            for c in range(dim):
+                block = (k[p] - f_over_d[p]) * n[p, r] * n[p, c] + (f_over_d[p] if r == c else 0.0)
+                e = p * dim * dim + r * dim + c
+                data[slot[e]] += free[a, r] * block * free[a, c]
+                data[slot[size + e]] += free[b, r] * block * free[b, c]
+                data[slot[2 * size + e]] -= free[a, r] * block * free[b, c]
+                data[slot[3 * size + e]] -= free[b, r] * block * free[a, c]
+
+
+@numba.njit(cache=True, nogil=True)
+def _masked_product(v, free, i, j, n, k, f_over_d, damping, out):
+    """``out = D H D v + damping v`` (``D = diag(free)``), ``H`` made of the pair blocks
+    ``k n n^T + (f/d)(I - n n^T)`` of pairs ``(i, j)``: one pass over the pairs, each adding its
+    force to ``j`` and taking it from ``i``. NumPy's form of it (two sparse products with the
+    pairs' incidence matrix and (P, dim) temporaries between them) took 0.27 ms against 0.047 ms
+    for the 8 748 bonds of 3D 100 x 10 x 10."""
+    dim = v.shape[1]
+    out[:] = 0.0
+    for p in range(i.size):
+        a, b = i[p], j[p]
+        along = 0.0
+        for c in range(dim):
+            along += n[p, c] * (v[b, c] * free[b, c] - v[a, c] * free[a, c])
+        for c in range(dim):
+            y = (k[p] - f_over_d[p]) * along * n[p, c] + f_over_d[p] * (v[b, c] * free[b, c] - v[a, c] * free[a, c])
+            out[b, c] += y
+            out[a, c] -= y
+    for a in range(v.shape[0]):
+        for c in range(dim):
+            out[a, c] = out[a, c] * free[a, c] + damping * v[a, c]
+    return out
+
+
+def _particle_bandwidth(order, i, j):
+    """The largest distance in ``order`` (particle indices) between the two particles of a pair."""
+    rank = np.empty_like(order)
+    rank[order] = np.arange(order.size)
+    return int(np.abs(rank[i] - rank[j]).max(initial=0))
 
 
 class _BandCholesky:
     """Cholesky factor of a pattern's matrix in band form (LAPACK ``pbtrf``), in the pattern's
-    reverse Cuthill-McKee order, factored in float64 and kept in float32.
+    particle order, factored in float64 and kept in float32.
 
     Why float32: a run's solves stream the whole factor from memory twice each (7 MB in float64
     for 3D 100 x 10 x 10, where a solve took 1.0 ms inside a run against 0.55 ms back to back),
@@ -145,12 +188,12 @@ class _BandCholesky:
         factor = linalg.cholesky_banded(band.reshape(-1, pattern.size), overwrite_ab=True, lower=True,
                                         check_finite=False)
         self.factor = factor.astype(np.float32)
-        self.order = pattern.order
+        self.permute = pattern.permute
 
     def solve(self, r):
         x = np.empty_like(r)
-        x[self.order] = linalg.cho_solve_banded((self.factor, True), r[self.order].astype(np.float32),
-                                                check_finite=False)
+        x[self.permute] = linalg.cho_solve_banded((self.factor, True), r[self.permute].astype(np.float32),
+                                                  check_finite=False)
         return x
 
 
@@ -176,11 +219,14 @@ def factorise(matrix, pattern):
 
 
 # The band is factored where it holds at most this many times the matrix's own entries. Band
-# against SuperLU, factor and solve (ms, Hessians of Zhu 77 % packings at rn = 1): 3D
-# 100 x 10 x 10 (ratio 5.1) 20/51 and 0.55/1.12; 2D 300 x 30 (6.8) 9.8/15.7 and 0.37/0.74;
-# 3D 30 x 30 x 10 (11.2) 50/73 and 1.55/1.63; 3D 20 x 20 x 20 (15.4) 64/94 and 2.30/2.04.
-# A band's fill grows faster with a sample's width than a minimum-degree LU's.
-BAND_LIMIT = 12
+# against SuperLU, factor and solve in ms (``_BandCholesky`` against ``factorise``'s ``splu``, one
+# process, medians of 5 and 30; the bonds of Zhu 77 % packings at rn = 1, seed 0): 3D
+# 100 x 10 x 10 (ratio 3.9) 7.0/33 and 0.28/0.82; 2D 300 x 30 (4.5) 2.6/11 and 0.27/0.57;
+# 3D 30 x 30 x 10 (10.6) 38/65 and 0.41/1.22; 20 x 20 x 20 (14.0) 45/88 and 0.49/1.57;
+# 26 x 26 x 26 (22.4) 140/461 and 3.2/5.4; 32 x 32 x 32 (33.2) 826/1923 and 10.2/14.6. A band's
+# fill grows faster with a sample's width than a minimum-degree LU's (as the cross-section against
+# its side), but up to these sizes LAPACK's dense kernels more than make up for it.
+BAND_LIMIT = 36
 
 _patterns: collections.OrderedDict[tuple, _Pattern] = collections.OrderedDict()
 _patterns_lock = threading.Lock()
@@ -196,30 +242,25 @@ def _pattern(i, j, n, dim):
     return pattern
 
 
-def _blocks(n, k, f_over_d, positive=False):
-    """(P, dim, dim) pair blocks ``k n n^T + (f/d)(I - n n^T)`` (``newton.PairHessian.blocks``)."""
-    nn = n[:, :, None] * n[:, None, :]
-    k, f_over_d = (np.abs(k), np.abs(f_over_d)) if positive else (k, f_over_d)
-    return k[:, None, None] * nn + f_over_d[:, None, None] * (np.eye(n.shape[1]) - nn)
-
-
-def assemble(i, j, blocks, free):
-    """The free-free Hessian of the pair ``blocks`` (P, dim, dim) of pairs ``(i, j)`` as a CSC
-    matrix over all ``N * dim`` components (``_assemble``)."""
-    i, j, blocks, free = (np.asarray(a) for a in (i, j, blocks, free))
+def assemble(i, j, n, k, f_over_d, free):
+    """The free-free Hessian of the pair blocks ``|k| n n^T + |f/d| (I - n n^T)`` of pairs
+    ``(i, j)`` (``newton.PairHessian.blocks(positive=True)``) as a CSC matrix over all
+    ``N * dim`` components (``_assemble``)."""
+    i, j, n, k, f_over_d, free = (np.asarray(a) for a in (i, j, n, k, f_over_d, free))
     pattern = _pattern(i, j, *free.shape)
-    return _assemble(pattern, blocks[pattern.take], free)
+    take = lambda a: np.ascontiguousarray(a[pattern.take], dtype=np.float64)
+    return _assemble(pattern, take(n), np.abs(take(k)), np.abs(take(f_over_d)), free)
 
 
-def _assemble(pattern, blocks, free):
-    """``pattern``'s matrix of the real pairs' ``blocks``, held components replaced by identity
+def _assemble(pattern, n, k, f_over_d, free):
+    """``pattern``'s matrix of the real pairs' blocks, held components replaced by identity
     rows and a relative shift of ``1e-10`` times the largest diagonal entry on the free ones
     (floppy modes and particles without bonds stay factorable)."""
     f = free.reshape(-1).astype(np.float64)
-    k = pattern.matrix(blocks, f, 0.0)
-    scale = max(float(k.diagonal().max(initial=0.0)), 1e-300)
-    k.data[pattern.diagonal] += np.where(f > 0, 1e-10 * scale, 1.0)
-    return k
+    matrix = pattern.matrix(n, k, f_over_d, f)
+    scale = max(float(matrix.data[pattern.diagonal].max(initial=0.0)), 1e-300)
+    matrix.data[pattern.diagonal] += np.where(f > 0, 1e-10 * scale, 1.0)
+    return matrix
 
 
 # A factor is renewed once CG needs more than this many iterations with it: a factor costs
@@ -290,12 +331,12 @@ def _direction(pattern, handle, terms, vectors, rtol, max_iter, keep):
     real = terms[pattern.take]
     n, k, f_over_d = (np.ascontiguousarray(a) for a in (real[:, :dim], real[:, dim], real[:, dim + 1]))
     if renew:
-        lu = factorise(_assemble(pattern, _blocks(n, k, f_over_d, positive=True), free), pattern)
+        lu = factorise(_assemble(pattern, n, np.abs(k), np.abs(f_over_d), free), pattern)
         handle = _store(lu, handle)
     # The operator of ``newton._masked_system``: H on the free components, with its whisper of
     # Levenberg damping.
     damping = 1e-12 * float(np.max(np.abs(k) + np.abs(f_over_d), initial=0.0))
-    matvec = lambda v: pattern.matvec(v * free, n, k, f_over_d) * free + damping * v
+    matvec = lambda v: _masked_product(v, free, pattern.i, pattern.j, n, k, f_over_d, damping, np.empty_like(v))
     precond = lambda r: lu.solve(r.reshape(-1)).reshape(b.shape) * free
     p, its = _pcg(matvec, b * free, precond, rtol, max_iter)
     if not keep:
