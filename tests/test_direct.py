@@ -47,8 +47,7 @@ def test_host_product_is_the_masked_pair_hessian(dim, small_2d, small_3d):
     i, j = np.asarray(hessian.i), np.asarray(hessian.j)
     pattern = direct._pattern(i, j, *free.shape)
     take = lambda a: np.ascontiguousarray(np.asarray(a)[pattern.take])
-    got = direct._masked_product(v, free, pattern.i, pattern.j, take(hessian.n), take(hessian.k),
-                                 take(hessian.f_over_d), 0.25, np.full_like(v, np.nan))
+    got = direct._masked_product(v, free, pattern, take(hessian.n), take(hessian.k), take(hessian.f_over_d), 0.25)
     expected = np.asarray(hessian.matvec(jnp.asarray(v * free))) * free + 0.25 * v
     np.testing.assert_allclose(got, expected, rtol=1e-12, atol=1e-12 * np.abs(expected).max())
 

@@ -24,8 +24,8 @@ Two factorisations, chosen once per scene from its pairs (``factorise``):
 XLA cannot hold a factor object, so the factors live in a small host-side table and the traced
 program carries an integer handle (``-1``: none yet). Each Newton step is one
 ``jax.pure_callback`` that runs the whole preconditioned CG on the host (Hessian products
-in one compiled pass over the pairs, ``_masked_product``; solves with the factor), renewing the factor first if the
-last solve with it needed more than ``REFACTOR_AFTER`` iterations: one callback per step, not
+in one compiled pass over the pairs, ``_masked_product``; solves with the factor), renewing the
+factor first if the last solve with it needed more than ``REFACTOR_AFTER`` iterations: one callback per step, not
 two per CG iteration (each callback costs about 0.5 ms besides its work). A run's handle is threaded through its loop state, so every
 solve depends on the factorisation it uses. The callback does not vectorise (``vmap`` would run
 the lanes' host CGs one after another with no gain): batched runs use the two-level iterative
@@ -45,6 +45,7 @@ import concurrent.futures
 import functools
 import itertools
 import threading
+from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -69,7 +70,7 @@ _host = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix=
 class _Pattern:
     """What of a pair-block Hessian depends only on its pairs (a run's pairs never change): the
     CSC sparsity over ``n * dim`` components (each pair's four blocks and the whole diagonal)
-    with the slot every block entry lands in, so that filling a matrix is one pass (``_fill``)
+    with the slot every block entry lands in, so that filling a matrix is one pass (``_kernels``)
     instead of a COO sort; the real pairs' indices (for ``_masked_product``); and the band
     form's particle order. Padded slots (self-pairs, zero blocks) are left out of the matrix:
     it, and so the factor to the last bit, does not depend on the scene's capacity."""
@@ -114,51 +115,67 @@ class _Pattern:
         """``D H D`` as CSC, ``H`` made of the real pairs' blocks ``k n n^T + (f/d)(I - n n^T)``
         (``n`` (P, dim), ``k``, ``f_over_d`` taken at ``take``), ``D = diag(free)`` (flat)."""
         data = np.zeros(self.indices.size)
-        _fill(self.slot, self.i, self.j, n, k, f_over_d, free.reshape(-1, n.shape[1]), data)
+        _kernels(n.shape[1]).fill(self.slot, self.i, self.j, n, k, f_over_d, free.reshape(-1, n.shape[1]), data)
         return sparse.csc_matrix((data, self.indices, self.indptr), shape=(self.size, self.size))
 
 
-@numba.njit(cache=True, nogil=True)
-def _fill(slot, i, j, n, k, f_over_d, free, data):
-    """Add each pair's four masked blocks ``+-D_a B D_b`` to the CSC ``data`` at the pattern's
-    ``slot`` (its order: the (ii, jj, ij, ji) blocks of every pair, entry (a, b) of each at row
-    a). One pass, no (P, dim, dim) temporaries: the whole ``_assemble`` took 0.73 ms against 3.5 ms
-    with NumPy's blocks and a weighted ``bincount`` (the bonds of 3D 100 x 10 x 10, medians of 50)."""
-    dim = n.shape[1]
-    size = i.size * dim * dim
-    for p in range(i.size):
-        a, b = i[p], j[p]
-        for r in range(dim):
+class _Kernels(NamedTuple):
+    product: Callable
+    fill: Callable
+
+
+@functools.cache
+def _kernels(dim):
+    """The host's two compiled passes over the pairs, for ``dim`` components: ``dim`` is a
+    constant in them, so their loops over components unroll (a loop to ``n.shape[1]`` made
+    ``product`` 2x slower). Compiled once per ``dim`` and cached on disk by numba."""
+
+    @numba.njit(cache=True, nogil=True)
+    def product(v, i, j, n, k, f_over_d, out):
+        """``out = H v``, ``H`` made of the pair blocks ``k n n^T + (f/d)(I - n n^T)`` of pairs
+        ``(i, j)``: each pair adds its force to ``j`` and takes it from ``i``."""
+        out[:] = 0.0
+        for p in range(i.size):
+            a, b = i[p], j[p]
+            along = 0.0
             for c in range(dim):
-                block = (k[p] - f_over_d[p]) * n[p, r] * n[p, c] + (f_over_d[p] if r == c else 0.0)
-                e = p * dim * dim + r * dim + c
-                data[slot[e]] += free[a, r] * block * free[a, c]
-                data[slot[size + e]] += free[b, r] * block * free[b, c]
-                data[slot[2 * size + e]] -= free[a, r] * block * free[b, c]
-                data[slot[3 * size + e]] -= free[b, r] * block * free[a, c]
+                along += n[p, c] * (v[b, c] - v[a, c])
+            along *= k[p] - f_over_d[p]
+            for c in range(dim):
+                y = along * n[p, c] + f_over_d[p] * (v[b, c] - v[a, c])
+                out[b, c] += y
+                out[a, c] -= y
+        return out
+
+    @numba.njit(cache=True, nogil=True)
+    def fill(slot, i, j, n, k, f_over_d, free, data):
+        """Add each pair's four masked blocks ``+-D_a B D_b`` to the CSC ``data`` at the
+        pattern's ``slot`` (its order: the (ii, jj, ij, ji) blocks of every pair, entry (r, c)
+        of each at row r)."""
+        size = i.size * dim * dim
+        for p in range(i.size):
+            a, b = i[p], j[p]
+            for r in range(dim):
+                for c in range(dim):
+                    block = (k[p] - f_over_d[p]) * n[p, r] * n[p, c] + (f_over_d[p] if r == c else 0.0)
+                    e = p * dim * dim + r * dim + c
+                    data[slot[e]] += free[a, r] * block * free[a, c]
+                    data[slot[size + e]] += free[b, r] * block * free[b, c]
+                    data[slot[2 * size + e]] -= free[a, r] * block * free[b, c]
+                    data[slot[3 * size + e]] -= free[b, r] * block * free[a, c]
+
+    return _Kernels(product, fill)
 
 
-@numba.njit(cache=True, nogil=True)
-def _masked_product(v, free, i, j, n, k, f_over_d, damping, out):
-    """``out = D H D v + damping v`` (``D = diag(free)``), ``H`` made of the pair blocks
-    ``k n n^T + (f/d)(I - n n^T)`` of pairs ``(i, j)``: one pass over the pairs, each adding its
-    force to ``j`` and taking it from ``i``. NumPy's form of it (two sparse products with the
-    pairs' incidence matrix and (P, dim) temporaries between them) took 0.27 ms against 0.047 ms
-    for the 8 748 bonds of 3D 100 x 10 x 10."""
-    dim = v.shape[1]
-    out[:] = 0.0
-    for p in range(i.size):
-        a, b = i[p], j[p]
-        along = 0.0
-        for c in range(dim):
-            along += n[p, c] * (v[b, c] * free[b, c] - v[a, c] * free[a, c])
-        for c in range(dim):
-            y = (k[p] - f_over_d[p]) * along * n[p, c] + f_over_d[p] * (v[b, c] * free[b, c] - v[a, c] * free[a, c])
-            out[b, c] += y
-            out[a, c] -= y
-    for a in range(v.shape[0]):
-        for c in range(dim):
-            out[a, c] = out[a, c] * free[a, c] + damping * v[a, c]
+def _masked_product(v, free, pattern, n, k, f_over_d, damping):
+    """``D H D v + damping v`` (``D = diag(free)``, ``v`` and ``free`` (N, dim)) for the real
+    pairs' blocks (``n``, ``k``, ``f_over_d`` taken at ``take``): the operator of
+    ``newton._masked_system``. NumPy's form of it (two sparse products with the pairs' incidence
+    matrix and (P, dim) temporaries between them) took 0.28 ms against 0.064 ms for the 8 748
+    bonds of 3D 100 x 10 x 10 (medians of 300, two processes each, alternated)."""
+    out = _kernels(v.shape[1]).product(v * free, pattern.i, pattern.j, n, k, f_over_d, np.empty_like(v))
+    out *= free
+    out += damping * v
     return out
 
 
@@ -255,7 +272,9 @@ def assemble(i, j, n, k, f_over_d, free):
 def _assemble(pattern, n, k, f_over_d, free):
     """``pattern``'s matrix of the real pairs' blocks, held components replaced by identity
     rows and a relative shift of ``1e-10`` times the largest diagonal entry on the free ones
-    (floppy modes and particles without bonds stay factorable)."""
+    (floppy modes and particles without bonds stay factorable). 0.59 ms for the 8 748 bonds of 3D
+    100 x 10 x 10, against 3.1 ms with NumPy's (P, dim, dim) blocks and a weighted ``bincount``
+    into the slots (medians of 50, two processes each, alternated)."""
     f = free.reshape(-1).astype(np.float64)
     matrix = pattern.matrix(n, k, f_over_d, f)
     scale = max(float(matrix.data[pattern.diagonal].max(initial=0.0)), 1e-300)
@@ -336,7 +355,7 @@ def _direction(pattern, handle, terms, vectors, rtol, max_iter, keep):
     # The operator of ``newton._masked_system``: H on the free components, with its whisper of
     # Levenberg damping.
     damping = 1e-12 * float(np.max(np.abs(k) + np.abs(f_over_d), initial=0.0))
-    matvec = lambda v: _masked_product(v, free, pattern.i, pattern.j, n, k, f_over_d, damping, np.empty_like(v))
+    matvec = lambda v: _masked_product(v, free, pattern, n, k, f_over_d, damping)
     precond = lambda r: lu.solve(r.reshape(-1)).reshape(b.shape) * free
     p, its = _pcg(matvec, b * free, precond, rtol, max_iter)
     if not keep:
