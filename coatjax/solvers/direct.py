@@ -55,6 +55,7 @@ import scipy.linalg as linalg
 import scipy.sparse as sparse
 import scipy.sparse.csgraph as csgraph
 import scipy.sparse.linalg as sparse_linalg
+import threadpoolctl
 
 # Live factors. Each run frees its previous factor when it makes a new one; the bound only guards
 # against runs abandoned mid-way (an exception, a KeyboardInterrupt), oldest dropped first.
@@ -65,6 +66,7 @@ _handles = itertools.count(1)
 # The one thread that makes, uses and frees SuperLU factors (see the module docstring).
 _HOST_THREAD = "coatjax-direct"
 _host = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix=_HOST_THREAD)
+_blas = threadpoolctl.ThreadpoolController()
 
 
 class _Pattern:
@@ -332,7 +334,12 @@ def _direction_host(handle, i, j, terms, vectors, rtol, *, max_iter, keep):
     i, j, terms, vectors = (np.asarray(a) for a in (i, j, terms, vectors))
     pattern = _pattern(i, j, *vectors.shape[1:])
     args = (pattern, int(handle), terms, vectors, float(rtol), max_iter, keep)
-    return _direction(*args) if pattern.banded else _host.submit(_direction, *args).result()
+    # One BLAS thread: XLA's own threads wait on this callback on the same cores, and OpenBLAS's
+    # second thread only contends with them (3D 100 x 10 x 10 tension on 2 cores: 6.9 against
+    # 8.4 s with OpenBLAS's default of 2 threads, alternated twice). The limit is
+    # process-wide while it lasts (OpenBLAS has no per-thread setting) and costs ~16 us.
+    with _blas.limit(limits=1, user_api="blas"):
+        return _direction(*args) if pattern.banded else _host.submit(_direction, *args).result()
 
 
 def _direction(pattern, handle, terms, vectors, rtol, max_iter, keep):

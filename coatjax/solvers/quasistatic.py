@@ -119,10 +119,12 @@ class LoadPath:
     x_failure: np.ndarray | None = None
 
 
-# Where the direct solver starts to win (after compilation, Zhu 77 % tension to failure, medians
-# of 3, with the band factor): 2D 100 x 15 (830 components) 0.259 s direct against 0.237 s
-# iterative, 3D 30 x 8 x 8 (879) 2.40 against 1.95 s, 2D 150 x 20 (1 662) 0.90 against 1.96 s.
-DIRECT_FROM = 1000
+# Where the direct solver starts to win (after compilation, Zhu 77 % tension to failure at rn = 1,
+# seed 0, medians of 5, alternated twice in one process; stop 18's host kernels): 2D 60 x 12 (398
+# components) 0.099-0.108 s direct against 0.079-0.082 s iterative; 2D 80 x 12 (532) 0.18-0.20
+# against 0.21-0.23 s; 2D 100 x 12 (664) 0.52-0.56 against 1.03-1.09 s; 3D 30 x 8 x 8 (879) 1.17
+# against 1.71-1.76 s; 2D 150 x 20 (1 662) 0.64-0.78 against 1.89-1.95 s.
+DIRECT_FROM = 500
 
 # Smallest step a cut-back may make, as a fraction of the first step (``_iterate``).
 MIN_STEP = 1e-3
