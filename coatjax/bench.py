@@ -12,7 +12,7 @@ strain are compared with a tightly converged *reference* of the same scene:
 - sample ``size``: the default run on samples of 0.7 and 1 times the length against a reference
   on a sample twice as long (the finite-size error; the other knobs' references share their scene).
 
-The reference is the quasi-static solver with ``step = 0.02``, ``break_tol = 5e-4`` and
+The reference is the quasi-static solver with ``step = 0.02``, ``break_tol = 1e-4`` and
 ``force_tol = 1e-9``. The error of a run is the largest relative error of its three figures.
 Times are wall-clock seconds of the run after compilation (each variant is run once first to
 compile, since the solver's options are static in its compiled loop; that run's extra time is
@@ -41,7 +41,7 @@ from coatjax.summary import FIGURES
 SIZES = {2: (60.0, 12.0), 3: (60.0, 6.0, 6.0)}
 QUICK_SIZES = {2: (44.0, 8.0), 3: (44.0, 5.0, 5.0)}
 BINDER = "zhu-58"
-REFERENCE = dict(step=0.02, break_tol=5e-4, force_tol=1e-9)
+REFERENCE = dict(step=0.02, break_tol=1e-4, force_tol=1e-9)
 COLUMNS = ("dim", "test", "size", "knob", "value", "default", "seconds", "compile_seconds", "runs",
            *(f"error_{q}" for q in FIGURES), "error", "on_front", *FIGURES)
 
@@ -68,7 +68,7 @@ def variants(quick=False, dim=2) -> list[Variant]:
     qs, dyn = QuasiStatic(), Dynamics()
     steps = (0.4, 0.2, qs.step) if quick else (0.4, 0.2, qs.step, 0.05)
     tols = (1e-2, qs.force_tol) if quick else (1e-2, 3e-3, qs.force_tol, 1e-4, 1e-6, 1e-8)
-    breaks = (0.02, qs.break_tol) if quick else (0.02, 0.01, 0.005, 0.002, qs.break_tol, 5e-4)
+    breaks = (0.02, qs.break_tol) if quick else (0.02, 0.01, 0.005, 0.002, 0.001, qs.break_tol, 2.5e-4)
     rates = (0.02,) if quick else (0.02, 0.01, 0.005, dyn.rate)[:4 if dim == 2 else 3]
     out = [Variant("step", s, options=(("step", s),)) for s in steps]
     out += [Variant("force_tol", t, options=(("force_tol", t),)) for t in tols]

@@ -11,7 +11,7 @@ def test_halving_the_step_changes_results_by_under_one_percent(small_2d, test):
     binder = cj.binder_from_table("najafi", 60)
     kw = dict(support=4.0, zone=8.0) if test == "bending" else {}
     coarse = run(small_2d, binder, **kw)
-    fine = run(small_2d, binder, solver_options=cj.QuasiStatic(step=0.05, break_tol=5e-4), **kw)
+    fine = run(small_2d, binder, solver_options=cj.QuasiStatic(step=0.05, break_tol=2.5e-4), **kw)
     assert fine.info["solver_stats"]["steps"] > coarse.info["solver_stats"]["steps"]
     for q in ("modulus", "max_stress", "strain_at_failure"):
         assert getattr(fine, q) == pytest.approx(getattr(coarse, q), rel=0.01), q

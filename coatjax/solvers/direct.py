@@ -25,9 +25,10 @@ XLA cannot hold a factor object, so the factors live in a small host-side table 
 program carries an integer handle (``-1``: none yet). Each Newton step is one
 ``jax.pure_callback`` that runs the whole preconditioned CG on the host (Hessian products
 in one compiled pass over the pairs, ``_masked_product``; solves with the factor), renewing the
-factor first if the last solve with it needed more than ``REFACTOR_AFTER`` iterations: one callback per step, not
-two per CG iteration (each callback costs about 0.5 ms besides its work). A run's handle is threaded through its loop state, so every
-solve depends on the factorisation it uses. The callback does not vectorise (``vmap`` would run
+factor first if the last solve with it needed more than ``REFACTOR_AFTER`` iterations: one
+callback per step, not two per CG iteration (a callback costs 0.15 ms with a tiny argument and
+0.38 ms with the 560 KB of the 3D 100 x 10 x 10 scene's, besides its work). A run's handle is
+threaded through its loop state, so every solve depends on the factorisation it uses. The callback does not vectorise (``vmap`` would run
 the lanes' host CGs one after another with no gain): batched runs use the two-level iterative
 preconditioner instead (``solvers.newton``).
 
@@ -193,7 +194,8 @@ class _BandCholesky:
     particle order, factored in float64 and kept in float32.
 
     Why float32: a run's solves stream the whole factor from memory twice each (7 MB in float64
-    for 3D 100 x 10 x 10, where a solve took 1.0 ms inside a run against 0.55 ms back to back),
+    for 3D 100 x 10 x 10 with stop 16's 191-wide band, where a solve took 1.0 ms inside a run
+    against 0.55 ms back to back),
     so halving it speeds them up, and the factor is only a preconditioner of CG, whose own
     products stay in float64. ``L L^T`` of the rounded factor is still exactly symmetric positive
     definite (the factoring itself is done in float64, where an ill-conditioned matrix still

@@ -56,20 +56,22 @@ class QuasiStatic:
         displacements) where that is higher: round-off of the displacements stops Newton's
         method near a fifth of it.
 
-    ``force_tol`` 1e-3 is 2.0 and 2.2 times faster than 1e-6 in the 3D scenes of
-    ``coatjax.bench`` (stop 17), for errors within 1.4e-4 of its. Equilibria that are not
+    ``force_tol`` 1e-3 is 1.6 times faster than 1e-6 in the 3D scenes of ``coatjax.bench``
+    (stop 18), for errors within 4.3e-5 of its. Equilibria that are not
     recorded (a trial step that is cut back, a round of a cascade that breaks more bonds) are
     solved to ``10 * force_tol`` (at most ``LOOSE_TOL`` of a bridge's strength); one that is
     recorded is polished to ``force_tol`` before anything is decided on it. On 3D
     100 x 10 x 10 tension (Zhu 77 %) that takes 8 % fewer Newton steps (1 246 against 1 356)
     and 7 % fewer CG iterations, and moves the peak and failure strain by 1e-8 and 3e-6.
-    ``break_tol`` is 0.001 since stop 17 (0.002 before): on that scene, against a reference at
-    ``force_tol=1e-6, break_tol=2e-4``, 0.002 was off by 3.8e-4 (peak) and 7.0e-4 (failure
-    strain), 0.001 by 8.8e-5 and 1.1e-4.
+    ``break_tol`` is 5e-4 since stop 18 (0.001 in stop 17, 0.002 before): on that scene, against
+    a reference at ``force_tol=1e-6, break_tol=2e-4``, 0.002 was off by 3.8e-4 (peak) and 7.0e-4
+    (failure strain) in stop 17; in stop 18, 0.001 by 8.8e-5 and 3.2e-4 and 5e-4 by 2.8e-5 and
+    1.1e-4, in the same time (7.1 and 7.6 s against 7.4 and 7.5 s, alternated). On 2D 300 x 30
+    bending, 5e-4 is off by 3.1e-5 and 3.9e-5 against 7.9e-5 and 1.1e-4.
     """
 
     step: float = 0.1
-    break_tol: float = 0.001
+    break_tol: float = 5e-4
     force_tol: float = 1e-3
     max_steps: int = 4000
     stop_fraction: float = 0.02
