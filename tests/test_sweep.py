@@ -18,10 +18,11 @@ A, B, STF, RN = [15.5, 9.4, 4.9], [29.0, 24.0, 15.0], [0.41, 2.0, 0.8], [1.0, 0.
 
 @pytest.mark.parametrize("vectorize", [False, True])
 def test_tension_rows_equal_single_runs(packing, vectorize):
-    # The vmapped program rounds differently from the single one, and at the default force_tol
-    # (1e-3) where a Newton iteration stops can move a figure by a few 1e-6 (measured 4e-6): so
-    # the vmapped rows are compared at a tolerance where the solver, not the stop, decides.
-    options = dict(solver_options=cj.QuasiStatic(force_tol=1e-6)) if vectorize else {}
+    # The vmapped program rounds differently from the single one, and where a Newton iteration
+    # stops can move a figure: by a few 1e-6 at the default force_tol (measured 4e-6), and by
+    # 1.25e-6 at 1e-6 (stop 18, break_tol 5e-4; the failure strain). So the vmapped rows are
+    # compared at 1e-8, where the solver, not the stop, decides (3.2e-8 there).
+    options = dict(solver_options=cj.QuasiStatic(force_tol=1e-8)) if vectorize else {}
     table = cj.sweep("tension", packing, A=A, B=B, stf=STF, rn=RN, progress=False, vectorize=vectorize, **options)
     assert len(table) == 3 and list(table["rn"]) == RN
     assert len(set(table["bonds"])) == 3  # the rows really do differ in their bonds
