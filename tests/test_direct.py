@@ -52,6 +52,22 @@ def test_host_product_is_the_masked_pair_hessian(dim, small_2d, small_3d):
     np.testing.assert_allclose(got, expected, rtol=1e-12, atol=1e-12 * np.abs(expected).max())
 
 
+def test_band_takes_the_narrower_of_the_packings_order_and_rcm(small_3d):
+    """Packings are numbered along their longest axis; the band keeps that order where it is
+    narrower than reverse Cuthill-McKee's, and takes RCM's where the numbers are shuffled."""
+    from coatjax.bonds import find_bonds
+
+    assert np.all(np.diff(small_3d.positions[:, np.argmax(small_3d.box)]) >= 0)
+    bonds = find_bonds(small_3d.positions, small_3d.radii, small_3d.box, 1.0)
+    i, j, n = np.asarray(bonds.i), np.asarray(bonds.j), small_3d.n
+    own = direct._Pattern(i, j, n, 3)
+    assert own.permute == slice(None)
+    renumber = np.random.default_rng(4).permutation(n)
+    shuffled = direct._Pattern(renumber[i], renumber[j], n, 3)
+    assert isinstance(shuffled.permute, np.ndarray)
+    assert own.bandwidth <= shuffled.bandwidth < 3 * direct._particle_bandwidth(np.arange(n), renumber[i], renumber[j])
+
+
 def test_band_and_sparse_lu_factors_solve_the_assembled_matrix(small_3d, monkeypatch):
     scene = _scene(small_3d, True, "bridge")
     x = 0.02 * jnp.asarray(np.random.default_rng(5).standard_normal(scene.x0.shape))

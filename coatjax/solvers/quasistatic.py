@@ -61,7 +61,7 @@ class QuasiStatic:
     recorded (a trial step that is cut back, a round of a cascade that breaks more bonds) are
     solved to ``10 * force_tol`` (at most ``LOOSE_TOL`` of a bridge's strength); one that is
     recorded is polished to ``force_tol`` before anything is decided on it. On 3D
-    100 x 10 x 10 tension (Zhu 77 %) that takes 8 % fewer Newton steps (1 246 against 1 356)
+    100 x 10 x 10 tension (Zhu 77 %, stop 17) that takes 8 % fewer Newton steps (1 246 against 1 356)
     and 7 % fewer CG iterations, and moves the peak and failure strain by 1e-8 and 3e-6.
     ``break_tol`` is 5e-4 since stop 18 (0.001 in stop 17, 0.002 before): on that scene, against
     a reference at ``force_tol=1e-6, break_tol=2e-4``, 0.002 was off by 3.8e-4 (peak) and 7.0e-4
