@@ -287,8 +287,10 @@ def _assemble(pattern, n, k, f_over_d, free):
 
 
 # A factor is renewed once CG needs more than this many iterations with it: a factor costs
-# about as much as 16 CG iterations with one (3D 100 x 10 x 10), so one this far off pays for its
-# own replacement within a few Newton steps.
+# about as much as 20 CG iterations with one (3D 100 x 10 x 10, stop 18: 7.5 ms to factor and
+# 0.8 ms to assemble, against 0.29 ms per solve, 0.074 ms per product and 0.04 ms of vector work),
+# so one this far off pays for its own replacement within a few Newton steps. 6, 10, 12 and 16
+# were no better over three seeds and the other speed-target scenes (README, stop 18).
 REFACTOR_AFTER = 8
 
 
