@@ -61,10 +61,10 @@ def test_band_takes_the_narrower_of_the_packings_order_and_rcm(small_3d):
     bonds = find_bonds(small_3d.positions, small_3d.radii, small_3d.box, 1.0)
     i, j, n = np.asarray(bonds.i), np.asarray(bonds.j), small_3d.n
     own = direct._Pattern(i, j, n, 3)
-    assert own.permute == slice(None)
+    np.testing.assert_array_equal(own.order, np.arange(3 * n))
     renumber = np.random.default_rng(4).permutation(n)
     shuffled = direct._Pattern(renumber[i], renumber[j], n, 3)
-    assert isinstance(shuffled.permute, np.ndarray)
+    assert not np.array_equal(shuffled.order, np.arange(3 * n))
     assert own.bandwidth <= shuffled.bandwidth < 3 * direct._particle_bandwidth(np.arange(n), renumber[i], renumber[j])
 
 
@@ -158,6 +158,34 @@ def test_newton_direction_solves_and_renews_its_factor(small_2d, monkeypatch):
     assert all(name.startswith("coatjax-direct") for name in made + freed), (made, freed)
 
 
+def test_vmapped_newton_direction_solves_each_lane_in_one_callback(small_2d, monkeypatch):
+    """Under vmap one host call takes the whole batch: each active lane gets the solve it gets
+    alone, a stopped lane nothing (p = 0, its handle as it was)."""
+    scene = _scene(small_2d, False, "bridge")
+    x = scene.x0 * 0.001
+    weights = [jnp.ones(scene.bond_i.shape), jnp.ones(scene.bond_i.shape).at[::4].set(0.0),
+               jnp.ones(scene.bond_i.shape).at[1::5].set(0.0)]
+    hessians = [newton.pair_hessian(x * (1 + 0.02 * k), w, scene) for k, w in enumerate(weights)]
+    free = jnp.ones(scene.x0.shape).at[:4].set(0.0)
+    b = jnp.asarray(np.random.default_rng(8).standard_normal(scene.x0.shape)) * free
+    calls = []
+    host = direct._direction_host
+    monkeypatch.setattr(direct, "_direction_host", lambda *a, **kw: calls.append(np.shape(a[0])) or host(*a, **kw))
+    solve = lambda h, hessian, active: direct.newton_direction(h, hessian, free, b, 1e-10, 100, active=active)
+    alone = [solve(jnp.int32(-1), h, True) for h in hessians]
+    assert calls == [()] * 3
+    stacked = jax.tree.map(lambda *a: jnp.stack(a), *hessians)
+    handles, active = jnp.array([-1, -1, 7], jnp.int32), jnp.array([True, True, False])
+    p, its, handle = jax.jit(jax.vmap(solve))(handles, stacked, active)
+    assert calls[3:] == [(3,)]
+    for k in range(2):
+        np.testing.assert_allclose(np.asarray(p[k]), np.asarray(alone[k][0]), rtol=0, atol=1e-12 * float(jnp.abs(p[k]).max()))
+        assert int(its[k]) == int(alone[k][1]) and int(handle[k]) > 0
+    assert not np.any(np.asarray(p[2])) and int(its[2]) == 0 and int(handle[2]) == 7
+    for h in [int(a[2]) for a in alone] + [int(handle[0]), int(handle[1])]:
+        direct.release(h)
+
+
 def test_direct_and_iterative_runs_agree(small_2d):
     binder = cj.binder_from_table("zhu", 58)
     before = direct.held()
@@ -174,15 +202,15 @@ def test_direct_and_iterative_runs_agree(small_2d):
     assert direct.held() == before  # the run gave its factor back
 
 
-def test_auto_picks_direct_for_large_single_runs_and_direct_refuses_batches(small_2d):
+def test_auto_picks_direct_for_large_single_runs_and_for_batches(small_2d):
     auto = lambda scene, batched=False: quasistatic.resolved(quasistatic.QuasiStatic(), scene, batched).linear_solver
     scene = _scene(small_2d, False, "bridge")
     assert scene.x0.size < quasistatic.DIRECT_FROM and auto(scene) == "iterative"
     large = types.SimpleNamespace(x0=np.zeros((quasistatic.DIRECT_FROM // 2, 2)))
     assert auto(large) == "direct"
-    batch = types.SimpleNamespace(x0=np.zeros((3, quasistatic.DIRECT_FROM // 2, 2)))
-    assert auto(batch, batched=True) == "iterative"
-    with pytest.raises(ValueError, match="linear_solver"):
-        quasistatic.resolved(quasistatic.QuasiStatic(linear_solver="direct"), scene, batched=True)
+    batch = types.SimpleNamespace(x0=np.zeros((3, 4, 2)))
+    assert jax.default_backend() == "cpu" and auto(batch, batched=True) == "direct"
+    explicit = quasistatic.QuasiStatic(linear_solver="iterative")
+    assert quasistatic.resolved(explicit, batch, batched=True) is explicit
     with pytest.raises(ValueError, match="linear_solver"):
         quasistatic.QuasiStatic(linear_solver="lu")

@@ -75,6 +75,14 @@ def test_table_csv_plot_and_bad_input(packing, tmp_path):
         cj.sweep("shear", packing, A=1.0, B=1.0, stf=0.4)
 
 
+def test_a_vmapped_batch_larger_than_the_host_factor_table_is_refused(packing, monkeypatch):
+    from coatjax.solvers import direct
+
+    monkeypatch.setattr(direct, "CAPACITY", 2)
+    with pytest.raises(ValueError, match="at most 2; got 3 lanes"):
+        cj.sweep("tension", packing, A=A, B=B, stf=STF, progress=False, vectorize=True)
+
+
 @pytest.mark.slow
 def test_sweep_on_a_dask_local_cluster(packing):
     distributed = pytest.importorskip("distributed")

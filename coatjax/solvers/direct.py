@@ -10,7 +10,7 @@ renewed only when CG starts to need more than a few iterations.
 
 Two factorisations, chosen once per scene from its pairs (``factorise``):
 
-- **Banded Cholesky** (LAPACK ``pbtrf``/``pbtrs`` through ``scipy.linalg``) with the particles
+- **Banded Cholesky** (LAPACK ``pbtrf`` through ``scipy.linalg``, ``spbtrs`` from compiled code) with the particles
   in their packing's order (along the sample) or in reverse Cuthill-McKee order, whichever band
   is narrower. Coating samples are long and thin, so the band is narrow: 146 components wide for
   3D 100 x 10 x 10 (4 584 components), 59 for 2D 300 x 30 (bonds at rn = 1). It factors in 7.0 ms
@@ -28,9 +28,12 @@ in one compiled pass over the pairs, ``_masked_product``; solves with the factor
 factor first if the last solve with it needed more than ``REFACTOR_AFTER`` iterations: one
 callback per step, not two per CG iteration (a callback costs 0.15 ms with a tiny argument and
 0.38 ms with the 560 KB of the 3D 100 x 10 x 10 scene's, besides its work). A run's handle is
-threaded through its loop state, so every solve depends on the factorisation it uses. The callback does not vectorise (``vmap`` would run
-the lanes' host CGs one after another with no gain): batched runs use the two-level iterative
-preconditioner instead (``solvers.newton``).
+threaded through its loop state, so every solve depends on the factorisation it uses.
+
+Under ``vmap`` (a batch of runs, ``coatjax.sweep``) the callback takes the whole batch at once
+(``vmap_method="broadcast_all"``): one call per batched Newton step solves each lane with that
+lane's own factor, for as many CG iterations as that lane needs, and skips lanes whose Newton loop
+has stopped. Vmapped inside XLA, CG would run every lane as long as the slowest one.
 
 Every SuperLU object is made, used and freed on one host thread of this module's own
 (``_host``; band factors, plain arrays, are used on XLA's callback thread): XLA runs callbacks
@@ -43,6 +46,7 @@ from __future__ import annotations
 
 import collections
 import concurrent.futures
+import ctypes
 import functools
 import itertools
 import threading
@@ -51,6 +55,7 @@ from typing import Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 import numba
+import numba.extending
 import numpy as np
 import scipy.linalg as linalg
 import scipy.sparse as sparse
@@ -58,9 +63,10 @@ import scipy.sparse.csgraph as csgraph
 import scipy.sparse.linalg as sparse_linalg
 import threadpoolctl
 
-# Live factors. Each run frees its previous factor when it makes a new one; the bound only guards
-# against runs abandoned mid-way (an exception, a KeyboardInterrupt), oldest dropped first.
-_CAPACITY = 64
+# Live factors: one per run (a vmapped batch: one per lane). Each run frees its previous factor
+# when it makes a new one; the bound only guards against runs abandoned mid-way (an exception, a
+# KeyboardInterrupt), oldest dropped first.
+CAPACITY = 4096
 _factors: collections.OrderedDict[int, object] = collections.OrderedDict()
 _lock = threading.Lock()
 _handles = itertools.count(1)
@@ -104,8 +110,6 @@ class _Pattern:
         rcm = csgraph.reverse_cuthill_mckee((graph + graph.T).tocsr(), symmetric_mode=True).astype(np.int64)
         order = min((np.arange(n), rcm), key=lambda o: _particle_bandwidth(o, self.i, self.j))
         self.order = (order[:, None] * dim + comp).ravel()
-        # In the particles' own order a solve permutes nothing: a slice, not two gathers.
-        self.permute = slice(None) if np.array_equal(order, np.arange(n)) else self.order
         rank = np.empty(self.size, np.int64)
         rank[self.order] = np.arange(self.size)
         row, col = rank[self.indices], rank[np.repeat(np.arange(self.size), np.diff(self.indptr))]
@@ -120,6 +124,32 @@ class _Pattern:
         data = np.zeros(self.indices.size)
         _kernels(n.shape[1]).fill(self.slot, self.i, self.j, n, k, f_over_d, free.reshape(-1, n.shape[1]), data)
         return sparse.csc_matrix((data, self.indices, self.indptr), shape=(self.size, self.size))
+
+
+# LAPACK's float32 band Cholesky solve, for ``_band_solve``. Passed to it as an argument, not read
+# as a global, so that numba can cache it: a global function pointer is compiled in (its address
+# differs from process to process), and numba then compiles the function anew in every process.
+_SPBTRS = ctypes.CFUNCTYPE(None, *[ctypes.c_void_p] * 9)(
+    numba.extending.get_cython_function_address("scipy.linalg.cython_lapack", "spbtrs"))
+
+
+@numba.njit(cache=True, nogil=True)
+def _band_solve(columns, order, r, out, spbtrs):
+    """``out = (L L^T)^-1 r`` (``r``, ``out`` flat), ``L`` a float32 band Cholesky factor in the
+    component order ``order``: ``columns[c, d] = L[c + d, c]`` (``pbtrf``'s lower band storage,
+    in the memory order LAPACK reads). One compiled call: ``scipy.linalg.cho_solve_banded`` spent
+    more time in checks, copies and permutations than LAPACK in the solve on small samples (2D
+    60 x 12: 26 against 15 us) and as much on large ones (3D 100 x 10 x 10: 250 us)."""
+    size, width = columns.shape
+    y = np.empty(size, np.float32)
+    for c in range(size):
+        y[c] = r[order[c]]
+    ints = np.array([76, size, width - 1, 1, width, size, 0], np.int32)  # uplo "L", n, kd, nrhs, ldab, ldb, info
+    spbtrs(ints[0:].ctypes, ints[1:].ctypes, ints[2:].ctypes, ints[3:].ctypes, columns.ctypes, ints[4:].ctypes,
+           y.ctypes, ints[5:].ctypes, ints[6:].ctypes)
+    for c in range(size):
+        out[order[c]] = y[c]
+    return out
 
 
 class _Kernels(NamedTuple):
@@ -208,14 +238,13 @@ class _BandCholesky:
         band[pattern.band_slot] = matrix.data[pattern.lower]
         factor = linalg.cholesky_banded(band.reshape(-1, pattern.size), overwrite_ab=True, lower=True,
                                         check_finite=False)
-        self.factor = factor.astype(np.float32)
-        self.permute = pattern.permute
+        # (size, bandwidth + 1): each of L's columns contiguous for ``band_solve``.
+        self.factor = np.ascontiguousarray(factor.T, dtype=np.float32)
+        self.order = pattern.order
 
     def solve(self, r):
-        x = np.empty_like(r)
-        x[self.permute] = linalg.cho_solve_banded((self.factor, True), r[self.permute].astype(np.float32),
-                                                  check_finite=False)
-        return x
+        """``(L L^T)^-1 r`` (flat)."""
+        return _band_solve(self.factor, self.order, r, np.empty_like(r), _SPBTRS)
 
 
 def factorise(matrix, pattern):
@@ -258,7 +287,7 @@ def _pattern(i, j, n, dim):
     with _patterns_lock:  # XLA's callback threads and ``_host`` both look patterns up
         pattern = _patterns.pop(key, None) or _Pattern(i, j, n, dim)
         _patterns[key] = pattern
-        while len(_patterns) > 4:  # the scenes being run now
+        while len(_patterns) > 64:  # the scenes being run now (a sweep's rows of different rn)
             _patterns.popitem(last=False)
     return pattern
 
@@ -325,25 +354,38 @@ def _store(lu, old):
         _stale.discard(int(old))
         handle = next(_handles) % (2**31 - 1)
         _factors[handle] = lu
-        while len(_factors) > _CAPACITY:
+        while len(_factors) > CAPACITY:
             _stale.discard(_factors.popitem(last=False)[0])
     return handle
 
 
-def _direction_host(handle, i, j, terms, vectors, rtol, *, max_iter, keep):
+def _direction_host(handle, active, i, j, terms, vectors, rtol, *, max_iter, keep):
+    # Under ``vmap`` every argument comes with the batch's leading axes (``broadcast_all``), and
+    # one callback solves every lane of the batch: the lanes' CGs run here one after another, each
+    # as long as it needs, instead of in lock step inside XLA; ``active`` False: a lane whose
+    # Newton loop has stopped (its result is discarded), skipped.
     # SuperLU factors live on ``_host`` (module docstring). A band factor is plain NumPy arrays, so
     # its steps run on the callback's own thread: the hand-over to another thread and back costs
     # XLA time of its own after each step (whole runs inline against handed over, alternated:
     # 0.95x the time in 3D 100 x 10 x 10 tension, 0.84x in 2D 300 x 30 bending).
-    i, j, terms, vectors = (np.asarray(a) for a in (i, j, terms, vectors))
-    pattern = _pattern(i, j, *vectors.shape[1:])
-    args = (pattern, int(handle), terms, vectors, float(rtol), max_iter, keep)
+    handle, active, i, j, terms, vectors, rtol = (np.asarray(a) for a in (handle, active, i, j, terms, vectors, rtol))
+    lead = handle.shape  # () for one run
+    lanes = lambda a, tail: a.reshape((-1,) + a.shape[a.ndim - tail:])
+    handle, active, rtol = handle.reshape(-1), active.reshape(-1), rtol.reshape(-1)
+    i, j, terms, vectors = lanes(i, 1), lanes(j, 1), lanes(terms, 2), lanes(vectors, 3)
+    p, its, handle = np.zeros(vectors[:, 1].shape, vectors.dtype), np.zeros(handle.size, np.int32), handle.astype(np.int32)
     # One BLAS thread: XLA's own threads wait on this callback on the same cores, and OpenBLAS's
     # second thread only contends with them (3D 100 x 10 x 10 tension on 2 cores: 6.9 against
     # 8.4 s with OpenBLAS's default of 2 threads, alternated twice). The limit is
-    # process-wide while it lasts (OpenBLAS has no per-thread setting) and costs ~16 us.
+    # process-wide while it lasts (OpenBLAS has no per-thread setting) and costs ~16 us, once
+    # for all of a batch's lanes.
     with _blas.limit(limits=1, user_api="blas"):
-        return _direction(*args) if pattern.banded else _host.submit(_direction, *args).result()
+        for lane in np.flatnonzero(active):
+            pattern = _pattern(i[lane], j[lane], *vectors.shape[2:])
+            args = (pattern, int(handle[lane]), terms[lane], vectors[lane], float(rtol[lane]), max_iter, keep)
+            p[lane], its[lane], handle[lane] = (_direction(*args) if pattern.banded
+                                                else _host.submit(_direction, *args).result())
+    return p.reshape(lead + p.shape[1:]), its.reshape(lead), handle.reshape(lead)
 
 
 def _direction(pattern, handle, terms, vectors, rtol, max_iter, keep):
@@ -355,11 +397,11 @@ def _direction(pattern, handle, terms, vectors, rtol, max_iter, keep):
         renew = handle < 0 or handle in _stale
     if lu is None and not renew:
         raise RuntimeError(f"coatjax: direct factor {handle} is no longer held: a handle is good until the "
-                           f"factor is renewed or released, and at most {_CAPACITY} are held at once; "
+                           f"factor is renewed or released, and at most {CAPACITY} are held at once; "
                            "use linear_solver='iterative' to run without host factors")
     # Padded slots (self-pairs, 15 % of the 3D 100 x 10 x 10 scene's) carry nothing: left out.
     real = terms[pattern.take]
-    n, k, f_over_d = (np.ascontiguousarray(a) for a in (real[:, :dim], real[:, dim], real[:, dim + 1]))
+    n, k, f_over_d = real[:, :dim], real[:, dim], real[:, dim + 1]
     if renew:
         lu = factorise(_assemble(pattern, n, np.abs(k), np.abs(f_over_d), free), pattern)
         handle = _store(lu, handle)
@@ -378,13 +420,15 @@ def _direction(pattern, handle, terms, vectors, rtol, max_iter, keep):
     return p.astype(dtype), np.asarray(its, np.int32), np.asarray(handle, np.int32)
 
 
-def newton_direction(handle, hessian, free, b, rtol, max_iter, keep=True):
+def newton_direction(handle, hessian, free, b, rtol, max_iter, keep=True, active=True):
     """Solve ``H_ff p = b`` (``hessian`` a ``newton.PairHessian``) by CG on the host,
     preconditioned by the sparse LU of an earlier Hessian (both block terms in absolute value, so
     it is positive definite), ``handle``: ``-1`` for none yet. The factor is renewed before the
     solve if the last solve with it took more than ``REFACTOR_AFTER`` iterations (the old one is
     freed). ``max_iter`` (int) and ``keep`` are static; ``keep=False``: a one-off solve, the
-    factor freed at once (handle ``-1`` returned). One host callback per solve. Returns
+    factor freed at once (handle ``-1`` returned). ``active`` False: nothing is solved (``p = 0``,
+    the handle unchanged), for lanes of a vmapped loop that have stopped. One host callback per
+    solve, also under ``vmap``: a batch's lanes are solved in one callback. Returns
     ``(p, iterations, handle)``."""
     shapes = (jax.ShapeDtypeStruct(b.shape, b.dtype), jax.ShapeDtypeStruct((), jnp.int32),
               jax.ShapeDtypeStruct((), jnp.int32))
@@ -393,7 +437,8 @@ def newton_direction(handle, hessian, free, b, rtol, max_iter, keep=True):
     terms = jnp.concatenate([hessian.n, hessian.k[:, None], hessian.f_over_d[:, None]], axis=1)
     vectors = jnp.stack([free.astype(b.dtype), b])
     host = functools.partial(_direction_host, max_iter=int(max_iter), keep=bool(keep))
-    return jax.pure_callback(host, shapes, handle, hessian.i, hessian.j, terms, vectors, rtol)
+    return jax.pure_callback(host, shapes, handle, jnp.asarray(active), hessian.i, hessian.j, terms, vectors, rtol,
+                             vmap_method="broadcast_all")
 
 
 def release(handle):

@@ -224,7 +224,9 @@ def minimise(disp, free, alive, scene, *, force_tol, max_newton=60, max_cg=4000,
         e, g, hessian = current
         g = g * free
         if use_direct:
-            p, k, handle = direct.newton_direction(handle, hessian, free, -g, cg_rtol, min(max_cg, MAX_CG_DIRECT))
+            # (Under vmap the body runs for lanes that have stopped too; their host solves are skipped.)
+            p, k, handle = direct.newton_direction(handle, hessian, free, -g, cg_rtol, min(max_cg, MAX_CG_DIRECT),
+                                                   active=cond(s))
         else:
             hvp, precond = _masked_system(hessian, free, scene)
             p, k = _pcg(hvp, -g, precond, cg_rtol, max_cg)

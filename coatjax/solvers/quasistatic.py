@@ -46,9 +46,9 @@ class QuasiStatic:
       tail: after failure, loading goes on to ``tail`` times the failure displacement.
       linear_solver: how each Newton step solves ``H p = -g``: ``"direct"`` (CG preconditioned by
         a reused sparse LU on the host, ``solvers.direct``: 4-5x faster on full-size samples),
-        ``"iterative"`` (CG with the two-level preconditioner: no host callbacks, vmaps) or
+        ``"iterative"`` (CG with the two-level preconditioner: no host callbacks) or
         ``"auto"`` (the default): direct for a single run of at least ``DIRECT_FROM`` position
-        components, iterative for smaller scenes and for vmapped batches.
+        components and for vmapped batches on the CPU, iterative otherwise (``resolved``).
       dtype: ``"float64"`` (default) or ``"float32"``: the precision the scene is solved in
         (the hard model only; results come back as float64). Float32 works because the state is
         displacements (``scene``); each equilibrium's force tolerance is raised to
@@ -140,14 +140,21 @@ LOOSE_TOL = 1e-2
 
 def resolved(options: QuasiStatic, scene, batched=False) -> QuasiStatic:
     """``options`` with ``linear_solver="auto"`` replaced by the choice it makes for ``scene``:
-    the direct solver for one run of at least ``DIRECT_FROM`` position components, the iterative
-    one otherwise (host callbacks run vmapped lanes one after another)."""
-    if options.linear_solver == "direct" and batched:
-        raise ValueError("linear_solver='direct' cannot run a vmapped batch (host callbacks); use 'iterative'")
+    the direct solver for one run of at least ``DIRECT_FROM`` position components and for a
+    vmapped batch on the CPU, the iterative one otherwise.
+
+    Why direct for batches whatever their size: its host callback solves every lane of a batch
+    in one call, each lane's CG running as long as that lane needs (``direct.newton_direction``),
+    while the iterative solver's CG, vmapped, runs every lane as long as the slowest one. On 64
+    tension runs of 2D 60 x 12 (``benchmarks/sweep_throughput.py``) that is 9.3 s against 75 s.
+    On an accelerator the callback would copy each Newton step to the host and back, so batches
+    there stay iterative.
+    """
     if options.linear_solver != "auto":
         return options
     large = scene.x0.shape[-2] * scene.x0.shape[-1] >= DIRECT_FROM
-    return dataclasses.replace(options, linear_solver="direct" if large and not batched else "iterative")
+    use_direct = (batched and jax.default_backend() == "cpu") or (large and not batched)
+    return dataclasses.replace(options, linear_solver="direct" if use_direct else "iterative")
 
 
 @partial(jax.jit, static_argnames=("max_newton", "max_cg"))
@@ -387,8 +394,9 @@ def _running(c: _Loop, lane, options):
     return ~c.ended & (c.cascade | c.polish | (c.refinements > 0) | within)
 
 
-def _iterate(c: _Loop, lane: Lane, options: QuasiStatic, failure_drop, axis) -> _Loop:
-    """One equilibrium of the loading loop (see ``run`` for what the steps do)."""
+def _iterate(c: _Loop, lane: Lane, options: QuasiStatic, failure_drop, axis, running=True) -> _Loop:
+    """One equilibrium of the loading loop (see ``run`` for what the steps do). ``running``
+    False (a lane of a vmapped batch that has stopped; its result is discarded): no Newton step."""
     scene = lane.scene
     stf, B, tol = scene.stf, scene.B, options.break_tol
     trial = ~c.cascade
@@ -400,7 +408,8 @@ def _iterate(c: _Loop, lane: Lane, options: QuasiStatic, failure_drop, axis) -> 
     # redone from there to force_tol (a polish, mostly one Newton step) and decided again.
     loose = _loose_tol(lane.force_tol, scene)
     x_eq, eps, load, counter, held, counts, residual, overlap, factor = _equilibrate(
-        x_start, c.alive, u_try, c.held, scene, jnp.where(c.polish, lane.force_tol, loose), options, axis, c.factor)
+        x_start, c.alive, u_try, c.held, scene, jnp.where(running, jnp.where(c.polish, lane.force_tol, loose), jnp.inf),
+        options, axis, c.factor)
     # A trial that overshoots a bond's stf is cut back: a secant on each overshooting bond's
     # strain says where it would have crossed. Where a bond's strain jumps past the band at some
     # u* (a snap of the network), every cut-back lands short of u*, is accepted, and the next
@@ -475,8 +484,8 @@ def _start(lane: Lane, options: QuasiStatic) -> _Loop:
 @partial(jax.jit, static_argnames=("options", "failure_drop", "axis"))
 def _advance(c: _Loop, lane: Lane, limit, options, failure_drop, axis):
     """Run the loading loop until it ends or has done ``limit`` equilibria in all."""
-    return jax.lax.while_loop(lambda s: _running(s, lane, options) & (s.iterations < limit),
-                              lambda s: _iterate(s, lane, options, failure_drop, axis), c)
+    running = lambda s: _running(s, lane, options) & (s.iterations < limit)
+    return jax.lax.while_loop(running, lambda s: _iterate(s, lane, options, failure_drop, axis, running(s)), c)
 
 
 @partial(jax.jit, static_argnames=("options",))
@@ -514,6 +523,10 @@ def load(lane: Lane, options: QuasiStatic, failure_drop, axis, *, progress=None,
     ``progress(state)`` is called after every chunk."""
     batched = lane.du.ndim == 1
     options = resolved(options, lane.scene, batched)
+    if batched and options.linear_solver == "direct" and lane.du.shape[0] > direct.CAPACITY:
+        raise ValueError(f"a vmapped batch on the direct solver holds a host factor per lane, at most "
+                         f"{direct.CAPACITY}; got {lane.du.shape[0]} lanes: split the batch or use "
+                         "linear_solver='iterative'")
     start = jax.vmap(_start_jit, in_axes=(0, None)) if batched else _start_jit
     advance = jax.vmap(_advance, in_axes=(0, 0, None, None, None, None)) if batched else _advance
     running = jax.jit(jax.vmap(_running, in_axes=(0, 0, None)) if batched else _running, static_argnames="options")
@@ -525,8 +538,8 @@ def load(lane: Lane, options: QuasiStatic, failure_drop, axis, *, progress=None,
         if progress is not None:
             progress(state)
         if not bool(np.any(np.asarray(running(state, lane, options)))):
-            if not batched:
-                direct.release(state.factor)
+            for handle in np.asarray(state.factor).reshape(-1):
+                direct.release(handle)
             return state
 
 
