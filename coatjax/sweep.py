@@ -8,18 +8,22 @@ bond and contact arrays to one capacity so that rows of different ``rn`` share t
 equilibria. Rows whose scenes differ in structure (another packing size or dimension) form
 separate batches.
 
+``vectorize=True`` runs a batch vmapped; on the CPU its linear solver is then the direct one
+(``quasistatic.resolved``), whose host callback solves each lane for as long as that lane needs.
 Measured on this project's 2-core CPU (``benchmarks/sweep_throughput.py``, 64 tension runs of a
-2D 60 x 12 packing): the vmapped batch is 9 to 18 times *slower* per run than running the rows
-one after another. A batched Hessian-vector product costs a third of a single one per row, but
-the loading loop is adaptive at every level (cut-back steps, cascades, Newton steps, CG
-iterations) and a vmapped ``while_loop`` runs every level as long as its slowest row needs. So
-``vectorize=False`` (the default) runs the rows one after another through the same compiled
-program (one compilation for the whole sweep, thanks to the shared capacity), and
-``vectorize=True`` runs them vmapped, for accelerators or for scenes where rows stay in step. Each row's figures equal those of ``cj.tension``/``cj.bending`` with the same
-inputs (to round-off of the batched arithmetic, tested to 1e-6).
+2D 60 x 12 packing, stop 19) the vmapped batch is still slower per run than the rows one after
+another (0.64x), and it cannot reach 4x here: 64 copies of one row, in step at every level of the
+loading loop, batch at 1.8x. What a row costs is its arithmetic, which batching on this CPU
+barely makes cheaper; with different rows every level of the loop (cut-back steps, cascades,
+Newton steps) also runs as long as its slowest row. So ``vectorize=False`` (the default) runs the
+rows one after another through the same compiled program (one compilation for the whole sweep,
+thanks to the shared capacity), and its rows equal ``cj.tension``/``cj.bending``'s exactly.
+Vmapped rows agree with them to the solver's tolerance (the direct solver against the iterative
+one below ``DIRECT_FROM``: 1.4e-3 at the default ``force_tol``, tested to 1e-6 at 1e-8).
 
 With ``executor=`` (a ``dask.distributed.Client`` or any ``concurrent.futures`` executor) the
-rows are split into chunks and each chunk is swept on a worker, vmapped there.
+rows are split into chunks and each chunk is swept on a worker (vmapped there with
+``vectorize=True``).
 """
 from __future__ import annotations
 

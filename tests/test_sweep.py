@@ -18,10 +18,12 @@ A, B, STF, RN = [15.5, 9.4, 4.9], [29.0, 24.0, 15.0], [0.41, 2.0, 0.8], [1.0, 0.
 
 @pytest.mark.parametrize("vectorize", [False, True])
 def test_tension_rows_equal_single_runs(packing, vectorize):
-    # The vmapped program rounds differently from the single one, and where a Newton iteration
-    # stops can move a figure: by a few 1e-6 at the default force_tol (measured 4e-6), and by
-    # 1.25e-6 at 1e-6 (stop 18, break_tol 5e-4; the failure strain). So the vmapped rows are
-    # compared at 1e-8, where the solver, not the stop, decides (3.2e-8 there).
+    # Vmapped, the rows run the direct linear solver (one host callback for the batch) and these
+    # small single runs the iterative one; with the default force_tol the two equilibria differ
+    # within that tolerance, which moves peak and failure strain by up to 1.4e-3 (benchmark's 64
+    # rows, stop 19). The vmapped program also rounds differently (7e-6 and 5.8e-5 against the
+    # same rows run in turn on the direct solver). So the vmapped rows are compared at
+    # force_tol 1e-8, where the equilibrium, not the solver or the stop, decides.
     options = dict(solver_options=cj.QuasiStatic(force_tol=1e-8)) if vectorize else {}
     table = cj.sweep("tension", packing, A=A, B=B, stf=STF, rn=RN, progress=False, vectorize=vectorize, **options)
     assert len(table) == 3 and list(table["rn"]) == RN
