@@ -23,7 +23,8 @@ import coatjax as cj
 
 
 def timed(fn, repeat):
-    """``(first output, first seconds, median seconds, all later seconds)`` of ``fn()``."""
+    """``(first output, timings)`` of ``fn()``: the first run's seconds, and the median and each of
+    ``repeat`` later runs'."""
     t0 = time.perf_counter()
     out = fn()
     first = time.perf_counter() - t0

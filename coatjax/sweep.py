@@ -8,12 +8,13 @@ bond and contact arrays to one capacity so that rows of different ``rn`` share t
 equilibria. Rows whose scenes differ in structure (another packing size or dimension) form
 separate batches.
 
-``vectorize=True`` runs a batch vmapped; on the CPU its linear solver is then the direct one
-(``quasistatic.resolved``), whose host callback solves each lane for as long as that lane needs.
-Measured on this project's 2-core CPU (``benchmarks/sweep_throughput.py``, 64 tension runs of a
-2D 60 x 12 packing, stop 19) the vmapped batch is still slower per run than the rows one after
-another (0.64x), and it cannot reach 4x here: 64 copies of one row, in step at every level of the
-loading loop, batch at 1.8x. What a row costs is its arithmetic, which batching on this CPU
+``vectorize=True`` runs a batch vmapped; with ``linear_solver="auto"`` on the CPU its linear
+solver is then the direct one (``quasistatic.resolved``), whose host callback solves each lane
+for as long as that lane needs. Measured on this project's 2-core CPU
+(``benchmarks/sweep_throughput.py``, 64 tension runs of a 2D 60 x 12 packing, stop 19, two runs)
+the vmapped batch is still slower per run than the rows one after another (0.64x and 0.82x), and
+it cannot reach 4x here: 64 copies of one row, in step at every level of the loading loop, batch
+at 1.4x to 1.8x. What a row costs is its arithmetic, which batching on this CPU
 barely makes cheaper; with different rows every level of the loop (cut-back steps, cascades,
 Newton steps) also runs as long as its slowest row. So ``vectorize=False`` (the default) runs the
 rows one after another through the same compiled program (one compilation for the whole sweep,

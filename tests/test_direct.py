@@ -168,7 +168,7 @@ def test_vmapped_newton_direction_solves_each_lane_in_one_callback(small_2d, mon
     hessians = [newton.pair_hessian(x * (1 + 0.02 * k), w, scene) for k, w in enumerate(weights)]
     free = jnp.ones(scene.x0.shape).at[:4].set(0.0)
     b = jnp.asarray(np.random.default_rng(8).standard_normal(scene.x0.shape)) * free
-    calls = []
+    calls, before = [], direct.held()
     host = direct._direction_host
     monkeypatch.setattr(direct, "_direction_host", lambda *a, **kw: calls.append(np.shape(a[0])) or host(*a, **kw))
     solve = lambda h, hessian, active: direct.newton_direction(h, hessian, free, b, 1e-10, 100, active=active)
@@ -184,6 +184,7 @@ def test_vmapped_newton_direction_solves_each_lane_in_one_callback(small_2d, mon
     assert not np.any(np.asarray(p[2])) and int(its[2]) == 0 and int(handle[2]) == 7
     for h in [int(a[2]) for a in alone] + [int(handle[0]), int(handle[1])]:
         direct.release(h)
+    assert direct.held() == before
 
 
 def test_direct_and_iterative_runs_agree(small_2d):
@@ -202,14 +203,16 @@ def test_direct_and_iterative_runs_agree(small_2d):
     assert direct.held() == before  # the run gave its factor back
 
 
-def test_auto_picks_direct_for_large_single_runs_and_for_batches(small_2d):
+def test_auto_picks_direct_for_large_single_runs_and_for_batches_on_the_cpu(small_2d, monkeypatch):
     auto = lambda scene, batched=False: quasistatic.resolved(quasistatic.QuasiStatic(), scene, batched).linear_solver
     scene = _scene(small_2d, False, "bridge")
     assert scene.x0.size < quasistatic.DIRECT_FROM and auto(scene) == "iterative"
     large = types.SimpleNamespace(x0=np.zeros((quasistatic.DIRECT_FROM // 2, 2)))
     assert auto(large) == "direct"
     batch = types.SimpleNamespace(x0=np.zeros((3, 4, 2)))
-    assert jax.default_backend() == "cpu" and auto(batch, batched=True) == "direct"
+    for backend, solver in (("cpu", "direct"), ("gpu", "iterative")):
+        monkeypatch.setattr(quasistatic.jax, "default_backend", lambda: backend)
+        assert auto(batch, batched=True) == solver, backend
     explicit = quasistatic.QuasiStatic(linear_solver="iterative")
     assert quasistatic.resolved(explicit, batch, batched=True) is explicit
     with pytest.raises(ValueError, match="linear_solver"):

@@ -24,8 +24,12 @@ def test_tension_rows_equal_single_runs(packing, vectorize):
     # rows, stop 19). The vmapped program also rounds differently (7e-6 and 5.8e-5 against the
     # same rows run in turn on the direct solver). So the vmapped rows are compared at
     # force_tol 1e-8, where the equilibrium, not the solver or the stop, decides.
+    from coatjax.solvers import direct
+
     options = dict(solver_options=cj.QuasiStatic(force_tol=1e-8)) if vectorize else {}
+    before = direct.held()
     table = cj.sweep("tension", packing, A=A, B=B, stf=STF, rn=RN, progress=False, vectorize=vectorize, **options)
+    assert direct.held() == before  # every lane's factor given back
     assert len(table) == 3 and list(table["rn"]) == RN
     assert len(set(table["bonds"])) == 3  # the rows really do differ in their bonds
     for k in range(3):
@@ -35,10 +39,15 @@ def test_tension_rows_equal_single_runs(packing, vectorize):
         assert table["failed"][k] == single.failed and table["bonds"][k] == single.info["bonds"]
 
 
-def test_bending_rows_equal_single_runs_with_options(packing):
+@pytest.mark.parametrize("vectorize", [False, True])
+def test_bending_rows_equal_single_runs_with_options(packing, vectorize):
+    # Vmapped: the supports' active set is a loop of its own, which runs for every lane while any
+    # lane's supports change; lanes that have settled must take no host solve meanwhile.
     options = dict(support=3.0, zone=8.0, max_strain=0.02)
+    if vectorize:
+        options["solver_options"] = cj.QuasiStatic(force_tol=1e-8)
     table = cj.sweep("bending", packing, A=A[:2], B=B[:2], stf=STF[:2], rn=1.0, rb=[1.0, 0.8], progress=False,
-                     **options)
+                     vectorize=vectorize, **options)
     for k in range(2):
         single = cj.bending(packing, cj.Binder(A[k], B[k], STF[k]), rb=[1.0, 0.8][k], **options)
         for q in FIGURES:
@@ -82,7 +91,8 @@ def test_a_vmapped_batch_larger_than_the_host_factor_table_is_refused(packing, m
 
     monkeypatch.setattr(direct, "CAPACITY", 2)
     with pytest.raises(ValueError, match="at most 2; got 3 lanes"):
-        cj.sweep("tension", packing, A=A, B=B, stf=STF, progress=False, vectorize=True)
+        cj.sweep("tension", packing, A=A, B=B, stf=STF, progress=False, vectorize=True,
+                 solver_options=cj.QuasiStatic(linear_solver="direct"))
 
 
 @pytest.mark.slow

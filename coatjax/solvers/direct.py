@@ -21,7 +21,7 @@ Two factorisations, chosen once per scene from its pairs (``factorise``):
   the sample's cross-section, a minimum-degree LU's fill more slowly; see ``BAND_LIMIT``), or
   where round-off makes the band's Cholesky fail.
 
-XLA cannot hold a factor object, so the factors live in a small host-side table and the traced
+XLA cannot hold a factor object, so the factors live in a host-side table and the traced
 program carries an integer handle (``-1``: none yet). Each Newton step is one
 ``jax.pure_callback`` that runs the whole preconditioned CG on the host (Hessian products
 in one compiled pass over the pairs, ``_masked_product``; solves with the factor), renewing the
@@ -63,10 +63,11 @@ import scipy.sparse.csgraph as csgraph
 import scipy.sparse.linalg as sparse_linalg
 import threadpoolctl
 
-# Live factors: one per run (a vmapped batch: one per lane). Each run frees its previous factor
-# when it makes a new one; the bound only guards against runs abandoned mid-way (an exception, a
-# KeyboardInterrupt), oldest dropped first.
-CAPACITY = 4096
+# Live factors: one per run (a vmapped batch: one per lane, so this is also the largest vmapped
+# batch on the direct solver, ``quasistatic.load``). Each run frees its previous factor when it
+# makes a new one and the rest when it ends (also on an exception); past the bound the factor
+# used least recently is dropped.
+CAPACITY = 1024
 _factors: collections.OrderedDict[int, object] = collections.OrderedDict()
 _lock = threading.Lock()
 _handles = itertools.count(1)
@@ -147,6 +148,8 @@ def _band_solve(columns, order, r, out, spbtrs):
     ints = np.array([76, size, width - 1, 1, width, size, 0], np.int32)  # uplo "L", n, kd, nrhs, ldab, ldb, info
     spbtrs(ints[0:].ctypes, ints[1:].ctypes, ints[2:].ctypes, ints[3:].ctypes, columns.ctypes, ints[4:].ctypes,
            y.ctypes, ints[5:].ctypes, ints[6:].ctypes)
+    if ints[6] != 0:
+        raise RuntimeError("LAPACK spbtrs rejected its arguments")
     for c in range(size):
         out[order[c]] = y[c]
     return out
@@ -238,7 +241,7 @@ class _BandCholesky:
         band[pattern.band_slot] = matrix.data[pattern.lower]
         factor = linalg.cholesky_banded(band.reshape(-1, pattern.size), overwrite_ab=True, lower=True,
                                         check_finite=False)
-        # (size, bandwidth + 1): each of L's columns contiguous for ``band_solve``.
+        # (size, bandwidth + 1): each of L's columns contiguous, as ``_band_solve`` passes it to LAPACK.
         self.factor = np.ascontiguousarray(factor.T, dtype=np.float32)
         self.order = pattern.order
 
@@ -287,7 +290,7 @@ def _pattern(i, j, n, dim):
     with _patterns_lock:  # XLA's callback threads and ``_host`` both look patterns up
         pattern = _patterns.pop(key, None) or _Pattern(i, j, n, dim)
         _patterns[key] = pattern
-        while len(_patterns) > 64:  # the scenes being run now (a sweep's rows of different rn)
+        while len(_patterns) > CAPACITY:  # the scenes being run now (a vmapped sweep's lanes)
             _patterns.popitem(last=False)
     return pattern
 
@@ -394,6 +397,8 @@ def _direction(pattern, handle, terms, vectors, rtol, max_iter, keep):
     terms, (free, b) = terms.astype(np.float64, copy=False), vectors.astype(np.float64, copy=False)
     with _lock:
         lu = _factors.get(handle)
+        if lu is not None:
+            _factors.move_to_end(handle)
         renew = handle < 0 or handle in _stale
     if lu is None and not renew:
         raise RuntimeError(f"coatjax: direct factor {handle} is no longer held: a handle is good until the "

@@ -353,9 +353,15 @@ def _equilibrate(x, alive, u, held, scene, force_tol, options, axis, factor):
     force_tol = jnp.maximum(force_tol, jnp.finfo(scene.x0.dtype).eps * scene_lib.bond_stiffness_bound(scene)
                             * jnp.max(jnp.abs(x)))
 
+    settling = lambda c: (c[0] < 50) & ~c[5]
+
     def body(c):
         k, x, g, eps, held, _, counts, residual, overlap, factor = c
-        x, g, eps, min_gap, info = _equilibrium(x, _free(held, scene), alive, scene, force_tol, options.cg_rtol,
+        # Vmapped, the body runs for lanes that have settled too (their result is discarded): an
+        # infinite tolerance keeps them from taking Newton steps, and host solves with side
+        # effects on their factors.
+        tol = jnp.where(settling(c), force_tol, jnp.inf)
+        x, g, eps, min_gap, info = _equilibrium(x, _free(held, scene), alive, scene, tol, options.cg_rtol,
                                                 factor if use_direct else None)
         counts = counts + jnp.stack([1, info.newton_steps, info.cg_steps, 1 - info.converged.astype(int), 0])
         release = held & (g[:, 1] > force_tol)
@@ -368,8 +374,7 @@ def _equilibrate(x, alive, u, held, scene, force_tol, options, axis, factor):
 
     init = (0, x, jnp.zeros_like(x), jnp.zeros_like(alive), held, False, jnp.zeros(5, int), zero, False,
             jnp.asarray(factor, jnp.int32))
-    _, x, g, eps, held, _, counts, residual, overlap, factor = jax.lax.while_loop(
-        lambda c: (c[0] < 50) & ~c[5], body, init)
+    _, x, g, eps, held, _, counts, residual, overlap, factor = jax.lax.while_loop(settling, body, init)
     load = jnp.sum(g * scene.drive)
     constrained = scene.prescribed[:, axis] | (held if axis == 1 else jnp.zeros_like(held))
     counter = jnp.sum(jnp.where(constrained & (scene.drive[:, axis] == 0), g[:, axis], 0.0))
@@ -533,15 +538,17 @@ def load(lane: Lane, options: QuasiStatic, failure_drop, axis, *, progress=None,
     running = jax.jit(jax.vmap(_running, in_axes=(0, 0, None)) if batched else _running, static_argnames="options")
     state = start(lane, options)
     limit = 0
-    while True:
-        limit += chunk
-        state = advance(state, lane, limit, options, float(failure_drop), int(axis))
-        if progress is not None:
-            progress(state)
-        if not bool(np.any(np.asarray(running(state, lane, options)))):
-            for handle in np.asarray(state.factor).reshape(-1):
-                direct.release(handle)
-            return state
+    try:
+        while True:
+            limit += chunk
+            state = advance(state, lane, limit, options, float(failure_drop), int(axis))
+            if progress is not None:
+                progress(state)
+            if not bool(np.any(np.asarray(running(state, lane, options)))):
+                return state
+    finally:  # every lane's factor, also when a run is interrupted
+        for handle in np.asarray(state.factor).reshape(-1):
+            direct.release(handle)
 
 
 def path_of(state: _Loop, lane: Lane, tangent, options, *, u_max_chosen, label="", t_start=None,
