@@ -10,11 +10,10 @@ Usage: ``python benchmarks/speed_targets.py --out runs/bench [--repeat 3]``.
 """
 import argparse
 import json
-import statistics
-import time
 from pathlib import Path
 
 import coatjax as cj
+from coatjax.bench import timed
 from coatjax.solvers.quasistatic import QuasiStatic
 
 VARIANTS = {"direct": QuasiStatic(linear_solver="direct"), "iterative": QuasiStatic(linear_solver="iterative"),
@@ -30,16 +29,9 @@ def measure(dim, size, test, binder, options, repeat):
     packing = cj.pack(dim, size, pvc=0.63, seed=0)
     binder = cj.binder_from_table(*binder)
     run = lambda: getattr(cj, test)(packing, binder, rn=1.0, rb=1.0, solver_options=options)
-    t0 = time.perf_counter()
-    first = run()
-    first_s = time.perf_counter() - t0
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        res = run()
-        times.append(time.perf_counter() - t0)
+    res, timings = timed(run, repeat)
     stats = res.info["solver_stats"]
-    return dict(first_s=first_s, median_s=statistics.median(times), times_s=times, modulus=res.modulus,
+    return dict(**timings, modulus=res.modulus,
                 max_stress=res.max_stress, strain_at_failure=res.strain_at_failure, particles=res.info["particles"],
                 bonds=res.info["bonds"], force_balance_error=res.info["force_balance_error"],
                 **{k: stats[k] for k in ("minimisations", "newton_steps", "cg_steps", "force_tol")})

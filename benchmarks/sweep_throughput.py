@@ -12,28 +12,13 @@ loading loop, vmapped against the loop of the same 64 runs.
 """
 import argparse
 import json
-import statistics
-import time
 import warnings
 from pathlib import Path
 
 import numpy as np
 
 import coatjax as cj
-
-
-def timed(fn, repeat):
-    """``(first output, timings)`` of ``fn()``: the first run's seconds, and the median and each of
-    ``repeat`` later runs'."""
-    t0 = time.perf_counter()
-    out = fn()
-    first = time.perf_counter() - t0
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return out, dict(first_s=first, median_s=statistics.median(times), times_s=times)
+from coatjax.bench import timed
 
 
 def loop_and_batches(packing, A, B, stf, rn, repeat, names=("loop", "sweep", "sweep_vmapped")):

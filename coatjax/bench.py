@@ -125,6 +125,20 @@ def relative_errors(result, reference) -> dict:
     return {q: abs(getattr(result, q) / getattr(reference, q) - 1.0) for q in FIGURES}
 
 
+def timed(fn, repeat):
+    """``(first output, timings)`` of ``fn()`` called ``1 + repeat`` times: the first call's
+    seconds (compilation included) and the median and each of the ``repeat`` later calls'."""
+    t0 = time.perf_counter()
+    out = fn()
+    first = time.perf_counter() - t0
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return out, dict(first_s=first, median_s=statistics.median(times), times_s=times)
+
+
 def _run(test, packing, binder, variant: Variant | None, repeats):
     """``(result, median seconds, first-run seconds)`` of ``repeats`` identical runs (``variant``
     None: the reference)."""
