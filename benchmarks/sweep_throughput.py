@@ -9,9 +9,16 @@ compiles once per bond-capacity bucket, the sweep once for the batch), then time
 It also times what batching could gain at best (``lockstep``): 64 copies of one row (the
 middle binder of Table 1 at rn = 1), whose lanes stay in perfect step at every level of the
 loading loop, vmapped against the loop of the same 64 runs.
+
+Two figures say where a vmapped batch's time can go at best: ``loading_s``, the seconds spent
+in the loading loops (``quasistatic.load``; the rest is set-up and results, which batching
+does not touch), and ``newton_steps`` per row (mean and largest): a batched loop runs at least
+as many steps as its longest row, so ``mean / max`` is the busiest its lanes can be kept.
 """
 import argparse
+import contextlib
 import json
+import time
 import warnings
 from pathlib import Path
 
@@ -19,6 +26,27 @@ import numpy as np
 
 import coatjax as cj
 from coatjax.bench import timed
+from coatjax.solvers import quasistatic
+
+
+@contextlib.contextmanager
+def loading_clock():
+    """Seconds spent in ``quasistatic.load`` while the block runs (this process only: the
+    solvers look ``load`` up at call time)."""
+    spent, load = [0.0], quasistatic.load
+
+    def clocked(*args, **kwargs):
+        t0 = time.perf_counter()
+        try:
+            return load(*args, **kwargs)
+        finally:
+            spent[0] += time.perf_counter() - t0
+
+    quasistatic.load = clocked
+    try:
+        yield spent
+    finally:
+        quasistatic.load = load
 
 
 def loop_and_batches(packing, A, B, stf, rn, repeat, names=("loop", "sweep", "sweep_vmapped")):
@@ -35,13 +63,18 @@ def loop_and_batches(packing, A, B, stf, rn, repeat, names=("loop", "sweep", "sw
     timings, worst = {}, {}
     for name in names:
         out, timings[name] = timed(runs[name], repeat)
+        with loading_clock() as spent:  # one more call, for the share of the loading loops
+            runs[name]()
+        timings[name]["loading_s"] = spent[0]
         if name == "loop":
             reference = out
+            steps = np.array([r.info["solver_stats"]["newton_steps"] for r in out])
         else:
             worst[name] = max(abs(out[q][k] / getattr(reference[k], q) - 1) for k in range(len(A))
                               for q in ("modulus", "max_stress", "strain_at_failure"))
     speedup = {n: timings["loop"]["median_s"] / timings[n]["median_s"] for n in names if n != "loop"}
-    return dict(**timings, speedup_per_run=speedup, largest_relative_difference=worst)
+    return dict(**timings, speedup_per_run=speedup, largest_relative_difference=worst,
+                newton_steps=dict(mean=float(steps.mean()), max=int(steps.max())))
 
 
 def main():

@@ -6,11 +6,14 @@ packing's unit, stresses (``A``) in MPa, so forces are in MPa * length^2.
 """
 from __future__ import annotations
 
+import collections
 import dataclasses
 import functools
+import hashlib
 import importlib.util
 import math
 import sys
+import threading
 import types
 
 import jax
@@ -69,22 +72,55 @@ def _neighbor_fn(cell_box: tuple, cutoff: float):
                                    capacity_multiplier=1.5)
 
 
+# Candidate pairs of the last few searches. A sweep or a calibration calls ``pairs_within_gap``
+# on one packing again and again (rows of other binders share its rn), and jax-md's allocation
+# runs op by op: 16 ms on 2D 60 x 12, 64 of them in a 64-row sweep.
+_CANDIDATES: collections.OrderedDict = collections.OrderedDict()
+_CANDIDATES_KEPT = 16
+_candidates_lock = threading.Lock()
+
+
 def pairs_within_gap(positions, radii, box, max_gap: float):
     """All pairs whose surface gap is below ``max_gap``, found with a jax-md neighbour list.
 
-    Free space (no periodic images): a test sample has real ends and surfaces.
+    Free space (no periodic images): a test sample has real ends and surfaces. The pairs within
+    the search's cutoff are kept for the last ``_CANDIDATES_KEPT`` distinct (positions, radii,
+    box, cutoff), keyed by a digest of their values, so a search repeated on the same packing
+    only filters them.
 
-    Returns ``(i, j, h)`` NumPy arrays, ``i < j``, with ``h`` the current surface gap.
+    Returns ``(i, j, h)`` NumPy arrays, ``i < j``, with ``h`` the current surface gap, sorted
+    by ``(i, j)``.
     """
-    positions = np.asarray(positions, dtype=float)
-    radii = np.asarray(radii, dtype=float)
-    n = positions.shape[0]
-    if n < 2:
+    positions = np.ascontiguousarray(positions, dtype=float)
+    radii = np.ascontiguousarray(radii, dtype=float)
+    if positions.shape[0] < 2:
         empty = np.zeros(0, dtype=int)
         return empty, empty, np.zeros(0)
     # Rounded up to a 2^(1/16) grid (at most 4.4 % further; the filter below is exact): nearby
-    # gaps, such as the rn of a fit, then share one compiled neighbour list.
+    # gaps, such as the rn of a fit, then share one compiled neighbour list and one search.
     cutoff = 2.0 ** (math.ceil(16.0 * math.log2(2.0 * float(radii.max()) + float(max_gap))) / 16.0)
+    digest = hashlib.blake2b(digest_size=16)
+    for a in (positions, radii, np.asarray(box, dtype=float), np.asarray(cutoff)):
+        digest.update(np.ascontiguousarray(a).view(np.uint8))
+    key = (positions.shape, digest.digest())
+    with _candidates_lock:
+        found = _CANDIDATES.get(key)
+        if found is not None:
+            _CANDIDATES.move_to_end(key)
+    if found is None:
+        found = _search(positions, radii, box, cutoff)
+        with _candidates_lock:
+            _CANDIDATES[key] = found
+            while len(_CANDIDATES) > _CANDIDATES_KEPT:
+                _CANDIDATES.popitem(last=False)
+    lo, hi, h = found
+    sel = h < max_gap  # (fancy indexing copies: the kept arrays are never handed out)
+    return lo[sel], hi[sel], h[sel]
+
+
+def _search(positions, radii, box, cutoff):
+    """``(i, j, h)`` of every pair with centres closer than ``cutoff`` (jax-md cell list), sorted."""
+    n = positions.shape[0]
     # The cell list needs a box that covers every centre: shift the (possibly deformed) sample
     # to the origin and pad it, so nothing wraps around. Rounding the box up to whole cells lets
     # calls on similar samples share one compiled neighbour list.
@@ -102,9 +138,8 @@ def pairs_within_gap(positions, radii, box, max_gap: float):
     i, j = i[keep], j[keep]
     lo, hi = np.minimum(i, j), np.maximum(i, j)
     h = np.linalg.norm(positions[hi] - positions[lo], axis=1) - radii[lo] - radii[hi]
-    sel = h < max_gap
-    order = np.lexsort((hi[sel], lo[sel]))
-    return lo[sel][order], hi[sel][order], h[sel][order]
+    order = np.lexsort((hi, lo))
+    return lo[order], hi[order], h[order]
 
 
 def find_bonds(positions, radii, box, rn: float) -> BondTable:

@@ -232,7 +232,7 @@ def _run_batch(jobs, options, progress, t_start, vectorize):
 
     bar = tqdm(total=len(jobs), desc=f"sweep {jobs[0].label}", unit="run", disable=not progress, leave=False)
     if vectorize:
-        lanes = jax.tree.map(lambda *a: jnp.stack(a), *[p[0] for p in prepared])
+        lanes = jax.tree.map(lambda *a: jnp.asarray(np.stack(a)), *[p[0] for p in prepared])
 
         def update(state):
             running = np.asarray(jax.vmap(quasistatic._running, in_axes=(0, 0, None))(state, lanes, options))
@@ -241,6 +241,9 @@ def _run_batch(jobs, options, progress, t_start, vectorize):
             bar.refresh()
 
         batch = quasistatic.load(lanes, options, failure_drop, axis, progress=update)
+        # One copy to the host, then NumPy slices: slicing the device arrays row by row took
+        # 0.5 s of a 64-row sweep (26 leaves, a dispatch each).
+        batch = jax.device_get(batch)
         states = [jax.tree.map(lambda a: a[k], batch) for k in range(len(jobs))]
     else:
         states = []

@@ -61,6 +61,33 @@ def test_find_bonds_matches_brute_force():
     np.testing.assert_allclose(table.h0, d[table.i, table.j])
 
 
+def test_a_repeated_search_reuses_its_candidates_but_never_a_stale_or_shared_answer():
+    rng = np.random.default_rng(3)
+    box = np.array([20.0, 8.0, 8.0])
+    x = rng.uniform(0, 1, (150, 3)) * box
+    r = np.full(150, 0.7)
+
+    def brute(x, gap):
+        d = np.linalg.norm(x[:, None] - x[None], axis=-1) - 1.4
+        i, j = np.nonzero(np.triu(d < gap, 1))
+        return i, j, d[i, j]
+
+    bonds._CANDIDATES.clear()
+    first = bonds.pairs_within_gap(x, r, box, 0.7)
+    kept = len(bonds._CANDIDATES)
+    first[0][:] = 0  # a caller may write to what it got
+    again = bonds.pairs_within_gap(x, r, box, 0.69)  # the same cutoff on the 2^(1/16) grid: a hit
+    assert len(bonds._CANDIDATES) == kept == 1
+    for got, want in zip(again, brute(x, 0.69)):
+        np.testing.assert_allclose(got, want)
+    # Move one particle onto another's surface: the answer must be searched anew.
+    moved = x.copy()
+    moved[0] = x[1] + np.array([1.45, 0.0, 0.0])
+    for got, want in zip(bonds.pairs_within_gap(moved, r, box, 0.69), brute(moved, 0.69)):
+        np.testing.assert_allclose(got, want)
+    assert len(bonds._CANDIDATES) == 2
+
+
 def test_pair_stretch_is_d_minus_d0_and_keeps_float32_precision():
     rng = np.random.default_rng(2)
     x0 = rng.uniform(0, 100, (40, 3))
