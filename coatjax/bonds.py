@@ -72,11 +72,13 @@ def _neighbor_fn(cell_box: tuple, cutoff: float):
                                    capacity_multiplier=1.5)
 
 
-# Candidate pairs of the last few searches. A sweep or a calibration calls ``pairs_within_gap``
-# on one packing again and again (rows of other binders share its rn), and jax-md's allocation
-# runs op by op: 16 ms on 2D 60 x 12, 64 of them in a 64-row sweep.
+# Candidate pairs of the last searches, at most this many bytes in all (the least recently used
+# go first; a larger search is not kept). A sweep or a calibration calls ``pairs_within_gap`` on
+# one packing again and again (rows of other binders share its rn), and jax-md's allocation runs
+# op by op: 16 ms on 2D 60 x 12 (199 particles), 64 of them in a 64-row sweep. 32 MB holds about
+# 1.4 million pairs (24 bytes each): those of ~300 000 particles, however they are split.
+_CANDIDATE_BYTES = 32 * 2**20
 _CANDIDATES: collections.OrderedDict = collections.OrderedDict()
-_CANDIDATES_KEPT = 16
 _candidates_lock = threading.Lock()
 
 
@@ -84,9 +86,8 @@ def pairs_within_gap(positions, radii, box, max_gap: float):
     """All pairs whose surface gap is below ``max_gap``, found with a jax-md neighbour list.
 
     Free space (no periodic images): a test sample has real ends and surfaces. The pairs within
-    the search's cutoff are kept for the last ``_CANDIDATES_KEPT`` distinct (positions, radii,
-    box, cutoff), keyed by a digest of their values, so a search repeated on the same packing
-    only filters them.
+    the search's cutoff are kept (``_CANDIDATE_BYTES`` in all), keyed by a digest of the
+    positions, radii, box and cutoff, so a search repeated on the same packing only filters them.
 
     Returns ``(i, j, h)`` NumPy arrays, ``i < j``, with ``h`` the current surface gap, sorted
     by ``(i, j)``.
@@ -109,9 +110,11 @@ def pairs_within_gap(positions, radii, box, max_gap: float):
             _CANDIDATES.move_to_end(key)
     if found is None:
         found = _search(positions, radii, box, cutoff)
+        size = sum(a.nbytes for a in found)
         with _candidates_lock:
-            _CANDIDATES[key] = found
-            while len(_CANDIDATES) > _CANDIDATES_KEPT:
+            if size <= _CANDIDATE_BYTES:
+                _CANDIDATES[key] = found
+            while sum(a.nbytes for v in _CANDIDATES.values() for a in v) > _CANDIDATE_BYTES:
                 _CANDIDATES.popitem(last=False)
     lo, hi, h = found
     sel = h < max_gap  # (fancy indexing copies: the kept arrays are never handed out)

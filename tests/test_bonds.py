@@ -86,6 +86,20 @@ def test_a_repeated_search_reuses_its_candidates_but_never_a_stale_or_shared_ans
     for got, want in zip(bonds.pairs_within_gap(moved, r, box, 0.69), brute(moved, 0.69)):
         np.testing.assert_allclose(got, want)
     assert len(bonds._CANDIDATES) == 2
+    # Past the byte budget the least recently used search goes, and one larger than it is not kept.
+    bonds.pairs_within_gap(x, r, box, 0.7)  # a hit: x's search is now the most recent
+    stale, recent = list(bonds._CANDIDATES)
+    budget = bonds._CANDIDATE_BYTES
+    try:
+        bonds._CANDIDATE_BYTES = sum(a.nbytes for v in bonds._CANDIDATES.values() for a in v)
+        bonds.pairs_within_gap(x, r, box, 0.2)  # another cutoff, fewer candidates than either
+        assert stale not in bonds._CANDIDATES and recent in bonds._CANDIDATES and len(bonds._CANDIDATES) == 2
+        kept = list(bonds._CANDIDATES)
+        bonds._CANDIDATE_BYTES = sum(a.nbytes for v in bonds._CANDIDATES.values() for a in v)
+        bonds.pairs_within_gap(moved, r, box, 3.0)  # ten times the candidates: not kept, nothing evicted
+        assert list(bonds._CANDIDATES) == kept
+    finally:
+        bonds._CANDIDATE_BYTES = budget
 
 
 def test_pair_stretch_is_d_minus_d0_and_keeps_float32_precision():
