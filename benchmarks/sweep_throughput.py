@@ -10,10 +10,11 @@ It also times what batching could gain at best (``lockstep``): 64 copies of one 
 middle binder of Table 1 at rn = 1), whose lanes stay in perfect step at every level of the
 loading loop, vmapped against the loop of the same 64 runs.
 
-Two figures say where a vmapped batch's time can go at best: ``loading_s``, the seconds spent
-in the loading loops (``quasistatic.load``; the rest is set-up and results, which batching
-does not touch), and ``newton_steps`` per row (mean and largest): a batched loop runs at least
-as many steps as its longest row, so ``mean / max`` is the busiest its lanes can be kept.
+Two figures say where a vmapped batch's time can go at best: ``loading_s``, the seconds each
+timed call spent in the loading loops (``quasistatic.load``), with ``outside_loading_median_s``
+the median of the rest (set-up and results, which batching does not touch), and
+``newton_steps`` per row (mean and largest): a batched loop runs at least as many steps as its
+longest row, so ``mean / max`` is the busiest its lanes can be kept.
 """
 import argparse
 import contextlib
@@ -60,12 +61,22 @@ def loop_and_batches(packing, A, B, stf, rn, repeat, names=("loop", "sweep", "sw
         return lambda: cj.sweep("tension", packing, A=A, B=B, stf=stf, rn=rn, progress=False, vectorize=vectorize)
 
     runs = {"loop": loop, "sweep": batch(False), "sweep_vmapped": batch(True)}
+    def clocked(fn, spent):
+        def call():
+            with loading_clock() as seconds:
+                out = fn()
+            spent.append(seconds[0])
+            return out
+
+        return call
+
     timings, worst = {}, {}
     for name in names:
-        out, timings[name] = timed(runs[name], repeat)
-        with loading_clock() as spent:  # one more call, for the share of the loading loops
-            runs[name]()
-        timings[name]["loading_s"] = spent[0]
+        spent = []
+        out, timings[name] = timed(clocked(runs[name], spent), repeat)
+        # Of each timed call (not the first): seconds in the loading loops, and outside them.
+        timings[name]["loading_s"] = spent[1:]
+        timings[name]["outside_loading_median_s"] = float(np.median(np.subtract(timings[name]["times_s"], spent[1:])))
         if name == "loop":
             reference = out
             steps = np.array([r.info["solver_stats"]["newton_steps"] for r in out])
