@@ -11,12 +11,13 @@ separate batches.
 ``vectorize=True`` runs a batch vmapped; with ``linear_solver="auto"`` on the CPU its linear
 solver is then the direct one (``quasistatic.resolved``), whose host callback solves each lane
 for as long as that lane needs. Measured on this project's 2-core CPU
-(``benchmarks/sweep_throughput.py``, 64 tension runs of a 2D 60 x 12 packing, stop 19, two runs)
-the vmapped batch is still slower per run than the rows one after another (0.64x and 0.82x), and
+(``benchmarks/sweep_throughput.py``, 64 tension runs of a 2D 60 x 12 packing, stop 20, two runs)
+the vmapped batch is still slower per run than the rows one after another (0.77x and 0.83x), and
 it cannot reach 4x here: 64 copies of one row, in step at every level of the loading loop, batch
-at 1.4x to 1.8x. What a row costs is its arithmetic, which batching on this CPU
-barely makes cheaper; with different rows every level of the loop (cut-back steps, cascades,
-Newton steps) also runs as long as its slowest row. So ``vectorize=False`` (the default) runs the
+at 1.8x. What a row costs is its arithmetic, which batching on this CPU barely makes cheaper (a
+batched Newton step of 64 lanes: 8.4 ms in XLA); with different rows every level of the loop
+(cut-back steps, cascades, Newton steps) also runs as long as its slowest row (91 Newton steps
+on average, 291 at most). So ``vectorize=False`` (the default) runs the
 rows one after another through the same compiled program (one compilation for the whole sweep,
 thanks to the shared capacity), and its rows equal ``cj.tension``/``cj.bending``'s exactly.
 Vmapped rows agree with them to the solver's tolerance (the direct solver against the iterative

@@ -146,8 +146,8 @@ def resolved(options: QuasiStatic, scene, batched=False) -> QuasiStatic:
     Why direct for batches whatever their size: its host callback solves every lane of a batch
     in one call, each lane's CG running as long as that lane needs (``direct.newton_direction``),
     while the iterative solver's CG, vmapped, runs every lane as long as the slowest one. On 64
-    tension runs of 2D 60 x 12 (``benchmarks/sweep_throughput.py``, stop 19) that is 7.4 and 9.7 s
-    against stop 18's 75.5 s.
+    tension runs of 2D 60 x 12 (``benchmarks/sweep_throughput.py``) that is 7.4 and 9.7 s in
+    stop 19 (6.6 and 7.1 s in stop 20) against stop 18's 75.5 s.
     On an accelerator the callback would copy each Newton step to the host and back, so batches
     there stay iterative.
     """
