@@ -61,6 +61,7 @@ def loop_and_batches(packing, A, B, stf, rn, repeat, names=("loop", "sweep", "sw
         return lambda: cj.sweep("tension", packing, A=A, B=B, stf=stf, rn=rn, progress=False, vectorize=vectorize)
 
     runs = {"loop": loop, "sweep": batch(False), "sweep_vmapped": batch(True)}
+
     def clocked(fn, spent):
         def call():
             with loading_clock() as seconds:

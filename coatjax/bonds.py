@@ -75,7 +75,8 @@ def _neighbor_fn(cell_box: tuple, cutoff: float):
 # Candidate pairs of the last searches, at most this many bytes in all (the least recently used
 # go first; a larger search is not kept). A sweep or a calibration calls ``pairs_within_gap`` on
 # one packing again and again (rows of other binders share its rn), and jax-md's allocation runs
-# op by op: 16 ms on 2D 60 x 12 (199 particles), 64 of them in a 64-row sweep. 32 MB holds about
+# op by op: 9.7 ms on 2D 60 x 12 (199 particles; a repeat filters in 0.019 ms), 88 of them in a
+# 64-row sweep over 8 rn (medians of 20, stop 20). 32 MB holds about
 # 1.4 million pairs (24 bytes each): those of ~300 000 particles, however they are split.
 _CANDIDATE_BYTES = 32 * 2**20
 _CANDIDATES: collections.OrderedDict = collections.OrderedDict()

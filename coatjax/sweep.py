@@ -242,8 +242,8 @@ def _run_batch(jobs, options, progress, t_start, vectorize):
             bar.refresh()
 
         batch = quasistatic.load(lanes, options, failure_drop, axis, progress=update)
-        # One copy to the host, then NumPy slices: slicing the device arrays row by row took
-        # 0.5 s of a 64-row sweep (26 leaves, a dispatch each).
+        # One copy to the host, then NumPy slices: 1.0 ms for 64 rows, against 255 ms for
+        # slicing the device arrays row by row (a dispatch per leaf and row).
         batch = jax.device_get(batch)
         states = [jax.tree.map(lambda a: a[k], batch) for k in range(len(jobs))]
     else:
