@@ -76,8 +76,9 @@ def _neighbor_fn(cell_box: tuple, cutoff: float):
 # go first; a larger search is not kept). A sweep or a calibration calls ``pairs_within_gap`` on
 # one packing again and again (rows of other binders share its rn), and jax-md's allocation runs
 # op by op: 9.7 ms on 2D 60 x 12 (199 particles; a repeat filters in 0.019 ms), 88 of them in a
-# 64-row sweep over 8 rn (medians of 20, stop 20). 32 MB holds about
-# 1.4 million pairs (24 bytes each): those of ~300 000 particles, however they are split.
+# 64-row sweep over 8 rn (medians of 20, stop 20). A pair takes 16 bytes, a particle's pairs
+# at rn = 1 about 42 (2D) and 89 bytes (3D), so 32 MB holds the searches of some 370 000
+# particles in 3D.
 _CANDIDATE_BYTES = 32 * 2**20
 _CANDIDATES: collections.OrderedDict = collections.OrderedDict()
 _candidates_lock = threading.Lock()
