@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 import coatjax as cj
-from coatjax.loading import CONTACT_FACTOR
+from coatjax.model import CONTACT_FACTOR
 
 
 def main(argv=None):

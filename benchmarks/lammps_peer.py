@@ -2,7 +2,7 @@
 
 LAMMPS as packaged by Debian (``apt install lammps python3-lammps``: LAMMPS 7 Jan 2022) has no
 BPM package and no per-bond rest length, and ``fix bond/break`` takes one bond type per
-instance. So, as issue 4 suggests:
+instance. So:
 
 - Bonds are grouped by their initial gap ``h0`` into ``--types`` bond types (bins of equal
   count in ``log h0``), each a ``bond_style table`` of eq. (1) with the bridge in compression

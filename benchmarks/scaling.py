@@ -7,7 +7,7 @@ by up to 0.01 per coordinate (fixed seed), in a cube of ``round(N^(1/3))`` parti
 (the edge gap is 2.05 sqrt 2 - 2 = 0.90), so about 9 bonds per particle (fewer at the surfaces).
 The scene is built by ``scene.build_scene`` as a tension test (``tension_setup``, grip 5,
 ``rn = rb = 1``, ``Structure(dim=3, contact=False)``, Zhu 58 % binder); its bond search is
-jax-md's neighbour list (``bonds.pairs_within_gap``), or with ``--search kdtree`` (also the
+jax-md's neighbour list (``neighbours.pairs_within_gap``), or with ``--search kdtree`` (also the
 automatic retry when a size fails) a ``scipy.spatial.cKDTree`` stand-in with the same result.
 
 Each size runs in its own subprocess, so that its peak resident memory (``ru_maxrss``) is its
@@ -86,7 +86,7 @@ def lattice(n_target):
 
 
 def kdtree_pairs_within_gap(positions, radii, box, max_gap):
-    """Drop-in for ``bonds.pairs_within_gap`` (same sorted ``(i, j, h)``) with a scipy k-d tree."""
+    """Drop-in for ``neighbours.pairs_within_gap`` (same sorted ``(i, j, h)``) with a scipy k-d tree."""
     from scipy.spatial import cKDTree
 
     positions, radii = np.asarray(positions, float), np.asarray(radii, float)
@@ -148,7 +148,7 @@ def child(n_target, search, repeat_base, equilibrium_upto):
     import jax.numpy as jnp
 
     import coatjax as cj
-    from coatjax import bonds as bonds_lib
+    from coatjax import neighbours
     from coatjax import scene as scene_lib
     from coatjax.solvers import newton, quasistatic
     from coatjax.tension import tension_setup
@@ -160,7 +160,7 @@ def child(n_target, search, repeat_base, equilibrium_upto):
     packing = cj.Packing(x, r, box)
     out["lattice_s"] = time.perf_counter() - t0
 
-    search_fn = kdtree_pairs_within_gap if search == "kdtree" else bonds_lib.pairs_within_gap
+    search_fn = kdtree_pairs_within_gap if search == "kdtree" else neighbours.pairs_within_gap
     spent = {}
 
     def timed_search(*args, **kwargs):
@@ -169,7 +169,7 @@ def child(n_target, search, repeat_base, equilibrium_upto):
         spent["search_s"] = time.perf_counter() - t
         return res
 
-    bonds_lib.pairs_within_gap = timed_search  # this process only: build_scene looks it up at call time
+    neighbours.pairs_within_gap = timed_search  # this process only: build_scene looks it up at call time
     binder = cj.binder_from_table("zhu", 58)
     t0 = time.perf_counter()
     setup = tension_setup(x, r, box, GRIP)

@@ -10,6 +10,7 @@ jax.config.update("jax_enable_x64", True)
 
 from coatjax.binder import Binder, binder_from_table, binder_table, parse_binder  # noqa: E402
 from coatjax.bending import bending  # noqa: E402
+from coatjax.model import BondModel, LoadControl  # noqa: E402
 from coatjax.result import TestResult  # noqa: E402
 from coatjax.solvers.quasistatic import QuasiStatic  # noqa: E402
 from coatjax.tension import tension  # noqa: E402
@@ -18,6 +19,6 @@ from coatjax.packing import Packing, pack, packing_report, with_pvc  # noqa: E40
 from coatjax.solvers.dynamics import Dynamics  # noqa: E402
 from coatjax.sweep import Table, sweep  # noqa: E402
 
-__all__ = ["Binder", "binder_from_table", "binder_table", "parse_binder", "tension", "bending", "TestResult",
+__all__ = ["Binder", "binder_from_table", "binder_table", "parse_binder", "tension", "bending", "BondModel", "LoadControl", "TestResult",
            "QuasiStatic", "Dynamics", "Packing", "pack", "packing_report", "with_pvc",
            "sweep", "Table"]

@@ -48,3 +48,10 @@ def choice(name: str, value, allowed):
     if value not in allowed:
         raise ValueError(f"{name} must be one of {sorted(allowed)!r}, got {value!r}")
     return value
+
+
+def boolean(name: str, value):
+    """Check that ``value`` is a bool (NumPy's too): a string such as ``"no"`` is not."""
+    if not isinstance(value, (bool, np.bool_)):
+        raise ValueError(f"{name} must be True or False, got {value!r}")
+    return value

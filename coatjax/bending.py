@@ -15,6 +15,10 @@ import numpy as np
 
 from coatjax import _validate
 from coatjax.loading import Setup, run_test
+from coatjax.model import configure
+
+# Widths of each end support and of the pull-up zone (packing length units).
+SUPPORT, ZONE = 5.0, 20.0
 
 
 def bending_setup(x, radii, box, support: float, zone: float) -> Setup:
@@ -43,21 +47,18 @@ def bending_setup(x, radii, box, support: float, zone: float) -> Setup:
                                pulled_particles=int(pull.sum()), supported_particles=int(ends.sum())))
 
 
-def bending(packing, binder, rn=1.0, rb=1.0, *, support=5.0, zone=20.0, C=None, contact=True,
-            compression="bridge", strain="gap", solver="quasistatic", solver_options=None, max_strain=None,
-            failure_drop=0.5, progress=False, smooth=None):
+def bending(packing, binder, rn=None, rb=None, *, support=SUPPORT, zone=ZONE, model=None, control=None,
+            progress=False, **options):
     """Three-point bending test of a coating layer to failure.
 
     Arguments as for ``tension``, except: ``support`` is the width of each end zone and ``zone``
-    the width of the pull-up zone (20 radii, as in the paper), both in the packing's length unit;
+    the width of the pull-up zone (20 radii, as in the paper), both in the packing's length unit.
     ``contact`` is on by default since the side opposite the tensile face is compressed.
 
     Returns:
       ``TestResult``: flexural ``strain`` (eq. 3) and ``stress`` (eq. 2, MPa), ``modulus`` (the exact
       initial slope, ``L^3 (dP/dD) / (4 b d^3)``), ``max_stress``, ``strain_at_failure``.
     """
-    return run_test("bending", lambda x, r, box: bending_setup(x, r, box, support, zone), packing, binder,
-                    rn=rn, rb=rb, C=C, contact=contact, compression=compression, strain=strain, solver=solver,
-                    solver_options=solver_options, max_strain=max_strain, progress=progress,
-                    failure_drop=failure_drop, extra_options=dict(support=float(support), zone=float(zone)),
-                    smooth=smooth)
+    model, control = configure(model, control, rn=rn, rb=rb, **options)
+    return run_test("bending", lambda x, r, box: bending_setup(x, r, box, support, zone), packing, binder, model,
+                    control, extra_options=dict(support=float(support), zone=float(zone)), progress=progress)

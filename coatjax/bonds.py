@@ -6,45 +6,13 @@ packing's unit, stresses (``A``) in MPa, so forces are in MPa * length^2.
 """
 from __future__ import annotations
 
-import collections
 import dataclasses
-import functools
-import hashlib
-import importlib.util
-import math
-import sys
-import threading
-import types
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-
-def _import_jax_md():
-    """jax-md's ``partition`` and ``space``, without the rest of the package.
-
-    ``import jax_md`` imports every submodule, and some of them (``rigid_body``, ``energy``,
-    ``nn``) compile about 130 small XLA programs at import. That took 7.0 s of each process's
-    start on this project's machine, against 0.07 s for the two modules used here. Unless
-    ``jax_md`` is imported already, they are loaded under a bare stand-in for the package,
-    which is then dropped. A later ``import jax_md`` runs the real package, which takes up the
-    loaded submodules.
-    """
-    if "jax_md" not in sys.modules:
-        stand_in = types.ModuleType("jax_md")
-        stand_in.__path__ = list(importlib.util.find_spec("jax_md").submodule_search_locations)
-        sys.modules["jax_md"] = stand_in
-        try:
-            importlib.import_module("jax_md.partition")
-        finally:
-            del sys.modules["jax_md"]
-    return sys.modules["jax_md.partition"], sys.modules["jax_md.space"]
-
-
-partition, space = _import_jax_md()
-
-STRAIN_DEFINITIONS = ("gap", "literal")
+from coatjax import neighbours
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,91 +33,9 @@ class BondTable:
         return int(self.i.shape[0])
 
 
-@functools.lru_cache(maxsize=32)
-def _neighbor_fn(cell_box: tuple, cutoff: float):
-    displacement, _ = space.free()
-    return partition.neighbor_list(displacement, jnp.asarray(cell_box), cutoff, format=partition.OrderedSparse,
-                                   capacity_multiplier=1.5)
-
-
-# Candidate pairs of the last searches, at most this many bytes in all (the least recently used
-# go first; a larger search is not kept). A sweep or a calibration calls ``pairs_within_gap`` on
-# one packing again and again (rows of other binders share its rn), and jax-md's allocation runs
-# op by op: 9.7 ms on 2D 60 x 12 (199 particles; a repeat filters in 0.019 ms), 88 of them in a
-# 64-row sweep over 8 rn (medians of 20, stop 20). A pair takes 16 bytes, a particle's pairs
-# at rn = 1 about 42 (2D) and 89 bytes (3D), so 32 MB holds the searches of some 370 000
-# particles in 3D.
-_CANDIDATE_BYTES = 32 * 2**20
-_CANDIDATES: collections.OrderedDict = collections.OrderedDict()
-_candidates_lock = threading.Lock()
-
-
-def pairs_within_gap(positions, radii, box, max_gap: float):
-    """All pairs whose surface gap is below ``max_gap``, found with a jax-md neighbour list.
-
-    Free space (no periodic images): a test sample has real ends and surfaces. The pairs within
-    the search's cutoff are kept (``_CANDIDATE_BYTES`` in all), keyed by a digest of the
-    positions, radii, box and cutoff, so a search repeated on the same packing only filters them.
-
-    Returns ``(i, j, h)`` NumPy arrays, ``i < j``, with ``h`` the current surface gap, sorted
-    by ``(i, j)``.
-    """
-    positions = np.ascontiguousarray(positions, dtype=float)
-    radii = np.ascontiguousarray(radii, dtype=float)
-    if positions.shape[0] < 2:
-        empty = np.zeros(0, dtype=int)
-        return empty, empty, np.zeros(0)
-    # Rounded up to a 2^(1/16) grid (at most 4.4 % further; the filter below is exact): nearby
-    # gaps, such as the rn of a fit, then share one compiled neighbour list and one search.
-    cutoff = 2.0 ** (math.ceil(16.0 * math.log2(2.0 * float(radii.max()) + float(max_gap))) / 16.0)
-    digest = hashlib.blake2b(digest_size=16)
-    for a in (positions, radii, np.asarray(box, dtype=float), np.asarray(cutoff)):
-        digest.update(np.ascontiguousarray(a).view(np.uint8))
-    key = (positions.shape, digest.digest())
-    with _candidates_lock:
-        found = _CANDIDATES.get(key)
-        if found is not None:
-            _CANDIDATES.move_to_end(key)
-    if found is None:
-        found = _search(positions, radii, box, cutoff)
-        size = sum(a.nbytes for a in found)
-        with _candidates_lock:
-            if size <= _CANDIDATE_BYTES:
-                _CANDIDATES[key] = found
-            while sum(a.nbytes for v in _CANDIDATES.values() for a in v) > _CANDIDATE_BYTES:
-                _CANDIDATES.popitem(last=False)
-    lo, hi, h = found
-    sel = h < max_gap  # (fancy indexing copies: the kept arrays are never handed out)
-    return lo[sel], hi[sel], h[sel]
-
-
-def _search(positions, radii, box, cutoff):
-    """``(i, j, h)`` of every pair with centres closer than ``cutoff`` (jax-md cell list), sorted."""
-    n = positions.shape[0]
-    # The cell list needs a box that covers every centre: shift the (possibly deformed) sample
-    # to the origin and pad it, so nothing wraps around. Rounding the box up to whole cells lets
-    # calls on similar samples share one compiled neighbour list.
-    origin = np.minimum(positions.min(axis=0), 0.0)
-    cover = np.maximum(np.asarray(box, dtype=float), positions.max(axis=0)) - origin + cutoff
-    cell_box = tuple(float(c) for c in np.ceil(cover / cutoff) * cutoff)
-    shifted = jnp.asarray(positions - origin)
-    neighbor_fn = _neighbor_fn(cell_box, round(cutoff, 12))
-    nbrs = neighbor_fn.allocate(shifted)
-    # Capacity is fixed at allocation; overflow can only be detected on the host.
-    if bool(nbrs.did_buffer_overflow):
-        nbrs = neighbor_fn.allocate(shifted, extra_capacity=int(nbrs.idx.shape[1]))
-    i, j = (np.asarray(a) for a in nbrs.idx)
-    keep = i < n
-    i, j = i[keep], j[keep]
-    lo, hi = np.minimum(i, j), np.maximum(i, j)
-    h = np.linalg.norm(positions[hi] - positions[lo], axis=1) - radii[lo] - radii[hi]
-    order = np.lexsort((hi, lo))
-    return lo[order], hi[order], h[order]
-
-
 def find_bonds(positions, radii, box, rn: float) -> BondTable:
     """Bonds: pairs whose initial surface gap ``h0`` is below ``rn`` times the mean radius."""
-    i, j, h0 = pairs_within_gap(positions, radii, box, rn * float(np.mean(radii)))
+    i, j, h0 = neighbours.pairs_within_gap(positions, radii, box, rn * float(np.mean(radii)))
     return BondTable(i=i, j=j, h0=h0)
 
 
@@ -242,4 +128,6 @@ def bond_strain(s, h0, d0, strain: str = "gap"):
     on the centre-to-centre distance, the strain of a spring between centres (much softer: the
     same separation change is divided by ``d0 ~ 2`` radii instead of ``h0 ~ 0.01 - 1``).
     """
+    if strain not in ("gap", "center"):
+        raise ValueError(f"strain must be 'gap' or 'center', got {strain!r}")
     return s / (h0 if strain == "gap" else d0)

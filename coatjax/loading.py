@@ -13,20 +13,14 @@ import warnings
 import numpy as np
 
 from coatjax import _validate
-from coatjax import bonds as bonds_lib
 from coatjax import gradients
-from coatjax import smooth as smooth_lib
+from coatjax import neighbours
 from coatjax import scene as scene_lib
 from coatjax import summary
 from coatjax.binder import Binder
+from coatjax.model import CONTACT_FACTOR, BondModel, LoadControl
 from coatjax.result import TestResult
 from coatjax.solvers import quasistatic, sensitivity
-
-SOLVERS = ("quasistatic", "dynamics")
-# Default overlap stiffness C as a multiple of a bridge's tensile stiffness A B pi Rb^2.
-# (See the convergence study in README: results change by < 1 % beyond this.)
-CONTACT_FACTOR = 1e3
-
 
 @dataclasses.dataclass(frozen=True)
 class Setup:
@@ -69,38 +63,27 @@ def check_packing(packing):
     return x, r, box
 
 
-def run_test(name, make_setup, packing, binder, *, rn, rb, C, contact, compression, strain, solver,
-             solver_options, max_strain, progress, failure_drop, extra_options, smooth=None,
-             derivatives=False) -> TestResult:
+def run_test(name, make_setup, packing, binder, model: BondModel, control: LoadControl, *, extra_options,
+             progress=False, derivatives=False) -> TestResult:
     """Check the inputs, build the scene, load it to failure and summarise.
 
-    ``smooth``: None for the hard model, else the surrogates' relative width (``coatjax.smooth``).
-    Traced binder fields, ``rn`` or ``rb`` (inside ``jax.grad``/``jit``) need ``smooth`` and give a
-    result whose summary figures are differentiable JAX scalars (``coatjax.gradients``).
-    ``derivatives``: with ``smooth``, also put the Jacobian of the summary figures in
-    ``info["jacobian"]``.
+    ``model.smooth``: None for the hard model, else the surrogates' relative width
+    (``coatjax.smooth``). Traced binder fields, ``model.rn`` or ``model.rb`` (inside
+    ``jax.grad``/``jit``) need ``smooth`` and give a result whose summary figures are
+    differentiable JAX scalars (``coatjax.gradients``). ``derivatives``: with ``smooth``, also
+    put the Jacobian of the summary figures in ``info["jacobian"]``.
     """
     t_start = time.perf_counter()
-    kwargs = dict(rn=rn, rb=rb, C=C, contact=contact, compression=compression, strain=strain, solver=solver,
-                  solver_options=solver_options, max_strain=max_strain, failure_drop=failure_drop,
-                  extra_options=extra_options, smooth=smooth)
-    if smooth is not None and gradients.is_traced(binder.A, binder.B, binder.stf, rn, rb):
-        check_width_and_law(smooth, compression, solver)
-        rerun = lambda b, rn_, rb_, derivatives_: run_test(name, make_setup, packing, b, **dict(
-            kwargs, rn=rn_, rb=rb_, progress=progress, derivatives=derivatives_))
-        return gradients.traced_result(name, rerun, binder, rn, rb)
-    job = prepare(name, make_setup, packing, binder, derivatives=derivatives, **kwargs)
+    if model.smooth is not None and gradients.is_traced(binder.A, binder.B, binder.stf, model.rn, model.rb):
+        def rerun(b, rn, rb, derivatives):
+            concrete = dataclasses.replace(model, rn=rn, rb=rb)
+            return run_test(name, make_setup, packing, b, concrete, control, extra_options=extra_options,
+                            progress=progress, derivatives=derivatives)
+
+        return gradients.traced_result(name, rerun, binder, model.rn, model.rb)
+    job = prepare(name, make_setup, packing, binder, model, control, extra_options=extra_options,
+                  derivatives=derivatives)
     return job.finish(job.solve(progress), t_start)
-
-
-def check_width_and_law(smooth, compression, solver):
-    width = smooth_lib.check_width(smooth)
-    if width is not None:
-        if compression != "bridge":
-            raise ValueError("smooth requires compression='bridge' (the literal law has no smooth surrogate)")
-        if solver != "quasistatic":
-            raise ValueError("smooth requires solver='quasistatic'")
-    return width
 
 
 @dataclasses.dataclass(frozen=True)
@@ -131,16 +114,21 @@ class Job:
     def solve(self, progress=False):
         """The load path, from the solver the job names."""
         kw = dict(u_max=self.u_max, failure_drop=self.failure_drop, progress=progress, label=self.label)
-        if self.width is not None:
-            b = self.binder
-            theta = (float(b.A), float(b.B), float(b.stf), self.used["rn"], self.used["rb"])
-            return sensitivity.run(self.scene, theta, self.options, contact_factor=self.contact_factor,
-                                   derivatives=self.derivatives, **kw)
-        if self.solver == "quasistatic":
-            return quasistatic.run(self.scene, self.options, **kw)
-        from coatjax.solvers import dynamics
+        if self.solver == "dynamics":
+            from coatjax.solvers import dynamics
 
-        return dynamics.run(self.scene, self.options, **kw)
+            return dynamics.run(self.scene, self.options, **kw)
+        return quasistatic.run(self.scene, self.options, failure=self.failure, **kw)
+
+    @property
+    def failure(self):
+        """The quasi-static driver's failure strategy: the hard model's breakage, or the smooth
+        model's softening at this job's parameters."""
+        if self.width is None:
+            return quasistatic.Breakage()
+        b = self.binder
+        theta = (float(b.A), float(b.B), float(b.stf), self.used["rn"], self.used["rb"])
+        return sensitivity.Softening(theta, contact_factor=self.contact_factor, derivatives=self.derivatives)
 
     def finish(self, path, t_start) -> TestResult:
         """The ``TestResult`` of a load path: curve, summary figures, diagnostics."""
@@ -163,11 +151,10 @@ class Job:
                                                       for row in (dmodulus, *dfigures))))
         balance = _balance_error(path)
         _check_overlaps(scene, path, self.contact, fail_strain / setup.strain_per_u if failed else np.inf)
-        alive = path.alive if width is None else path.weights * np.asarray(
-            smooth_lib.survival(path.kappa, float(self.binder.stf), width))
+        alive = path.alive
         real = np.asarray(scene.bond_mask) > 0  # the bonds, not the padded slots (``scene.build_scene``)
         n_bonds = int(real.sum())
-        broken = int(path.broken[-1]) if width is None else int(np.sum((alive <= 0) & (path.weights > 0)))
+        broken = int(path.broken[-1])
         info = dict(particles=int(x.shape[0]), bonds=n_bonds, bonds_per_particle=2.0 * n_bonds / x.shape[0],
                     contact_pairs=int(np.sum(np.asarray(scene.contact_mask) > 0)), broken=broken,
                     force_balance_error=balance, C=self.used["C"], geometry=setup.geometry, solver_stats=path.stats)
@@ -183,64 +170,56 @@ class Job:
         )
 
 
-def prepare(name, make_setup, packing, binder, *, rn, rb, C, contact, compression, strain, solver,
-            solver_options, max_strain, failure_drop, extra_options, smooth=None, derivatives=False,
-            capacity=None) -> Job:
-    """Check every input (a ``ValueError`` naming the parameter and its range) and assemble the
-    test's scene. ``capacity``: bond array length (``scene.build_scene``)."""
-    width = check_width_and_law(smooth, compression, solver)
+def prepare(name, make_setup, packing, binder, model: BondModel, control: LoadControl, *, extra_options,
+            derivatives=False, capacity=None) -> Job:
+    """Check the packing and binder (a ``ValueError`` naming the parameter and its range) and
+    assemble the test's scene. ``capacity``: bond array length (``scene.build_scene``)."""
+    width = model.smooth
     x, radii, box = check_packing(packing)
     if not isinstance(binder, Binder):
         raise ValueError(f"binder must be a coatjax.Binder, got {type(binder).__name__}")
-    if gradients.is_traced(binder.A, binder.B, binder.stf, rn, rb):
+    if gradients.is_traced(binder.A, binder.B, binder.stf, model.rn, model.rb):
         raise ValueError("differentiating the hard model gives zero or undefined gradients: pass smooth= "
                          "(a relative width, e.g. 0.05) to tension/bending under jax.grad or jit")
-    _validate.positive("rn", rn, upper=10.0)
-    _validate.positive("rb", rb, upper=2.0)
-    _validate.choice("compression", compression, scene_lib.COMPRESSION_LAWS)
-    _validate.choice("strain", strain, bonds_lib.STRAIN_DEFINITIONS)
-    _validate.choice("solver", solver, SOLVERS)
-    _validate.positive("failure_drop", failure_drop, upper=0.99)
-    if max_strain is not None:
-        _validate.positive("max_strain", max_strain, upper=10.0)
+    rn, rb = float(model.rn), float(model.rb)
     r_mean = float(radii.mean())
-    area = np.pi * (float(rb) * r_mean) ** 2
-    contact_factor = CONTACT_FACTOR if C is None else None
-    if C is None:
-        C = CONTACT_FACTOR * float(binder.A) * float(binder.B) * area
+    area = np.pi * (rb * r_mean) ** 2
+    contact_factor = CONTACT_FACTOR if model.C is None else None
+    C = CONTACT_FACTOR * float(binder.A) * float(binder.B) * area if model.C is None else float(model.C)
     _validate.positive("C", C, upper=1e15)
 
     setup = make_setup(x, radii, box)
-    structure = scene_lib.Structure(dim=x.shape[1], contact=bool(contact), compression=compression, strain=strain,
-                                    smooth=width is not None)
-    scene = scene_lib.build_scene(packing, binder, rn=float(rn), rb=float(rb), C=C, prescribed=setup.prescribed,
+    structure = scene_lib.Structure(dim=x.shape[1], contact=bool(model.contact), compression=model.compression,
+                                    strain=model.strain, smooth=width is not None)
+    scene = scene_lib.build_scene(packing, binder, rn=rn, rb=rb, C=C, prescribed=setup.prescribed,
                                   drive=setup.drive, support=setup.support, structure=structure, width=width or 0.0,
                                   capacity=capacity)
     if not np.any(np.asarray(scene.bond_mask) > 0):
         raise ValueError(f"rn={rn} bonds no pair of this packing; rn must exceed the smallest gap "
                          f"({_smallest_gap(x, radii, box) / r_mean:.3g} mean radii)")
+    options = control.solver_options
     if width is not None:
-        options = solver_options or quasistatic.SMOOTH
-        if getattr(options, "dtype", "float64") != "float64":
+        options = options or quasistatic.SMOOTH
+        if options.dtype != "float64":
             raise ValueError("smooth requires solver_options.dtype='float64' (its derivatives need the "
                              "equilibria to far below float32's round-off)")
-    elif solver == "quasistatic":
-        options = solver_options or quasistatic.QuasiStatic()
+    elif control.solver == "quasistatic":
+        options = options or quasistatic.QuasiStatic()
     else:
         from coatjax.solvers import dynamics
 
-        options = solver_options or dynamics.Dynamics()
-    used = dict(rn=float(rn), rb=float(rb), C=float(C), contact=bool(contact), compression=compression,
-                strain=strain, solver=solver, solver_options=dataclasses.asdict(options),
-                max_strain=max_strain, failure_drop=failure_drop, smooth=width, **extra_options)
-    return Job(name=name, scene=scene, setup=setup, binder=binder, width=width, options=options, solver=solver,
-               u_max=None if max_strain is None else max_strain / setup.strain_per_u, failure_drop=failure_drop,
-               contact=bool(contact), contact_factor=contact_factor, derivatives=derivatives, used=used, x=x,
-               radii=radii)
+        options = options or dynamics.Dynamics()
+    used = dict(rn=rn, rb=rb, C=float(C), contact=bool(model.contact), compression=model.compression,
+                strain=model.strain, solver=control.solver, solver_options=dataclasses.asdict(options),
+                max_strain=control.max_strain, failure_drop=control.failure_drop, smooth=width, **extra_options)
+    u_max = None if control.max_strain is None else control.max_strain / setup.strain_per_u
+    return Job(name=name, scene=scene, setup=setup, binder=binder, width=width, options=options,
+               solver=control.solver, u_max=u_max, failure_drop=control.failure_drop, contact=bool(model.contact),
+               contact_factor=contact_factor, derivatives=derivatives, used=used, x=x, radii=radii)
 
 
 def _smallest_gap(x, radii, box):
-    _, _, h = bonds_lib.pairs_within_gap(x, radii, box, 4.0 * float(radii.max()))
+    _, _, h = neighbours.pairs_within_gap(x, radii, box, 4.0 * float(radii.max()))
     return float(h.min()) if h.size else float("inf")
 
 
@@ -267,7 +246,7 @@ def _check_overlaps(scene, path, contact, u_failed):
         if not finite.all():
             warnings.warn(f"{int((~finite).sum())} particles ended at diverged positions (loose fragments after "
                           "failure); the figures come from the curve before", RuntimeWarning, stacklevel=3)
-        i, j = _overlapping_pairs(x, np.asarray(scene.radii), finite)
+        i, j = neighbours.overlapping_pairs(x, np.asarray(scene.radii), finite)
         known = set(zip(np.asarray(scene.contact_i).tolist(), np.asarray(scene.contact_j).tolist()))
         if any(pair not in known for pair in zip(i.tolist(), j.tolist())):
             warnings.warn("surfaces overlap that were not contact candidates at set-up: particles moved "
@@ -277,19 +256,3 @@ def _check_overlaps(scene, path, contact, u_failed):
     if scene.structure.compression == "bridge" and first is not None and first <= u_failed:
         warnings.warn(f"bonded surfaces overlapped at u={first:.3g}, before the sample failed, in a scene "
                       "without contact repulsion: pass contact=True", RuntimeWarning, stacklevel=3)
-
-
-def _overlapping_pairs(x, radii, keep=None):
-    """``(i, j)``, ``i < j``, of the pairs whose surfaces overlap at ``x`` (NumPy), among the
-    particles where ``keep`` is true (default all).
-
-    A k-d tree on the host, not ``bonds.pairs_within_gap``: a jax-md cell list sized to the final,
-    deformed sample would compile anew for nearly every run (its shapes follow the positions).
-    """
-    from scipy.spatial import cKDTree  # a dependency of jax
-
-    index = np.arange(x.shape[0]) if keep is None else np.flatnonzero(keep)
-    pairs = cKDTree(x[index]).query_pairs(2.0 * float(radii.max()), output_type="ndarray")
-    i, j = index[pairs.min(axis=1)], index[pairs.max(axis=1)]
-    overlap = np.linalg.norm(x[j] - x[i], axis=1) < radii[i] + radii[j]
-    return i[overlap], j[overlap]

@@ -50,6 +50,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 from coatjax import _validate
+from coatjax import neighbours
 from coatjax.bonds import find_bonds
 
 __all__ = ["Packing", "pack", "with_pvc", "packing_report", "MIN_PVC", "DEFAULT_CPVC"]
@@ -400,50 +401,6 @@ def _image_shifts(box: np.ndarray, reach: float) -> np.ndarray:
     return np.array(list(itertools.product(*per_axis)), dtype=np.float64)
 
 
-def _periodic_pairs(positions: np.ndarray, box: np.ndarray, reach: float):
-    """All pairs ``i < j`` whose minimum-image distance is below ``reach`` (periodic box).
-
-    A NumPy cell list: cells of side >= reach, each pair of neighbouring cells visited once, the
-    candidates generated without padding (``np.repeat`` over cell occupancies). An axis with fewer
-    than 3 such cells is kept as one cell (all pairs along it are candidates), which keeps thin
-    boxes exact. jax-md's neighbour list does the same job, but on a CPU its rebuild costs
-    ~50 ms for 1500 particles and the first relaxation from random centres needs hundreds.
-
-    Returns (i, j) int arrays.
-    """
-    n, dim = positions.shape
-    cells = np.floor(box / reach).astype(np.int64)
-    cells = np.where(cells >= 3, cells, 1)
-    coord = np.minimum((positions / box * cells).astype(np.int64), cells - 1)
-    flat = np.ravel_multi_index(coord.T, cells)
-    ncell = int(np.prod(cells))
-    order = np.argsort(flat, kind="stable")
-    counts = np.bincount(flat, minlength=ncell)
-    starts = np.cumsum(counts) - counts
-    cell_coord = np.array(np.unravel_index(np.arange(ncell), cells)).T  # (ncell, dim)
-    axes = [(-1, 0, 1) if c >= 3 else (0,) for c in cells]
-    out_i, out_j = [], []
-    for offset in itertools.product(*axes):
-        nonzero = [o for o in offset if o != 0]
-        if nonzero and nonzero[0] < 0:
-            continue  # the opposite offset visits this pair of cells
-        other = np.ravel_multi_index(((cell_coord + offset) % cells).T, cells)[flat]  # per particle
-        cnt = counts[other]
-        a = np.repeat(np.arange(n), cnt)
-        k = np.arange(a.size) - np.repeat(np.cumsum(cnt) - cnt, cnt)
-        b = order[np.repeat(starts[other], cnt) + k]
-        if not nonzero:
-            keep = a < b
-            a, b = a[keep], b[keep]
-        d = positions[a] - positions[b]
-        d -= box * np.round(d / box)
-        close = _squared_norms(d) < reach**2
-        out_i.append(a[close])
-        out_j.append(b[close])
-    i, j = np.concatenate(out_i), np.concatenate(out_j)
-    return np.minimum(i, j), np.maximum(i, j)
-
-
 class _Relaxer:
     """FIRE relaxation and overlap statistics for ``n`` equal soft spheres in a periodic box.
 
@@ -481,7 +438,7 @@ class _Relaxer:
 
     def build(self, R):
         """List the pairs within reach of ``R``."""
-        self.i, self.j = _periodic_pairs(R, self.box, self.reach)
+        self.i, self.j = neighbours.periodic_pairs(R, self.box, self.reach)
         self.reference = R.copy()
 
     def separations(self, R):
@@ -496,7 +453,7 @@ class _Relaxer:
         """Net pair force on each particle at ``diameter`` (length, unit stiffness)."""
         F = np.zeros_like(R)
         for d in self.separations(R):
-            d2 = _squared_norms(d)
+            d2 = neighbours.squared_norms(d)
             touching = (d2 < diameter**2) & (d2 > 0.0)
             scale = np.where(touching, diameter / np.sqrt(np.where(touching, d2, 1.0)) - 1.0, 0.0)
             for c in range(R.shape[1]):
@@ -506,7 +463,7 @@ class _Relaxer:
 
     def stats(self, R, diameter):
         """(rms overlap per particle, mean overlap of overlapping pairs, max overlap, d_min)."""
-        d = np.stack([np.sqrt(_squared_norms(s)) for s in self.separations(R)], axis=-1)
+        d = np.stack([np.sqrt(neighbours.squared_norms(s)) for s in self.separations(R)], axis=-1)
         ov = np.maximum(diameter - d, 0.0)
         mean = np.sum(ov) / max(int(np.sum(ov > 0)), 1)
         return (math.sqrt(np.sum(ov**2) / self.n), float(mean), float(ov.max(initial=0.0)),
@@ -521,11 +478,11 @@ class _Relaxer:
         V, F = np.zeros_like(R), self.force(R, diameter)
         dt, alpha, n_pos = p["dt_start"], p["alpha_start"], 0
         for step in range(max_steps):
-            if _squared_norms(F).max() <= ftol**2:
+            if neighbours.squared_norms(F).max() <= ftol**2:
                 return R, step
             V = V + (0.5 * dt) * F
             R = np.mod(R + dt * V, self.box)
-            if _squared_norms(self.min_image(R - self.reference)).max() > half_skin_sq:
+            if neighbours.squared_norms(self.min_image(R - self.reference)).max() > half_skin_sq:
                 self.build(R)
             F = self.force(R, diameter)
             V = V + (0.5 * dt) * F
@@ -543,14 +500,6 @@ class _Relaxer:
                 dt, alpha = min(dt * p["f_inc"], p["dt_max"]), alpha * p["f_alpha"]
             n_pos += 1
         return R, max_steps
-
-
-def _squared_norms(d):
-    """Row-wise ``|d|^2``, summed axis by axis (``einsum`` may fuse multiply-adds on some CPUs)."""
-    out = d[:, 0] * d[:, 0]
-    for c in range(1, d.shape[1]):
-        out = out + d[:, c] * d[:, c]
-    return out
 
 
 def _jam(start: np.ndarray, box: np.ndarray, progress: bool = False):
@@ -666,10 +615,10 @@ def _min_distance_periodic(positions: np.ndarray, box: np.ndarray, reach: float)
     rectangular box the nearest image is found axis by axis, since the squared distance is a sum
     over axes; a particle's own images are ``min(box)`` away.
     """
-    i, j = _periodic_pairs(positions, box, reach)
+    i, j = neighbours.periodic_pairs(positions, box, reach)
     d = positions[i] - positions[j]
     d -= box * np.round(d / box)
-    dist = np.sqrt(_squared_norms(d))
+    dist = np.sqrt(neighbours.squared_norms(d))
     return float(min(dist.min(initial=np.inf), box.min()))
 
 

@@ -24,10 +24,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from coatjax import bonds as bonds_lib
+from coatjax import neighbours
 from coatjax import smooth as smooth_lib
-
-COMPRESSION_LAWS = ("bridge", "literal")
-
 
 @dataclasses.dataclass(frozen=True)
 class Structure:
@@ -202,7 +200,7 @@ def build_scene(packing, binder, *, rn, rb, C, prescribed, drive, support, struc
     r_mean = float(radii.mean())
     # One neighbour search serves both lists: bonds are the near pairs within rn.
     reach = rn * (1.0 + width) if structure.smooth else rn
-    i, j, h = bonds_lib.pairs_within_gap(x0, radii, packing.box, max(reach, contact_skin if structure.contact else 0) * r_mean)
+    i, j, h = neighbours.pairs_within_gap(x0, radii, packing.box, max(reach, contact_skin if structure.contact else 0) * r_mean)
     if h.size and h.min() <= 0:
         k = int(np.argmin(h))
         raise ValueError(f"packing particles {i[k]} and {j[k]} overlap (surface gap {h[k]:.3g}); every initial "

@@ -8,20 +8,15 @@ bond and contact arrays to one capacity so that rows of different ``rn`` share t
 equilibria. Rows whose scenes differ in structure (another packing size or dimension) form
 separate batches.
 
-``vectorize=True`` runs a batch vmapped; with ``linear_solver="auto"`` on the CPU its linear
-solver is then the direct one (``quasistatic.resolved``), whose host callback solves each lane
-for as long as that lane needs. Measured on this project's 2-core CPU
-(``benchmarks/sweep_throughput.py``, 64 tension runs of a 2D 60 x 12 packing, stop 20, two runs)
-the vmapped batch is still slower per run than the rows one after another (0.77x and 0.83x), and
-it cannot reach 4x here: 64 copies of one row, in step at every level of the loading loop, batch
-at 1.8x. What a row costs is its arithmetic, which batching on this CPU barely makes cheaper (a
-batched Newton step of 64 lanes: 8.4 ms in XLA); with different rows every level of the loop
-(cut-back steps, cascades, Newton steps) also runs as long as its slowest row (91 Newton steps
-on average, 291 at most). So ``vectorize=False`` (the default) runs the
-rows one after another through the same compiled program (one compilation for the whole sweep,
-thanks to the shared capacity), and its rows equal ``cj.tension``/``cj.bending``'s exactly.
-Vmapped rows agree with them to the solver's tolerance (the direct solver against the iterative
-one below ``DIRECT_FROM``: 1.4e-3 at the default ``force_tol``, tested to 1e-6 at 1e-8).
+``vectorize=True`` runs a batch vmapped, on the iterative linear solver (all XLA; the direct
+solver's host loop runs one run at a time, so ``linear_solver="direct"`` with a vmapped batch is
+refused). On a CPU a vmapped batch costs about what its rows cost one after another: what a row
+costs is its arithmetic, and every level of the loading loop (cut-back steps, cascades, Newton
+steps) runs as long as its slowest row (``benchmarks/sweep_throughput.py`` measures it). So
+``vectorize=False`` (the default) runs the rows one after another through the same compiled
+program (one compilation for the whole sweep, thanks to the shared capacity), and its rows
+equal ``cj.tension``/``cj.bending``'s exactly. Vmapped rows agree with them to the solver's
+tolerance (1.4e-3 at the default ``force_tol``, tested to 1e-6 at 1e-8).
 
 With ``executor=`` (a ``dask.distributed.Client`` or any ``concurrent.futures`` executor) the
 rows are split into chunks and each chunk is swept on a worker (vmapped there with
@@ -31,7 +26,6 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import inspect
 import time
 from pathlib import Path
 
@@ -43,6 +37,7 @@ from coatjax import _validate
 from coatjax import scene as scene_lib
 from coatjax.binder import Binder
 from coatjax.loading import prepare
+from coatjax.model import CONTROL_FIELDS, MODEL_FIELDS, configure
 from coatjax.solvers import quasistatic
 from coatjax.summary import FIGURES
 
@@ -107,24 +102,28 @@ def _cell(value):
     return repr(float(value)) if isinstance(value, (float, np.floating)) else value
 
 
-def _test_defaults(test):
-    import coatjax as cj
+def _geometry(test):
+    """The set-up options of a test and their defaults (packing length units)."""
+    from coatjax.bending import SUPPORT, ZONE
+    from coatjax.tension import GRIP
 
-    fn = getattr(cj, test)
-    return {k: p.default for k, p in inspect.signature(fn).parameters.items()
-            if p.default is not inspect.Parameter.empty and k not in ("rn", "rb", "progress", "smooth", "solver")}
+    return dict(grip=GRIP) if test == "tension" else dict(support=SUPPORT, zone=ZONE)
 
 
-def _setup(test, options):
-    """``(make_setup, extra_options)`` of a test, as ``cj.tension``/``cj.bending`` build them."""
+# The options a sweep takes, the same for every row: the bond model's and the load control's
+# fields, less those a row varies (rn, rb) and those the batched loop does not run (the smooth
+# model, the dynamics solver).
+SHARED_OPTIONS = tuple(n for n in MODEL_FIELDS + CONTROL_FIELDS if n not in ("rn", "rb", "smooth", "solver"))
+
+
+def _setup(test, geometry):
+    """The ``make_setup`` of a test, as ``cj.tension``/``cj.bending`` build it."""
     from coatjax.bending import bending_setup
     from coatjax.tension import tension_setup
 
     if test == "tension":
-        grip = options.pop("grip")
-        return (lambda x, r, box: tension_setup(x, r, box, grip)), dict(grip=float(grip))
-    support, zone = options.pop("support"), options.pop("zone")
-    return (lambda x, r, box: bending_setup(x, r, box, support, zone)), dict(support=float(support), zone=float(zone))
+        return lambda x, r, box: tension_setup(x, r, box, geometry["grip"])
+    return lambda x, r, box: bending_setup(x, r, box, geometry["support"], geometry["zone"])
 
 
 def _rows(packing, params):
@@ -162,9 +161,10 @@ def sweep(test, packing, *, A, B, stf, rn=1.0, rb=1.0, pvc=None, progress=True, 
       executor: None to run here; else a ``dask.distributed.Client`` or a
         ``concurrent.futures`` executor, to which ``chunks`` chunks of rows (default: one per
         worker or 2) are submitted, each swept there.
-      options: every keyword option of ``cj.tension``/``cj.bending`` (``grip``, ``support``,
-        ``zone``, ``C``, ``contact``, ``compression``, ``strain``, ``solver_options``,
-        ``max_strain``, ``failure_drop``), the same for every row. The quasi-static solver only.
+      options: the same for every row: the test's set-up (``grip``; ``support``, ``zone``) and
+        the fields of ``BondModel`` and ``LoadControl`` (``SHARED_OPTIONS``: ``C``, ``contact``,
+        ``compression``, ``strain``, ``solver_options``, ``max_strain``, ``failure_drop``). The
+        hard model and the quasi-static solver only.
 
     Returns:
       A ``Table``, one row per parameter set, in input order.
@@ -174,9 +174,10 @@ def sweep(test, packing, *, A, B, stf, rn=1.0, rb=1.0, pvc=None, progress=True, 
         if bad in options:
             raise ValueError(f"sweep runs the hard model with the quasi-static solver; {bad}= is not an option "
                              "(call cj.tension/cj.bending for the smooth model or the dynamics solver)")
-    unknown = set(options) - set(_test_defaults(test))
+    allowed = sorted(SHARED_OPTIONS + tuple(_geometry(test)))
+    unknown = set(options) - set(allowed)
     if unknown:
-        raise ValueError(f"unknown {test} options {sorted(unknown)}; allowed: {sorted(_test_defaults(test))}")
+        raise ValueError(f"unknown {test} options {sorted(unknown)}; allowed: {allowed}")
     packings, rows = _rows(packing, dict(A=A, B=B, stf=stf, rn=rn, rb=rb, pvc=pvc))
     if executor is not None:
         return _distributed(test, packings, rows, options, executor, chunks, vectorize)
@@ -187,17 +188,19 @@ def _sweep_rows(test, packings, rows, options, progress=False, vectorize=False) 
     from coatjax.packing import with_pvc
 
     t_start = time.perf_counter()
-    kw = dict(_test_defaults(test), **options)
-    make_setup, extra = _setup(test, kw)
-    solver_options = kw.pop("solver_options") or quasistatic.QuasiStatic()
+    geometry = {k: float(options.get(k, v)) for k, v in _geometry(test).items()}
+    make_setup = _setup(test, geometry)
+    model, control = configure(**{k: v for k, v in options.items() if k not in geometry})
+    solver_options = control.solver_options or quasistatic.QuasiStatic()
+    control = dataclasses.replace(control, solver_options=solver_options)
 
     def job(row, capacity=None):
         p = packings[row["packing"]]
         if not np.isnan(row["pvc"]):
             p = with_pvc(p, row["pvc"])
-        return prepare(test, make_setup, p, Binder(row["A"], row["B"], row["stf"]), rn=row["rn"], rb=row["rb"],
-                       solver="quasistatic", solver_options=solver_options, extra_options=extra, capacity=capacity,
-                       **kw)
+        return prepare(test, make_setup, p, Binder(row["A"], row["B"], row["stf"]),
+                       dataclasses.replace(model, rn=row["rn"], rb=row["rb"]), control, extra_options=geometry,
+                       capacity=capacity)
 
     jobs = [job(r) for r in rows]
     # One batch per scene structure (packing size, dimension); inside it, one bond capacity.
@@ -254,9 +257,9 @@ def _run_batch(jobs, options, progress, t_start, vectorize):
     bar.close()
     out = []
     for k, (job, (lane, tangent, t_tangent), state) in enumerate(zip(jobs, prepared, states)):
-        path = quasistatic.path_of(state, lane, tangent, options,
-                                   u_max_chosen=job.u_max is not None, label=f"sweep row {k}", t_start=t_start,
-                                   t_tangent=t_tangent)
+        path = quasistatic.path_of(state, lane, tangent, options, u_max_chosen=job.u_max is not None,
+                                   t_start=t_start, t_tangent=t_tangent)
+        quasistatic.warn_incomplete(path.stats, f"sweep row {k}", stacklevel=4)
         out.append(job.finish(path, t_start))
     return out
 

@@ -12,6 +12,10 @@ import numpy as np
 
 from coatjax import _validate
 from coatjax.loading import Setup, run_test
+from coatjax.model import configure
+
+# Width of each grip zone (packing length units).
+GRIP = 5.0
 
 
 def tension_setup(x, radii, box, grip: float) -> Setup:
@@ -38,41 +42,32 @@ def tension_setup(x, radii, box, grip: float) -> Setup:
                                fixed_particles=int(left.sum()), moving_particles=int(right.sum())))
 
 
-def tension(packing, binder, rn=1.0, rb=1.0, *, grip=5.0, C=None, contact=True, compression="bridge",
-            strain="gap", solver="quasistatic", solver_options=None, max_strain=None, failure_drop=0.5,
-            progress=False, smooth=None):
+def tension(packing, binder, rn=None, rb=None, *, grip=GRIP, model=None, control=None, progress=False,
+            **options):
     """Uniaxial tension test of a coating layer to failure.
 
     Args:
       packing: a ``Packing`` (lengths in its own unit; x is the tension axis).
       binder: a ``Binder`` (A in MPa, B, stf as a fraction).
-      rn: bond criterion: pairs with initial surface gap below ``rn`` mean radii are bonded.
-      rb: bridge radius in mean radii (the bridge area is ``pi (rb r_mean)^2``).
+      rn: bond criterion in mean radii (``BondModel.rn``; default 1.0, or ``model``'s).
+      rb: bridge radius in mean radii (``BondModel.rb``; default 1.0, or ``model``'s).
       grip: width of each grip zone, in the packing's length unit.
-      C: overlap stiffness in MPa * length^2 (force at an overlap of one mean radius); default
-        ``1e3 * A * B * pi Rb^2``. With ``compression="literal"`` the paper's ``F = C eps``.
-      contact: whether overlapping surfaces repel (a fixed candidate list, no search during the
-        run). ``False`` leaves the contact term out of the compiled program; do so only where
-        nothing overlaps before failure: a warning says if something did. In 3D tension, damaged
-        regions rearrange and broken neighbours do overlap, so the default is on.
-      compression: ``"bridge"`` (default) or ``"literal"``, see ``scene.Structure``.
-      strain: ``"gap"`` (default) or ``"center"``, see ``bonds.bond_strain``.
-      solver: ``"quasistatic"`` (default) or ``"dynamics"``; ``solver_options`` a
-        ``QuasiStatic`` or ``Dynamics`` (default: theirs; with ``smooth``, ``quasistatic.SMOOTH``).
-      max_strain: stop loading at this sample strain (default: 100x the strain of the first break
-        predicted by the initial tangent).
-      failure_drop: the sample has failed once stress falls to this fraction of the peak.
+      model: a ``BondModel`` (bridges and contacts); default ``BondModel()``.
+      control: a ``LoadControl`` (solver, its options, ``max_strain``, ``failure_drop``).
       progress: show a progress bar.
-      smooth: None (default) for the hard model; a relative width in (0, 0.5] for the smooth
-        surrogate model (``coatjax.smooth``: bond weight, bridge survival, soft peak and failure
-        strain), which ``jax.grad`` differentiates with respect to the ``Binder``'s fields, ``rn``
-        and ``rb`` passed as JAX values (``coatjax.gradients``).
+      options: any field of ``BondModel`` (``C``, ``contact``, ``compression``, ``strain``,
+        ``smooth``) or ``LoadControl`` (``solver``, ``solver_options``, ``max_strain``,
+        ``failure_drop``), replacing that field of ``model`` or ``control``. In 3D tension,
+        damaged regions rearrange and broken neighbours overlap, so ``contact`` stays on by default.
+
+    With ``smooth`` (a relative width), ``jax.grad`` differentiates the summary figures with
+    respect to the ``Binder``'s fields, ``rn`` and ``rb`` passed as JAX values
+    (``coatjax.gradients``).
 
     Returns:
       ``TestResult`` with ``strain``, ``stress`` (MPa), ``modulus`` (MPa, the exact initial tangent),
       ``max_stress`` (MPa, the peak), ``strain_at_failure`` (fraction), ``to_dict()``.
     """
-    return run_test("tension", lambda x, r, box: tension_setup(x, r, box, grip), packing, binder, rn=rn, rb=rb,
-                    C=C, contact=contact, compression=compression, strain=strain, solver=solver,
-                    solver_options=solver_options, max_strain=max_strain, progress=progress,
-                    failure_drop=failure_drop, extra_options=dict(grip=float(grip)), smooth=smooth)
+    model, control = configure(model, control, rn=rn, rb=rb, **options)
+    return run_test("tension", lambda x, r, box: tension_setup(x, r, box, grip), packing, binder, model, control,
+                    extra_options=dict(grip=float(grip)), progress=progress)

@@ -101,10 +101,10 @@ class Space:
 def rn_range(packing, upper: float = 2.0) -> tuple[float, float]:
     """The range of ``rn`` a fit may explore on ``packing``: from twice its smallest surface gap
     (so that at its lower end some pairs are still bonded) to ``upper`` mean radii."""
-    from coatjax import bonds
+    from coatjax import neighbours
 
     x, r, box = (np.asarray(a, dtype=float) for a in (packing.positions, packing.radii, packing.box))
-    _, _, h = bonds.pairs_within_gap(x, r, box, 0.5 * float(r.mean()))
+    _, _, h = neighbours.pairs_within_gap(x, r, box, 0.5 * float(r.mean()))
     if not h.size:
         raise ValueError("no two particles of the packing are within half a mean radius of each other: "
                          "nothing can be bonded")

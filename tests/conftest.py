@@ -10,12 +10,9 @@ import pytest
 jax.config.update("jax_enable_x64", True)
 # JAX's persistent compilation cache, shared by the pytest-xdist workers and by the processes the
 # tests start (CLI, notebook kernels: they inherit the variables), so that a program compiled in
-# one is loaded in the others. Programs with host callbacks (the direct solver) are never cached.
-# Every program is kept, however quick to compile: the small eager ones add up (a smooth 2D
-# 40 x 10 CLI run in a second process: 13.2 s with all cached, 22.3 s with only those over JAX's
-# default 1 s, 30.0 s with none). The suite on 2 workers, one run each on one machine in one day:
-# 14.5 minutes without the cache, 11.2 minutes caching programs over 1 s; a clean clone caching
-# every program, with stop 15's faster direct solver too, took 8.6 minutes.
+# one is loaded in the others. Every program is kept, however quick to compile: the small eager
+# ones add up (a smooth 2D 40 x 10 CLI run in a second process: 13.2 s with all cached, 22.3 s
+# with only those over JAX's default 1 s, 30.0 s with none).
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(pathlib.Path(__file__).parents[1] / ".pytest_cache" / "jax"))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])

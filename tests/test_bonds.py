@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from coatjax import bonds
+from coatjax import bonds, neighbours
 
 
 def test_force_is_eq1_in_tension_and_linear_in_compression():
@@ -61,7 +61,7 @@ def test_find_bonds_matches_brute_force():
     np.testing.assert_allclose(table.h0, d[table.i, table.j])
 
 
-def test_a_repeated_search_reuses_its_candidates_but_never_a_stale_or_shared_answer():
+def test_free_space_pair_search_matches_brute_force_wherever_the_sample_lies():
     rng = np.random.default_rng(3)
     box = np.array([20.0, 8.0, 8.0])
     x = rng.uniform(0, 1, (150, 3)) * box
@@ -72,34 +72,19 @@ def test_a_repeated_search_reuses_its_candidates_but_never_a_stale_or_shared_ans
         i, j = np.nonzero(np.triu(d < gap, 1))
         return i, j, d[i, j]
 
-    bonds._CANDIDATES.clear()
-    first = bonds.pairs_within_gap(x, r, box, 0.7)
-    kept = len(bonds._CANDIDATES)
-    first[0][:] = 0  # a caller may write to what it got
-    again = bonds.pairs_within_gap(x, r, box, 0.69)  # the same cutoff on the 2^(1/16) grid: a hit
-    assert len(bonds._CANDIDATES) == kept == 1
-    for got, want in zip(again, brute(x, 0.69)):
-        np.testing.assert_allclose(got, want)
-    # Move one particle onto another's surface: the answer must be searched anew.
+    for gap in (0.7, 0.69, 0.2, 3.0):
+        for got, want in zip(neighbours.pairs_within_gap(x, r, box, gap), brute(x, gap)):
+            np.testing.assert_allclose(got, want)
+    # Move one particle onto another's surface: the answer follows the positions.
     moved = x.copy()
     moved[0] = x[1] + np.array([1.45, 0.0, 0.0])
-    for got, want in zip(bonds.pairs_within_gap(moved, r, box, 0.69), brute(moved, 0.69)):
+    for got, want in zip(neighbours.pairs_within_gap(moved, r, box, 0.69), brute(moved, 0.69)):
         np.testing.assert_allclose(got, want)
-    assert len(bonds._CANDIDATES) == 2
-    # Past the byte budget the least recently used search goes, and one larger than it is not kept.
-    bonds.pairs_within_gap(x, r, box, 0.7)  # a hit: x's search is now the most recent
-    stale, recent = list(bonds._CANDIDATES)
-    budget = bonds._CANDIDATE_BYTES
-    try:
-        bonds._CANDIDATE_BYTES = sum(a.nbytes for v in bonds._CANDIDATES.values() for a in v)
-        bonds.pairs_within_gap(x, r, box, 0.2)  # another cutoff, fewer candidates than either
-        assert stale not in bonds._CANDIDATES and recent in bonds._CANDIDATES and len(bonds._CANDIDATES) == 2
-        kept = list(bonds._CANDIDATES)
-        bonds._CANDIDATE_BYTES = sum(a.nbytes for v in bonds._CANDIDATES.values() for a in v)
-        bonds.pairs_within_gap(moved, r, box, 3.0)  # ten times the candidates: not kept, nothing evicted
-        assert list(bonds._CANDIDATES) == kept
-    finally:
-        bonds._CANDIDATE_BYTES = budget
+    # A sample that has moved out of its box (negative coordinates, past the far end) is searched
+    # whole.
+    shifted = x + np.array([-5.0, 3.0, 9.0])
+    for got, want in zip(neighbours.pairs_within_gap(shifted, r, box, 0.69), brute(shifted, 0.69)):
+        np.testing.assert_allclose(got, want)
 
 
 def test_pair_stretch_is_d_minus_d0_and_keeps_float32_precision():
@@ -130,8 +115,8 @@ def test_pair_stretch_is_d_minus_d0_and_keeps_float32_precision():
 def test_coatjax_loads_only_the_jax_md_modules_it_uses_and_jax_md_still_imports():
     script = ("import sys, coatjax; "
               "assert 'jax_md.rigid_body' not in sys.modules and 'jax_md.energy' not in sys.modules; "
-              "import jax_md; from coatjax import bonds; "
-              "assert jax_md.partition is bonds.partition and jax_md.space is bonds.space; "
+              "import jax_md; from coatjax import neighbours; "
+              "assert jax_md.partition is neighbours.partition and jax_md.space is neighbours.space; "
               "assert callable(jax_md.energy.soft_sphere_pair) and callable(jax_md.simulate.nve)")
     run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
     assert run.returncode == 0, run.stderr

@@ -1,14 +1,14 @@
-"""The direct (sparse LU) preconditioner: its matrix, its handles, and runs that agree with CG's."""
-import threading
+"""The direct (band Cholesky or sparse LU) preconditioner: its matrix, its factors, the host
+loop that owns them, and runs that agree with CG's."""
+import gc
 import types
+import weakref
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import coatjax as cj
-from coatjax import scene as scene_lib
 from coatjax.solvers import direct, newton, quasistatic
 from test_newton import _scene
 
@@ -45,7 +45,7 @@ def test_host_product_is_the_masked_pair_hessian(dim, small_2d, small_3d):
     free[9, 0] = 0.0
     v = rng.standard_normal(scene.x0.shape)
     i, j = np.asarray(hessian.i), np.asarray(hessian.j)
-    pattern = direct._pattern(i, j, *free.shape)
+    pattern = direct._Pattern(i, j, *free.shape)
     take = lambda a: np.ascontiguousarray(np.asarray(a)[pattern.take])
     got = direct._masked_product(v, free, pattern, take(hessian.n), take(hessian.k), take(hessian.f_over_d), 0.25)
     expected = np.asarray(hessian.matvec(jnp.asarray(v * free))) * free + 0.25 * v
@@ -76,7 +76,7 @@ def test_band_and_sparse_lu_factors_solve_the_assembled_matrix(small_3d, monkeyp
     free = np.ones(scene.x0.shape)
     free[:5] = 0.0
     k = direct.assemble(i, j, hessian.n, hessian.k, hessian.f_over_d, free)
-    pattern = direct._pattern(i, j, *free.shape)
+    pattern = direct._Pattern(i, j, *free.shape)
     # The ordering is a permutation of the components, and every entry of the matrix lies in the band.
     assert np.array_equal(np.sort(pattern.order), np.arange(pattern.size))
     rank = np.argsort(pattern.order)
@@ -90,7 +90,7 @@ def test_band_and_sparse_lu_factors_solve_the_assembled_matrix(small_3d, monkeyp
     # The band factor is kept in float32: it solves to that precision (a misplaced entry would
     # leave an error of order one), and as CG's preconditioner it still reaches 1e-10 at once.
     np.testing.assert_allclose(k @ band.solve(b), b, atol=1e-3 * np.abs(b).max())
-    x, its = direct._pcg(lambda v: k @ v, b, band.solve, 1e-10, 50)
+    x, its = newton.pcg(lambda v: k @ v, b, band.solve, 1e-10, 50, xp=np, while_loop=newton.host_while)
     assert its <= 3, its
     np.testing.assert_allclose(k @ x, b, atol=1e-9 * np.abs(b).max())
     # Where the band would be wide, or not definite in round-off, SuperLU takes it.
@@ -99,97 +99,60 @@ def test_band_and_sparse_lu_factors_solve_the_assembled_matrix(small_3d, monkeyp
     monkeypatch.setattr(pattern, "banded", True)
     indefinite = k.copy()
     indefinite.data[pattern.diagonal[-1]] = -1.0
-    made = []
-    splu = direct.sparse_linalg.splu
-    monkeypatch.setattr(direct.sparse_linalg, "splu",
-                        lambda *a, **kw: made.append(threading.current_thread().name) or splu(*a, **kw))
     factor = direct.factorise(indefinite, pattern)
     assert isinstance(factor, direct.sparse_linalg.SuperLU)
     np.testing.assert_allclose(indefinite @ factor.solve(b), b, atol=1e-6 * np.abs(b).max())
-    # Made on the module's SuperLU thread (scipy #15921), and the scene's later steps go there too.
-    assert len(made) == 1 and made[0].startswith("coatjax-direct") and not pattern.banded
+    assert not pattern.banded  # the run's later factors go to SuperLU too
 
 
-def test_newton_direction_solves_and_renews_its_factor(small_2d, monkeypatch):
-    # Every SuperLU factor must be made and freed on the module's own host thread: SciPy never frees a
-    # SuperLU factor dropped on another thread (scipy issue #15921), and XLA runs callbacks on
-    # threads of its pool.
-    made, freed, factorise = [], [], direct.factorise
-    # The invariant is SuperLU's: this scene's band is narrow, so band factors are turned off.
-    monkeypatch.setattr(direct, "BAND_LIMIT", 0)
-    monkeypatch.setattr(direct, "_patterns", type(direct._patterns)())
-
-    class Tracked:
-        def __init__(self, lu):
-            self.lu = lu
-            made.append(threading.current_thread().name)
-
-        def solve(self, r):
-            return self.lu.solve(r)
-
-        def __del__(self):
-            freed.append(threading.current_thread().name)
-
-    monkeypatch.setattr(direct, "factorise", lambda *a: Tracked(factorise(*a)))
+def test_host_solver_solves_and_renews_its_factor(small_2d):
     scene = _scene(small_2d, False, "bridge")
     x = scene.x0 * 0.001  # displacements: every bridge stretched: H positive definite (up to floppy modes)
     hessian = newton.pair_hessian(x, jnp.ones(scene.bond_i.shape), scene)
     free = jnp.ones(scene.x0.shape).at[:4].set(0.0)
     b = jnp.asarray(np.random.default_rng(4).standard_normal(scene.x0.shape)) * free
-    before = direct.held()
-    solve = jax.jit(direct.newton_direction, static_argnames=("max_iter", "keep"))
-    p, its, handle = solve(jnp.int32(-1), hessian, free, b, 1e-10, 100)
-    assert direct.held() == before + 1 and int(its) <= 3  # its own Hessian: (nearly) exact
+    solver = direct.HostSolver()
+    p, its = solver.solve(hessian, free, b, 1e-10, 100)
+    assert solver.factorisations == 1 and its <= 3  # its own Hessian: (nearly) exact
     hvp, _ = newton._masked_system(hessian, free, scene)
-    np.testing.assert_allclose(np.asarray(hvp(p)), np.asarray(b), atol=1e-8 * float(jnp.abs(b).max()))
+    np.testing.assert_allclose(np.asarray(hvp(jnp.asarray(p))), np.asarray(b), atol=1e-8 * float(jnp.abs(b).max()))
     # A factor of another Hessian preconditions worse; past REFACTOR_AFTER iterations it is
-    # renewed (the old one freed) at the next solve.
+    # renewed at the next solve (and the old one let go).
+    first = weakref.ref(solver.factor)
     other = newton.pair_hessian(x * 1.05, jnp.ones(scene.bond_i.shape).at[::3].set(0.0), scene)
-    _, its_other, same = solve(handle, other, free, b, 1e-10, 200)
-    assert int(same) == int(handle) and int(its_other) > direct.REFACTOR_AFTER
-    _, _, renewed = solve(same, other, free, b, 1e-10, 200)
-    assert int(renewed) != int(handle) and direct.held() == before + 1
-    with pytest.raises(Exception, match="no longer held"):
-        jax.block_until_ready(solve(handle, hessian, free, b, 1e-10, 100))
-    direct.release(renewed)
-    _, _, none = solve(jnp.int32(-1), hessian, free, b, 1e-10, 100, keep=False)
-    assert int(none) == -1 and direct.held() == before
-    assert len(made) == 3 and len(freed) == 3
-    assert all(name.startswith("coatjax-direct") for name in made + freed), (made, freed)
+    _, its_other = solver.solve(other, free, b, 1e-10, 200)
+    assert solver.factorisations == 1 and its_other > direct.REFACTOR_AFTER
+    _, its_renewed = solver.solve(other, free, b, 1e-10, 200)
+    gc.collect()
+    assert solver.factorisations == 2 and its_renewed < its_other and first() is None
+    # Nothing outside the solver holds a factor: dropping it frees it.
+    second = weakref.ref(solver.factor)
+    del solver
+    gc.collect()
+    assert second() is None
 
 
-def test_vmapped_newton_direction_solves_each_lane_in_one_callback(small_2d, monkeypatch):
-    """Under vmap one host call takes the whole batch: each active lane gets the solve it gets
-    alone, a stopped lane nothing (p = 0, its handle as it was)."""
-    scene = _scene(small_2d, False, "bridge")
-    x = scene.x0 * 0.001
-    weights = [jnp.ones(scene.bond_i.shape), jnp.ones(scene.bond_i.shape).at[::4].set(0.0),
-               jnp.ones(scene.bond_i.shape).at[1::5].set(0.0)]
-    hessians = [newton.pair_hessian(x * (1 + 0.02 * k), w, scene) for k, w in enumerate(weights)]
-    free = jnp.ones(scene.x0.shape).at[:4].set(0.0)
-    b = jnp.asarray(np.random.default_rng(8).standard_normal(scene.x0.shape)) * free
-    calls, before = [], direct.held()
-    host = direct._direction_host
-    monkeypatch.setattr(direct, "_direction_host", lambda *a, **kw: calls.append(np.shape(a[0])) or host(*a, **kw))
-    solve = lambda h, hessian, active: direct.newton_direction(h, hessian, free, b, 1e-10, 100, active=active)
-    alone = [solve(jnp.int32(-1), h, True) for h in hessians]
-    assert calls == [()] * 3
-    stacked = jax.tree.map(lambda *a: jnp.stack(a), *hessians)
-    handles, active = jnp.array([-1, -1, 7], jnp.int32), jnp.array([True, True, False])
-    p, its, handle = jax.jit(jax.vmap(solve))(handles, stacked, active)
-    assert calls[3:] == [(3,)]
-    for k in range(2):
-        np.testing.assert_allclose(np.asarray(p[k]), np.asarray(alone[k][0]), rtol=0, atol=1e-12 * float(jnp.abs(p[k]).max()))
-        assert int(its[k]) == int(alone[k][1]) and int(handle[k]) > 0
-    assert not np.any(np.asarray(p[2])) and int(its[2]) == 0 and int(handle[2]) == 7
-    for h in [int(a[2]) for a in alone] + [int(handle[0]), int(handle[1])]:
-        direct.release(h)
-    assert direct.held() == before
+def test_a_run_on_the_direct_solver_keeps_no_host_state(small_2d, monkeypatch):
+    """The loop on the host makes one ``HostSolver`` per run and lets it go with the run; no
+    module of the engine holds factors between runs."""
+    made = []
+    host_solver = direct.HostSolver
+
+    class Tracked(host_solver):
+        def __init__(self):
+            super().__init__()
+            made.append(weakref.ref(self))
+
+    monkeypatch.setattr(direct, "HostSolver", Tracked)
+    binder = cj.binder_from_table("zhu", 58)
+    result = cj.tension(small_2d, binder, solver_options=quasistatic.QuasiStatic(linear_solver="direct"))
+    gc.collect()
+    assert result.failed and len(made) >= 2  # the initial tangent's one-off solver and the run's own
+    assert all(ref() is None for ref in made)
 
 
 def test_direct_and_iterative_runs_agree(small_2d):
     binder = cj.binder_from_table("zhu", 58)
-    before = direct.held()
     # At a force tolerance well below the default's, so that the linear solvers, not where each
     # Newton iteration happens to stop, decide the agreement.
     runs = {solver: cj.tension(small_2d, binder, rn=1.0,
@@ -200,20 +163,21 @@ def test_direct_and_iterative_runs_agree(small_2d):
     assert a.info["solver_stats"]["cg_steps"] < b.info["solver_stats"]["cg_steps"]
     for name in ("modulus", "max_stress", "strain_at_failure"):
         assert getattr(a, name) == pytest.approx(getattr(b, name), rel=1e-6), name
-    assert direct.held() == before  # the run gave its factor back
 
 
-def test_auto_picks_direct_for_large_single_runs_and_for_batches_on_the_cpu(small_2d, monkeypatch):
+def test_auto_picks_direct_only_for_large_single_runs_on_the_cpu(small_2d, monkeypatch):
     auto = lambda scene, batched=False: quasistatic.resolved(quasistatic.QuasiStatic(), scene, batched).linear_solver
     scene = _scene(small_2d, False, "bridge")
     assert scene.x0.size < quasistatic.DIRECT_FROM and auto(scene) == "iterative"
     large = types.SimpleNamespace(x0=np.zeros((quasistatic.DIRECT_FROM // 2, 2)))
-    assert auto(large) == "direct"
-    batch = types.SimpleNamespace(x0=np.zeros((3, 4, 2)))
-    for backend, solver in (("cpu", "direct"), ("gpu", "iterative")):
+    batch = types.SimpleNamespace(x0=np.zeros((3, quasistatic.DIRECT_FROM, 2)))
+    for backend, solver in (("cpu", "direct"), ("gpu", "iterative"), ("tpu", "iterative")):
         monkeypatch.setattr(quasistatic.jax, "default_backend", lambda: backend)
-        assert auto(batch, batched=True) == solver, backend
+        assert auto(large) == solver, backend
+        assert auto(batch, batched=True) == "iterative", backend  # a host loop runs one run at a time
     explicit = quasistatic.QuasiStatic(linear_solver="iterative")
     assert quasistatic.resolved(explicit, batch, batched=True) is explicit
+    with pytest.raises(ValueError, match="linear_solver='direct'.*vmapped batch"):
+        quasistatic.resolved(quasistatic.QuasiStatic(linear_solver="direct"), batch, batched=True)
     with pytest.raises(ValueError, match="linear_solver"):
         quasistatic.QuasiStatic(linear_solver="lu")

@@ -96,8 +96,9 @@ def paths(tiny, binder):
     the first onset of failure and the first equilibrium after it (past that, which branch a
     snapping network lands on depends on round-off: see README)."""
     theta = np.array([binder.A, binder.B, binder.stf, 1.0, 1.0])
-    run = lambda th, d, options=TIGHT: sensitivity.run(_smooth_scene(tiny, binder, th[3]), th, options,
-                                                       contact_factor=1e3, derivatives=d, u_max=u_max)
+    run = lambda th, d, options=TIGHT: quasistatic.run(
+        _smooth_scene(tiny, binder, th[3]), options, u_max=u_max,
+        failure=sensitivity.Softening(tuple(th), contact_factor=1e3, derivatives=d))
     u_max = None
     with warnings.catch_warnings():  # it stops on purpose before the sample fails
         warnings.simplefilter("ignore", RuntimeWarning)

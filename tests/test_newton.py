@@ -63,3 +63,23 @@ def test_preconditioner_is_symmetric_positive(small_3d):
     eig = np.linalg.eigvalsh(m[~held][:, ~held])
     assert eig.min() > 0
     assert np.abs(m[held]).max() == 0.0
+
+
+def test_the_one_cg_gives_the_same_answer_traced_and_on_the_host():
+    """``newton.pcg`` runs as one XLA loop and as a Python loop on NumPy arrays: the same
+    iterates, the same count, and Steihaug's stop on an indefinite matrix in both."""
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    q = rng.standard_normal((40, 40))
+    for matrix in (q @ q.T + 0.1 * np.eye(40), q + q.T):  # positive definite, then indefinite
+        b = rng.standard_normal(40)
+        diag = np.abs(np.diag(matrix)) + 1.0
+        host = newton.pcg(lambda v: matrix @ v, b, lambda r: r / diag, 1e-10, 200, xp=np, while_loop=newton.host_while)
+        traced = jax.jit(lambda b: newton.pcg(lambda v: jnp.asarray(matrix) @ v, b, lambda r: r / diag, 1e-10, 200))(b)
+        assert int(host[1]) == int(traced[1])
+        np.testing.assert_allclose(host[0], np.asarray(traced[0]), rtol=1e-9, atol=1e-12)
+        if np.all(np.linalg.eigvalsh(matrix) > 0):
+            np.testing.assert_allclose(matrix @ host[0], b, atol=1e-8 * np.abs(b).max())
+        else:
+            assert int(host[1]) < 200  # stopped at negative curvature, not at the cap

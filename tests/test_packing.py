@@ -16,7 +16,7 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from coatjax import packing  # noqa: E402
+from coatjax import neighbours, packing  # noqa: E402
 from coatjax.packing import Packing, pack, packing_report, with_pvc  # noqa: E402
 
 SMALL_3D = (30.0, 10.0, 10.0)
@@ -129,7 +129,7 @@ def test_periodic_pair_search_matches_brute_force(box, n):
     box = np.asarray(box)
     x = np.random.default_rng(7).uniform(size=(n, box.size)) * box
     reach = 2.37
-    i, j = packing._periodic_pairs(x, box, reach)
+    i, j = neighbours.periodic_pairs(x, box, reach)
     d = x[:, None] - x[None]
     d -= box * np.round(d / box)
     bi, bj = np.nonzero(np.triu(np.linalg.norm(d, axis=-1) < reach, 1))

@@ -190,8 +190,9 @@ def _compiles(run):
     return sum(v for k, v in count.items() if "backend_compile" in k or "cache_retrieval" in k)
 
 
-SOLVER_JITS = (quasistatic._equilibrium, quasistatic._initial_tangent, sensitivity._tangent_and_gradient,
-               sensitivity._sensitivities)
+SOLVER_JITS = (quasistatic._equilibrium, quasistatic._iterative_tangent, quasistatic._tangent_of,
+               quasistatic._host_start, quasistatic._host_settle, quasistatic._decide_on_host, newton._step_on_host,
+               sensitivity._tangent_and_gradient, sensitivity._sensitivities)
 
 
 @pytest.mark.parametrize("smooth", [None, 0.1])

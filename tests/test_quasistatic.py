@@ -91,8 +91,7 @@ from conftest import lattice
 sample = lattice((10, 3))
 packing = cj.Packing(sample.positions, sample.radii, sample.box)
 job = loading.prepare("tension", lambda x, r, b: tension_setup(x, r, b, 2.5), packing, cj.Binder(1.0, 1.0, 0.5),
-                      rn=0.5, rb=1.0, C=None, contact=False, compression="bridge", strain="gap", solver="quasistatic",
-                      solver_options=None, max_strain=None, failure_drop=0.5, extra_options={})
+                      cj.BondModel(rn=0.5, contact=False), cj.LoadControl(), extra_options={})
 options = qs.resolved(job.options, job.scene)
 lane, _, _ = qs.prepare(job.scene, options)
 iterate = jax.jit(qs._iterate, static_argnames=("options", "failure_drop", "axis"))

@@ -39,10 +39,10 @@ def test_huge_C_with_literal_law(small_2d):
 
 
 def test_overlap_check_skips_particles_at_non_finite_positions():
-    from coatjax.loading import _overlapping_pairs
+    from coatjax.neighbours import overlapping_pairs
 
     x = np.array([[0.0, 0.0, 0.0], [1.5, 0.0, 0.0], [np.inf, 0.0, 0.0], [1e300, 1e300, 0.0], [5.0, 0.0, 0.0]])
     radii = np.ones(5)
     keep = np.all(np.abs(x) < 1e100, axis=1)  # as the overlap check keeps them
-    i, j = _overlapping_pairs(x, radii, keep)
+    i, j = overlapping_pairs(x, radii, keep)
     assert list(zip(i.tolist(), j.tolist())) == [(0, 1)]

@@ -18,18 +18,12 @@ A, B, STF, RN = [15.5, 9.4, 4.9], [29.0, 24.0, 15.0], [0.41, 2.0, 0.8], [1.0, 0.
 
 @pytest.mark.parametrize("vectorize", [False, True])
 def test_tension_rows_equal_single_runs(packing, vectorize):
-    # Vmapped, the rows run the direct linear solver (one host callback for the batch) and these
-    # small single runs the iterative one; with the default force_tol the two equilibria differ
-    # within that tolerance, which moves peak and failure strain by up to 1.4e-3 (benchmark's 64
-    # rows, stop 19). The vmapped program also rounds differently (7e-6 and 5.8e-5 against the
-    # same rows run in turn on the direct solver). So the vmapped rows are compared at
-    # force_tol 1e-8, where the equilibrium, not the solver or the stop, decides.
-    from coatjax.solvers import direct
-
+    # Vmapped, the rows run the iterative linear solver in lock step, where the rows run in turn
+    # take each their own Newton path; at the default force_tol the two equilibria differ within
+    # that tolerance. So the vmapped rows are compared at force_tol 1e-8, where the equilibrium,
+    # not the solver or the stop, decides.
     options = dict(solver_options=cj.QuasiStatic(force_tol=1e-8)) if vectorize else {}
-    before = direct.held()
     table = cj.sweep("tension", packing, A=A, B=B, stf=STF, rn=RN, progress=False, vectorize=vectorize, **options)
-    assert direct.held() == before  # every lane's factor given back
     assert len(table) == 3 and list(table["rn"]) == RN
     assert len(set(table["bonds"])) == 3  # the rows really do differ in their bonds
     for k in range(3):
@@ -86,11 +80,8 @@ def test_table_csv_plot_and_bad_input(packing, tmp_path):
         cj.sweep("shear", packing, A=1.0, B=1.0, stf=0.4)
 
 
-def test_a_vmapped_batch_larger_than_the_host_factor_table_is_refused(packing, monkeypatch):
-    from coatjax.solvers import direct
-
-    monkeypatch.setattr(direct, "CAPACITY", 2)
-    with pytest.raises(ValueError, match="at most 2; got 3 lanes"):
+def test_a_vmapped_batch_on_the_host_solver_is_refused(packing):
+    with pytest.raises(ValueError, match="linear_solver='direct'"):
         cj.sweep("tension", packing, A=A, B=B, stf=STF, progress=False, vectorize=True,
                  solver_options=cj.QuasiStatic(linear_solver="direct"))
 

@@ -34,6 +34,24 @@ def test_lattice_matches_hand_derivation(shape, binder):
     assert res.failed and res.info["broken"] >= chains
 
 
+@pytest.mark.parametrize("shape", [(12, 4), (10, 3, 3)], ids=["square-2d", "cubic-3d"])
+def test_center_strain_matches_hand_derivation(shape):
+    """``strain="center"``: a bridge's strain is ``(d - d0) / d0`` on its centre distance. On the
+    lattice above every x-bond has ``d0 = a`` and stretches by ``u / n``, so its strain is the
+    sample strain itself: ``E = k A B pi / S``, the same peak, failure at ``strain = stf``."""
+    binder = cj.Binder(A=9.4, B=24.0, stf=0.5)
+    packing = lattice(shape, SPACING)
+    res = cj.tension(packing, binder, rn=0.5, grip=1.5, strain="center")
+    chains = int(np.prod(shape[1:]))
+    section = packing.box[1] * (packing.box[2] if len(shape) == 3 else 2.0)
+    assert res.options["strain"] == "center"
+    assert res.modulus == pytest.approx(chains * binder.A * binder.B * np.pi / section, rel=0.02)
+    assert res.max_stress == pytest.approx(chains * binder.A * (1 - np.exp(-binder.B * binder.stf)) * np.pi / section,
+                                           rel=0.02)
+    assert res.strain_at_failure == pytest.approx(binder.stf, rel=0.02)
+    assert res.failed
+
+
 def test_random_packing_is_in_force_balance_and_reports(small_2d):
     res = cj.tension(small_2d, cj.binder_from_table("zhu", 58))
     assert res.failed
@@ -59,11 +77,28 @@ def test_larger_rn_bonds_more_and_stiffens(small_2d):
 @pytest.mark.parametrize("kwargs, name", [
     (dict(rn=0.0), "rn"), (dict(rn=-1.0), "rn"), (dict(rn=float("nan")), "rn"), (dict(rb=0.0), "rb"),
     (dict(grip=0.0), "grip"), (dict(grip=30.0), "grip"), (dict(C=-5.0), "C"), (dict(solver="fire"), "solver"),
-    (dict(strain="log"), "strain"), (dict(compression="none"), "compression"), (dict(max_strain=-1.0), "max_strain"),
+    (dict(strain="log"), "strain"), (dict(strain="literal"), "strain"), (dict(compression="none"), "compression"),
+    (dict(max_strain=-1.0), "max_strain"), (dict(contact="no"), "contact"), (dict(rnn=1.0), "rnn"),
+    (dict(model="rn=1"), "model"), (dict(control=0.5), "control"), (dict(solver_options="x"), "solver_options"),
+    (dict(smooth=0.05, compression="literal"), "smooth"), (dict(smooth=0.05, solver="dynamics"), "smooth"),
 ])
 def test_bad_options_raise_value_errors_naming_them(small_2d, kwargs, name):
     with pytest.raises(ValueError, match=name):
         cj.tension(small_2d, cj.binder_from_table("zhu", 58), **kwargs)
+
+
+def test_a_bond_model_passed_whole_equals_its_fields_as_keywords(small_2d):
+    binder = cj.binder_from_table("zhu", 58)
+    model = cj.BondModel(rn=0.8, rb=0.9, contact=False)
+    control = cj.LoadControl(max_strain=2e-4)
+    whole = cj.tension(small_2d, binder, model=model, control=control)
+    fields = cj.tension(small_2d, binder, 0.8, 0.9, contact=False, max_strain=2e-4)
+    # a keyword replaces the one field it names, the rest of the model stays
+    override = cj.tension(small_2d, binder, model=model, control=control, rn=1.0)
+    assert whole.options == fields.options and whole.options["rn"] == 0.8 and override.options["rn"] == 1.0
+    assert override.options["contact"] is False and override.options["max_strain"] == 2e-4
+    np.testing.assert_array_equal(whole.stress, fields.stress)
+    assert whole.modulus == fields.modulus and override.info["bonds"] > whole.info["bonds"]
 
 
 def test_bad_packings_are_refused():

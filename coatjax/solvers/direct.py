@@ -21,39 +21,19 @@ Two factorisations, chosen once per scene from its pairs (``factorise``):
   the sample's cross-section, a minimum-degree LU's fill more slowly; see ``BAND_LIMIT``), or
   where round-off makes the band's Cholesky fail.
 
-XLA cannot hold a factor object, so the factors live in a host-side table and the traced
-program carries an integer handle (``-1``: none yet). Each Newton step is one
-``jax.pure_callback`` that runs the whole preconditioned CG on the host (Hessian products
-in one compiled pass over the pairs, ``_masked_product``; solves with the factor), renewing the
-factor first if the last solve with it needed more than ``REFACTOR_AFTER`` iterations: one
-callback per step, not two per CG iteration (a callback costs 0.15 ms with a tiny argument and
-0.38 ms with the 560 KB of the 3D 100 x 10 x 10 scene's, besides its work). A run's handle is
-threaded through its loop state, so every solve depends on the factorisation it uses.
-
-Under ``vmap`` (a batch of runs, ``coatjax.sweep``) the callback takes the whole batch at once
-(``vmap_method="broadcast_all"``): one call per batched Newton step solves each lane with that
-lane's own factor, for as many CG iterations as that lane needs, and skips lanes whose Newton loop
-has stopped. Vmapped inside XLA, CG would run every lane as long as the slowest one.
-
-Every SuperLU object is made, used and freed on one host thread of this module's own
-(``_host``; band factors, plain arrays, are used on XLA's callback thread): XLA runs callbacks
-on threads of its pool, and a SuperLU factor freed on a thread other than the one that made it
-is never freed at all (scipy issue #15921: SciPy tracks SuperLU's allocations per thread). Made
-on one callback thread and dropped on another, every factor leaked (3D 60 x 8 x 8 bending:
-55 MB/s, the 3D paper study killed at 24 GB); on the one thread, none does.
+A ``HostSolver`` holds one run's pattern and factor: the loading loop that uses it runs on the
+host (``quasistatic.load``), calling compiled kernels for the pair terms and this module's
+CG for each Newton direction, so the factor is a plain Python object that the run makes,
+renews when CG starts to need more than ``REFACTOR_AFTER`` iterations with it, and drops when
+it ends. Everything runs on the caller's thread, where SuperLU frees what it made (SciPy tracks
+SuperLU's allocations per thread: a factor freed on another thread is never freed).
 """
 from __future__ import annotations
 
-import collections
-import concurrent.futures
 import ctypes
 import functools
-import itertools
-import threading
 from typing import Callable, NamedTuple
 
-import jax
-import jax.numpy as jnp
 import numba
 import numba.extending
 import numpy as np
@@ -63,17 +43,8 @@ import scipy.sparse.csgraph as csgraph
 import scipy.sparse.linalg as sparse_linalg
 import threadpoolctl
 
-# Live factors: one per run (a vmapped batch: one per lane, so this is also the largest vmapped
-# batch on the direct solver, ``quasistatic.load``). Each run frees its previous factor when it
-# makes a new one and the rest when it ends (also on an exception); past the bound the factor
-# used least recently is dropped.
-CAPACITY = 1024
-_factors: collections.OrderedDict[int, object] = collections.OrderedDict()
-_lock = threading.Lock()
-_handles = itertools.count(1)
-# The one thread that makes, uses and frees SuperLU factors (see the module docstring).
-_HOST_THREAD = "coatjax-direct"
-_host = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix=_HOST_THREAD)
+from coatjax.solvers import newton
+
 _blas = threadpoolctl.ThreadpoolController()
 
 
@@ -91,7 +62,7 @@ class _Pattern:
         # contact candidates): taking them is then free, not a copy of every pair's terms.
         one_run = real.size and real[-1] - real[0] + 1 == real.size
         self.take = slice(real[0], real[-1] + 1) if one_run else real
-        # Copies: a callback's arguments are XLA's buffers, reused once it returns.
+        # Copies: the arguments may be views of XLA's buffers.
         self.i, self.j = np.array(i[self.take]), np.array(j[self.take])
         self.size = n * dim
         comp = np.arange(dim)
@@ -227,7 +198,7 @@ class _BandCholesky:
     particle order, factored in float64 and kept in float32.
 
     Why float32: a run's solves stream the whole factor from memory twice each (7 MB in float64
-    for 3D 100 x 10 x 10 with stop 16's 191-wide band, where a solve took 1.0 ms inside a run
+    for 3D 100 x 10 x 10 with a 191-wide band, where a solve took 1.0 ms inside a run
     against 0.55 ms back to back),
     so halving it speeds them up, and the factor is only a preconditioner of CG, whose own
     products stay in float64. ``L L^T`` of the rounded factor is still exactly symmetric positive
@@ -257,18 +228,13 @@ def factorise(matrix, pattern):
         try:
             return _BandCholesky(matrix, pattern)
         except linalg.LinAlgError:
-            # Not definite in round-off: LU without pivoting still goes through. The scene's later
-            # steps then go to ``_host``, where this SuperLU factor is made too (and so freed).
+            # Not definite in round-off: LU without pivoting still goes through, for this run's
+            # later factors too.
             pattern.banded = False
-
-    def lu():
-        # The matrix is symmetric positive definite: a minimum-degree ordering of its own graph
-        # and no pivoting (15-20 % less time to factor and to solve than COLAMD, 3D 100 x 10 x 10).
-        return sparse_linalg.splu(matrix, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-                                  options=dict(SymmetricMode=True))
-
-    on_host = threading.current_thread().name.startswith(_HOST_THREAD)
-    return lu() if on_host else _host.submit(lu).result()
+    # The matrix is symmetric positive definite: a minimum-degree ordering of its own graph and
+    # no pivoting (15-20 % less time to factor and to solve than COLAMD, 3D 100 x 10 x 10).
+    return sparse_linalg.splu(matrix, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                              options=dict(SymmetricMode=True))
 
 
 # The band is factored where it holds at most this many times the matrix's own entries. Band
@@ -281,26 +247,12 @@ def factorise(matrix, pattern):
 # its side), but up to these sizes LAPACK's dense kernels more than make up for it.
 BAND_LIMIT = 36
 
-_patterns: collections.OrderedDict[tuple, _Pattern] = collections.OrderedDict()
-_patterns_lock = threading.Lock()
-
-
-def _pattern(i, j, n, dim):
-    key = (n, dim, hash(i.tobytes()), hash(j.tobytes()))
-    with _patterns_lock:  # XLA's callback threads and ``_host`` both look patterns up
-        pattern = _patterns.pop(key, None) or _Pattern(i, j, n, dim)
-        _patterns[key] = pattern
-        while len(_patterns) > CAPACITY:  # the scenes being run now (a vmapped sweep's lanes)
-            _patterns.popitem(last=False)
-    return pattern
-
-
 def assemble(i, j, n, k, f_over_d, free):
     """The free-free Hessian of the pair blocks ``|k| n n^T + |f/d| (I - n n^T)`` of pairs
     ``(i, j)`` (``newton.PairHessian.blocks(positive=True)``) as a CSC matrix over all
     ``N * dim`` components (``_assemble``)."""
     i, j, n, k, f_over_d, free = (np.asarray(a) for a in (i, j, n, k, f_over_d, free))
-    pattern = _pattern(i, j, *free.shape)
+    pattern = _Pattern(i, j, *free.shape)
     take = lambda a: np.ascontiguousarray(a[pattern.take], dtype=np.float64)
     return _assemble(pattern, take(n), np.abs(take(k)), np.abs(take(f_over_d)), free)
 
@@ -319,144 +271,58 @@ def _assemble(pattern, n, k, f_over_d, free):
 
 
 # A factor is renewed once CG needs more than this many iterations with it: a factor costs
-# about as much as 20 CG iterations with one (3D 100 x 10 x 10, stop 18: 7.5 ms to factor and
+# about as much as 20 CG iterations with one (3D 100 x 10 x 10: 7.5 ms to factor and
 # 0.8 ms to assemble, against 0.29 ms per solve, 0.074 ms per product and 0.04 ms of vector work),
 # so one this far off pays for its own replacement within a few Newton steps. 6, 10, 12 and 16
-# were no better over three seeds and the other speed-target scenes (README, stop 18).
+# were no better over three seeds and the other speed-target scenes.
 REFACTOR_AFTER = 8
 
 
-def _pcg(matvec, b, precond, rtol, max_iter):
-    """``newton._pcg`` on the host: CG for ``H p = b`` preconditioned by ``precond``, stopped at
-    ``|r| <= rtol |b|``, after ``max_iter`` iterations or on negative curvature (Steihaug)."""
-    z0 = precond(b)
-    p, r, d = np.zeros_like(b), b.copy(), z0
-    rz, bound = np.vdot(b, z0), rtol * np.linalg.norm(b)
-    k = 0
-    while k < max_iter and np.linalg.norm(r) > bound:
-        hd = matvec(d)
-        curvature = np.vdot(d, hd)
-        k += 1
-        if curvature <= 0:  # keep what we have; if nothing yet, the preconditioned gradient
-            p = z0 if k == 1 else p
-            break
-        alpha = rz / curvature
-        p, r = p + alpha * d, r - alpha * hd
-        z = precond(r)
-        rz, rz_old = np.vdot(r, z), rz
-        d = z + (rz / rz_old) * d
-    return p, k
+class HostSolver:
+    """Newton directions of one run: CG on the host, preconditioned by a direct factor of an
+    earlier Hessian (``factorise``; both block terms in absolute value, so it is positive
+    definite), renewed before a solve once the last one needed more than ``REFACTOR_AFTER``
+    iterations. The pattern is made from the first Hessian's pairs (a run's pairs never change).
+    """
 
+    def __init__(self):
+        self.pattern = None
+        self.factor = None
+        self.stale = True
+        self.factorisations = 0
 
-_stale: set[int] = set()
+    def solve(self, hessian, free, b, rtol, max_iter):
+        """``(p, iterations)`` with ``H_ff p = b`` to ``|r| <= rtol |b|`` (``hessian`` a
+        ``newton.PairHessian``, ``free`` and ``b`` (N, dim); NumPy or JAX arrays)."""
+        terms = np.concatenate([np.asarray(hessian.n), np.asarray(hessian.k)[:, None],
+                                np.asarray(hessian.f_over_d)[:, None]], axis=1)
+        return self.solve_terms(hessian.i, hessian.j, terms, free, b, rtol, max_iter)
 
-
-def _store(lu, old):
-    with _lock:
-        _factors.pop(int(old), None)
-        _stale.discard(int(old))
-        handle = next(_handles) % (2**31 - 1)
-        _factors[handle] = lu
-        while len(_factors) > CAPACITY:
-            _stale.discard(_factors.popitem(last=False)[0])
-    return handle
-
-
-def _direction_host(handle, active, i, j, terms, vectors, rtol, *, max_iter, keep):
-    # Under ``vmap`` every argument comes with the batch's leading axes (``broadcast_all``), and
-    # one callback solves every lane of the batch: the lanes' CGs run here one after another, each
-    # as long as it needs, instead of in lock step inside XLA; ``active`` False: a lane whose
-    # Newton loop has stopped (its result is discarded), skipped.
-    # SuperLU factors live on ``_host`` (module docstring). A band factor is plain NumPy arrays, so
-    # its steps run on the callback's own thread: the hand-over to another thread and back costs
-    # XLA time of its own after each step (whole runs inline against handed over, alternated:
-    # 0.95x the time in 3D 100 x 10 x 10 tension, 0.84x in 2D 300 x 30 bending).
-    handle, active, i, j, terms, vectors, rtol = (np.asarray(a) for a in (handle, active, i, j, terms, vectors, rtol))
-    lead = handle.shape  # () for one run
-    lanes = lambda a, tail: a.reshape((-1,) + a.shape[a.ndim - tail:])
-    handle, active, rtol = handle.reshape(-1), active.reshape(-1), rtol.reshape(-1)
-    i, j, terms, vectors = lanes(i, 1), lanes(j, 1), lanes(terms, 2), lanes(vectors, 3)
-    p, its, handle = np.zeros(vectors[:, 1].shape, vectors.dtype), np.zeros(handle.size, np.int32), handle.astype(np.int32)
-    # One BLAS thread: XLA's own threads wait on this callback on the same cores, and OpenBLAS's
-    # second thread only contends with them (3D 100 x 10 x 10 tension on 2 cores: 6.9 against
-    # 8.4 s with OpenBLAS's default of 2 threads, alternated twice). The limit is
-    # process-wide while it lasts (OpenBLAS has no per-thread setting) and costs ~16 us, once
-    # for all of a batch's lanes.
-    with _blas.limit(limits=1, user_api="blas"):
-        for lane in np.flatnonzero(active):
-            pattern = _pattern(i[lane], j[lane], *vectors.shape[2:])
-            args = (pattern, int(handle[lane]), terms[lane], vectors[lane], float(rtol[lane]), max_iter, keep)
-            p[lane], its[lane], handle[lane] = (_direction(*args) if pattern.banded
-                                                else _host.submit(_direction, *args).result())
-    return p.reshape(lead + p.shape[1:]), its.reshape(lead), handle.reshape(lead)
-
-
-def _direction(pattern, handle, terms, vectors, rtol, max_iter, keep):
-    dtype = vectors.dtype
-    dim = vectors.shape[-1]
-    terms, (free, b) = terms.astype(np.float64, copy=False), vectors.astype(np.float64, copy=False)
-    with _lock:
-        lu = _factors.get(handle)
-        if lu is not None:
-            _factors.move_to_end(handle)
-        renew = handle < 0 or handle in _stale
-    if lu is None and not renew:
-        raise RuntimeError(f"coatjax: direct factor {handle} is no longer held: a handle is good until the "
-                           f"factor is renewed or released, and at most {CAPACITY} are held at once; "
-                           "use linear_solver='iterative' to run without host factors")
-    # Padded slots (self-pairs, 15 % of the 3D 100 x 10 x 10 scene's) carry nothing: left out.
-    real = terms[pattern.take]
-    n, k, f_over_d = real[:, :dim], real[:, dim], real[:, dim + 1]
-    if renew:
-        lu = factorise(_assemble(pattern, n, np.abs(k), np.abs(f_over_d), free), pattern)
-        handle = _store(lu, handle)
-    # The operator of ``newton._masked_system``: H on the free components, with its whisper of
-    # Levenberg damping.
-    damping = 1e-12 * float(np.max(np.abs(k) + np.abs(f_over_d), initial=0.0))
-    matvec = lambda v: _masked_product(v, free, pattern, n, k, f_over_d, damping)
-    precond = lambda r: lu.solve(r.reshape(-1)).reshape(b.shape) * free
-    p, its = _pcg(matvec, b * free, precond, rtol, max_iter)
-    if not keep:
-        _drop(handle)
-        handle = -1
-    elif its > REFACTOR_AFTER:
-        with _lock:
-            _stale.add(handle)
-    return p.astype(dtype), np.asarray(its, np.int32), np.asarray(handle, np.int32)
-
-
-def newton_direction(handle, hessian, free, b, rtol, max_iter, keep=True, active=True):
-    """Solve ``H_ff p = b`` (``hessian`` a ``newton.PairHessian``) by CG on the host,
-    preconditioned by the sparse LU of an earlier Hessian (both block terms in absolute value, so
-    it is positive definite), ``handle``: ``-1`` for none yet. The factor is renewed before the
-    solve if the last solve with it took more than ``REFACTOR_AFTER`` iterations (the old one is
-    freed). ``max_iter`` (int) and ``keep`` are static; ``keep=False``: a one-off solve, the
-    factor freed at once (handle ``-1`` returned). ``active`` False: nothing is solved (``p = 0``,
-    the handle unchanged), for lanes of a vmapped loop that have stopped. One host callback per
-    solve, also under ``vmap``: a batch's lanes are solved in one callback. Returns
-    ``(p, iterations, handle)``."""
-    shapes = (jax.ShapeDtypeStruct(b.shape, b.dtype), jax.ShapeDtypeStruct((), jnp.int32),
-              jax.ShapeDtypeStruct((), jnp.int32))
-    # XLA hands each callback argument over on its own (about 80 us apiece here, whatever its
-    # size), so the pair terms go as one (P, dim + 2) array and ``free``, ``b`` as one.
-    terms = jnp.concatenate([hessian.n, hessian.k[:, None], hessian.f_over_d[:, None]], axis=1)
-    vectors = jnp.stack([free.astype(b.dtype), b])
-    host = functools.partial(_direction_host, max_iter=int(max_iter), keep=bool(keep))
-    return jax.pure_callback(host, shapes, handle, jnp.asarray(active), hessian.i, hessian.j, terms, vectors, rtol,
-                             vmap_method="broadcast_all")
-
-
-def release(handle):
-    """Free a factor from the host table (host side, after a run)."""
-    _host.submit(_drop, int(handle)).result()
-
-
-def _drop(handle):
-    with _lock:
-        _factors.pop(handle, None)
-        _stale.discard(handle)
-
-
-def held():
-    """How many factors the host table holds (for tests)."""
-    return len(_factors)
+    def solve_terms(self, i, j, terms, free, b, rtol, max_iter):
+        """``solve`` with the Hessian's pair terms as one (P, dim + 2) array ``[n, k, f/d]`` of
+        the pairs ``(i, j)`` (``newton.host_terms``: one copy off the device, not three)."""
+        if self.pattern is None:
+            self.pattern = _Pattern(np.asarray(i), np.asarray(j), *np.shape(free))
+        pattern = self.pattern
+        free = np.asarray(free, np.float64)
+        b = np.asarray(b, np.float64)
+        dim = free.shape[1]
+        # Padded slots (self-pairs, 15 % of the 3D 100 x 10 x 10 scene's) carry nothing: left out.
+        real = np.asarray(terms, np.float64)[pattern.take]
+        n, k, f_over_d = (np.ascontiguousarray(a) for a in (real[:, :dim], real[:, dim], real[:, dim + 1]))
+        # One BLAS thread: OpenBLAS's second thread only contends with XLA's threads for the two
+        # cores of a laptop-sized machine (3D 100 x 10 x 10 tension: 6.9 against 8.4 s with two).
+        with _blas.limit(limits=1, user_api="blas"):
+            if self.stale or self.factor is None:
+                self.factor = None  # freed before its successor is made
+                self.factor = factorise(_assemble(pattern, n, np.abs(k), np.abs(f_over_d), free), pattern)
+                self.factorisations += 1
+            # The operator of ``newton._masked_system``: H on the free components, with its whisper
+            # of Levenberg damping.
+            damping = 1e-12 * float(np.max(np.abs(k) + np.abs(f_over_d), initial=0.0))
+            matvec = lambda v: _masked_product(v, free, pattern, n, k, f_over_d, damping)
+            precond = lambda r: self.factor.solve(r.reshape(-1)).reshape(b.shape) * free
+            p, its = newton.pcg(matvec, b * free, precond, rtol, max_iter, xp=np, while_loop=newton.host_while)
+        its = int(its)
+        self.stale = its > REFACTOR_AFTER
+        return p, its

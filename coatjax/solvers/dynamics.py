@@ -302,32 +302,14 @@ def _kinetic_energy(state: _State, mass):
 @jax.jit
 def _start_deflection(free, scene, rhs, shift_mass):
     """Solve ``(K_ff + shift M) delta = rhs`` on the free components at the reference state
-    (``shift_mass = shift * m``, (N,)) by Jacobi-preconditioned CG."""
+    (``shift_mass = shift * m``, (N,)) by Jacobi-preconditioned CG (``newton.pcg``)."""
     alive = scene.bond_mask
     grad = lambda y: _grad(y, alive, scene)
     rest = jnp.zeros_like(scene.x0)
     diag = newton.hessian_diagonal(rest, alive, scene) * free + shift_mass[:, None]
     minv = free / jnp.where(free > 0, diag, 1.0)
     op = lambda d: (jax.jvp(grad, (rest,), (d * free,))[1] + shift_mass[:, None] * d) * free
-    b = rhs * free
-    bnorm = jnp.linalg.norm(b)
-
-    def cond(c):
-        k, _, r, _, _ = c
-        return (k < 20000) & (jnp.linalg.norm(r) > 1e-12 * bnorm)
-
-    def body(c):
-        k, x, r, p, rz = c
-        q = op(p)
-        alpha = rz / jnp.vdot(p, q)
-        x, r = x + alpha * p, r - alpha * q
-        z = minv * r
-        rz_new = jnp.vdot(r, z)
-        return k + 1, x, r, z + (rz_new / rz) * p, rz_new
-
-    z = minv * b
-    init = (jnp.zeros((), jnp.int32), jnp.zeros_like(b), b, z, jnp.vdot(b, z))
-    k, x, *_ = jax.lax.while_loop(cond, body, init)
+    x, k = newton.pcg(op, rhs * free, lambda r: minv * r, 1e-12, 20000)
     return x * free, k
 
 

@@ -13,13 +13,15 @@ bridge) ends CG early, as in Steihaug's method. Only the free components (``free
 """
 from __future__ import annotations
 
+from functools import partial
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 
+import numpy as np
+
 from coatjax import scene as scene_lib
-from coatjax.solvers import direct
 
 # With a direct preconditioner CG is capped: a stale factor is renewed, not iterated around.
 MAX_CG_DIRECT = 60
@@ -30,7 +32,6 @@ class MinimiseInfo(NamedTuple):
     cg_steps: jax.Array
     residual: jax.Array  # max |force| on a free component at the end, MPa * length^2
     converged: jax.Array
-    factor: jax.Array    # handle of the direct factor in use at the end (-1: iterative solver)
     gradient: jax.Array  # (N, dim) energy gradient at the end, held components included
 
 
@@ -161,41 +162,106 @@ def _coarse_factor(block, hessian, free, aggregate, n_coarse):
     return jax.scipy.linalg.cho_factor(kc)
 
 
-def _pcg(hvp, b, precond, rtol, max_iter):
-    """Preconditioned CG for ``H p = b``; stops at ``|r| <= rtol |b|`` or on negative curvature."""
+def host_while(cond, body, state):
+    """``jax.lax.while_loop``'s semantics as a Python loop, for ``pcg`` on NumPy arrays."""
+    while cond(state):
+        state = body(state)
+    return state
+
+
+def pcg(hvp, b, precond, rtol, max_iter, *, xp=jnp, while_loop=jax.lax.while_loop):
+    """Preconditioned conjugate gradients for ``H p = b``; stops at ``|r| <= rtol |b|``, after
+    ``max_iter`` iterations, or on negative curvature (Steihaug: it keeps what it has, or, at the
+    first iteration, the preconditioned right-hand side). Returns ``(p, iterations)``.
+
+    The one CG of the engine: traced (the default, one XLA loop) or, with ``xp=numpy`` and
+    ``while_loop=host_while``, on the host (``direct.HostSolver``, whose products and
+    preconditioner are NumPy and compiled host code).
+    """
 
     def cond(s):
         k, _, r, _, _, stop = s
-        return (k < max_iter) & ~stop & (jnp.linalg.norm(r) > rtol * jnp.linalg.norm(b))
+        return (k < max_iter) & ~stop & (xp.linalg.norm(r) > rtol * xp.linalg.norm(b))
 
     z0 = precond(b)
 
     def body(s):
         k, p, r, z_dir, rz, _ = s
         hz = hvp(z_dir)
-        curvature = jnp.vdot(z_dir, hz)
+        curvature = xp.vdot(z_dir, hz)
         negative = curvature <= 0
-        alpha = rz / jnp.where(negative, 1.0, curvature)
+        alpha = rz / xp.where(negative, 1.0, curvature)
         # On negative curvature keep what we have; if nothing yet, the preconditioned gradient.
-        p_new = jnp.where(negative, jnp.where(k == 0, z0, p), p + alpha * z_dir)
-        r_new = jnp.where(negative, r, r - alpha * hz)
+        p_new = xp.where(negative, xp.where(k == 0, z0, p), p + alpha * z_dir)
+        r_new = xp.where(negative, r, r - alpha * hz)
         z = precond(r_new)
-        rz_new = jnp.vdot(r_new, z)
-        d_new = z + (rz_new / jnp.where(rz == 0, 1.0, rz)) * z_dir
+        rz_new = xp.vdot(r_new, z)
+        d_new = z + (rz_new / xp.where(rz == 0, 1.0, rz)) * z_dir
         return k + 1, p_new, r_new, d_new, rz_new, negative
 
-    init = (jnp.zeros((), jnp.int32), jnp.zeros_like(b), b, z0, jnp.vdot(b, z0), jnp.zeros((), bool))
-    k, p, *_ = jax.lax.while_loop(cond, body, init)
+    init = (xp.zeros((), xp.int32), xp.zeros_like(b), b, z0, xp.vdot(b, z0), xp.zeros((), bool))
+    k, p, *_ = while_loop(cond, body, init)
     return p, k
 
 
-def minimise(disp, free, alive, scene, *, force_tol, max_newton=60, max_cg=4000, cg_rtol=1e-6, max_move=None,
-             factor=None):
-    """Minimise the scene's energy over the components where ``free`` is 1.
+def _start(disp, alive, scene):
+    """The Newton loop's state at ``disp``: ``(iterations, disp, (energy, gradient, PairHessian),
+    cg_iterations, stalled)``."""
+    zero = jnp.zeros((), jnp.int32)
+    return zero, disp, pair_state(disp, alive, scene), zero, jnp.zeros((), bool)
 
-    Each Newton step's CG is preconditioned either by the two-level preconditioner
-    (``factor=None``) or by a sparse direct factor of an earlier Hessian (``solvers.direct``),
-    renewed when CG needs more than ``direct.REFACTOR_AFTER`` iterations with it.
+
+def _unconverged(s, free, force_tol, max_newton):
+    it, _, (_, g, _), _, stalled = s
+    return (it < max_newton) & (jnp.max(jnp.abs(g * free)) > force_tol) & ~stalled
+
+
+def _step(s, p, cg_iterations, free, alive, scene, max_move):
+    """The Newton loop's state after a step along the direction ``p`` (from ``H_ff p = -g``):
+    at most ``max_move`` per component, backtracked on the energy."""
+    it, y, current, cg_total, _ = s
+    e, g, _ = current
+    g = g * free
+    energy = lambda z: scene_lib.energy(z, alive, scene)
+    # A loose fragment pushed by a contact has (almost) no stiffness along its escape, so the
+    # Newton step there is unbounded; no particle moves more than max_move per step.
+    p = p * jnp.minimum(1.0, max_move / jnp.maximum(jnp.max(jnp.abs(p)), 1e-300))
+    slope = jnp.vdot(g, p)
+    # Backtracking on the energy, with slack for its round-off near the minimum.
+    slack = max(1e-13, 16 * float(jnp.finfo(e.dtype).eps)) * (jnp.abs(e) + 1.0)
+
+    def ls_cond(c):
+        a, e_try = c
+        # A trial point whose energy is not finite is rejected like one that is too high.
+        too_high = ~jnp.isfinite(e_try) | (e_try > e + 1e-4 * a * slope + slack)
+        return too_high & (a > 1e-8)
+
+    def ls_body(c):
+        a, _ = c
+        return a * 0.5, energy(y + 0.5 * a * p)
+
+    # The full step is nearly always taken, so the next step's gradient and Hessian are
+    # evaluated with its energy; only a backtracked step evaluates them again.
+    trial = pair_state(y + p, alive, scene)
+    alpha, e_new = jax.lax.while_loop(ls_cond, ls_body, (jnp.ones((), y.dtype), trial[0]))
+    accept = jnp.isfinite(e_new)
+    y_new = jnp.where(accept, y + alpha * p, y)
+    new = jax.lax.cond(alpha < 1, lambda: pair_state(y_new, alive, scene), lambda: trial)
+    new = jax.tree.map(lambda a, b: jnp.where(accept, a, b), new, current)
+    # A rejected step leaves y as it was, and the next iteration would repeat it exactly.
+    return it + 1, y_new, new, cg_total + cg_iterations, ~accept
+
+
+def _info(s, free, force_tol):
+    it, disp, (_, g, _), cg_total, _ = s
+    residual = jnp.max(jnp.abs(g * free))
+    return disp, MinimiseInfo(it, cg_total, residual, residual <= force_tol, g)
+
+
+def minimise(disp, free, alive, scene, *, force_tol, max_newton=60, max_cg=4000, cg_rtol=1e-6, max_move=None):
+    """Minimise the scene's energy over the components where ``free`` is 1 (traced: one XLA
+    program, which ``jit``, ``vmap`` and accelerators take). Each Newton step's CG is
+    preconditioned by the two-level preconditioner (``_masked_system``).
 
     Args:
       disp: (N, dim) start, displacements from ``scene.x0``; prescribed components keep their
@@ -205,84 +271,79 @@ def minimise(disp, free, alive, scene, *, force_tol, max_newton=60, max_cg=4000,
       force_tol: stop when every free force component is below this (MPa * length^2).
       max_move: largest move of any component per Newton step (default a tenth of the mean
         radius).
-      factor: handle (int32 scalar) of the direct factor to start from, ``-1`` for none yet;
-        ``None`` for the iterative solver.
 
     Returns ``(disp, MinimiseInfo)``.
     """
-    energy = lambda y: scene_lib.energy(y, alive, scene)
-    state = lambda y: pair_state(y, alive, scene)
     max_move = 0.1 * scene.r_mean if max_move is None else max_move
-    use_direct = factor is not None
-
-    def cond(s):
-        it, _, (_, g, _), _, stalled, _ = s
-        return (it < max_newton) & (jnp.max(jnp.abs(g * free)) > force_tol) & ~stalled
 
     def body(s):
-        it, y, current, cg_total, _, handle = s
-        e, g, hessian = current
-        g = g * free
-        if use_direct:
-            # (Under vmap the body runs for lanes that have stopped too; their host solves are skipped.)
-            p, k, handle = direct.newton_direction(handle, hessian, free, -g, cg_rtol, min(max_cg, MAX_CG_DIRECT),
-                                                   active=cond(s))
-        else:
-            hvp, precond = _masked_system(hessian, free, scene)
-            p, k = _pcg(hvp, -g, precond, cg_rtol, max_cg)
-        # A loose fragment pushed by a contact has (almost) no stiffness along its escape, so
-        # the Newton step there is unbounded; no particle moves more than max_move per step.
-        p = p * jnp.minimum(1.0, max_move / jnp.maximum(jnp.max(jnp.abs(p)), 1e-300))
-        slope = jnp.vdot(g, p)
-        # Backtracking on the energy, with slack for its round-off near the minimum.
-        slack = max(1e-13, 16 * float(jnp.finfo(e.dtype).eps)) * (jnp.abs(e) + 1.0)
+        _, _, (_, g, hessian), _, _ = s
+        hvp, precond = _masked_system(hessian, free, scene)
+        p, k = pcg(hvp, -g * free, precond, cg_rtol, max_cg)
+        return _step(s, p, k, free, alive, scene, max_move)
 
-        def ls_cond(c):
-            a, e_try = c
-            # A trial point whose energy is not finite is rejected like one that is too high.
-            too_high = ~jnp.isfinite(e_try) | (e_try > e + 1e-4 * a * slope + slack)
-            return too_high & (a > 1e-8)
-
-        def ls_body(c):
-            a, _ = c
-            return a * 0.5, energy(y + 0.5 * a * p)
-
-        # The full step is nearly always taken, so the next step's gradient and Hessian are
-        # evaluated with its energy; only a backtracked step evaluates them again.
-        trial = state(y + p)
-        alpha, e_new = jax.lax.while_loop(ls_cond, ls_body, (jnp.ones((), y.dtype), trial[0]))
-        accept = jnp.isfinite(e_new)
-        y_new = jnp.where(accept, y + alpha * p, y)
-        new = jax.lax.cond(alpha < 1, lambda: state(y_new), lambda: trial)
-        new = jax.tree.map(lambda a, b: jnp.where(accept, a, b), new, current)
-        # A rejected step leaves y as it was, and the next iteration would repeat it exactly.
-        return it + 1, y_new, new, cg_total + k, ~accept, handle
-
-    handle = jnp.asarray(-1 if factor is None else factor, jnp.int32)
-    zero = jnp.zeros((), jnp.int32)
-    init = (zero, disp, state(disp), zero, jnp.zeros((), bool), handle)
-    it, disp, (_, g, _), cg_total, _, handle = jax.lax.while_loop(cond, body, init)
-    residual = jnp.max(jnp.abs(g * free))
-    return disp, MinimiseInfo(it, cg_total, residual, residual <= force_tol, handle, g)
+    s = jax.lax.while_loop(lambda s: _unconverged(s, free, force_tol, max_newton), body, _start(disp, alive, scene))
+    return _info(s, free, force_tol)
 
 
-def linear_response(disp, free, alive, scene, direction, *, rtol=1e-10, max_cg=20000, use_direct=False):
+def host_terms(s, free):
+    """What a host solve needs of the Newton state ``s``: the Hessian's pair terms as one
+    (P, dim + 2) array ``[n, k, f/d]`` and the right-hand side ``-g`` on the free components."""
+    _, _, (_, g, hessian), _, _ = s
+    terms = jnp.concatenate([hessian.n, hessian.k[:, None], hessian.f_over_d[:, None]], axis=1)
+    return terms, -g * free
+
+
+@partial(jax.jit, static_argnames="max_newton")
+def _step_on_host(s, p, cg_iterations, free, alive, scene, max_move, force_tol, max_newton):
+    """``_step``, whether the Newton loop goes on, and the next host solve's ``host_terms``, in
+    one compiled call."""
+    s = _step(s, p, cg_iterations, free, alive, scene, max_move)
+    return s, _unconverged(s, free, force_tol, max_newton), host_terms(s, free)
+
+
+def iterate_on_host(s, going, terms, free, alive, scene, *, force_tol, solver, max_newton=60, max_cg=MAX_CG_DIRECT,
+                    cg_rtol=1e-6, max_move=None):
+    """The Newton loop of ``minimise`` from its state ``s`` (``_start``; ``going``: whether it
+    is unconverged there; ``terms``: its ``host_terms``), with each direction from ``solver`` (a
+    ``direct.HostSolver``): the loop runs here, each step is one compiled call, each direction
+    a solve on the host. Returns the final state (``_info`` gives ``minimise``'s result)."""
+    max_move = 0.1 * scene.r_mean if max_move is None else max_move
+    i, j = scene_lib.pairs(scene)
+    free_host = np.asarray(free)
+    while bool(going):
+        p, k = solver.solve_terms(i, j, terms[0], free_host, terms[1], cg_rtol, max_cg)
+        # NumPy arguments: jit copies them in on its own fast path.
+        s, going, terms = _step_on_host(s, p.astype(free_host.dtype), np.int32(k), free, alive, scene, max_move,
+                                        force_tol, max_newton)
+    return s
+
+
+def linear_response(disp, free, alive, scene, direction, *, rtol=1e-10, max_cg=20000, solver=None):
     """Free displacement ``v`` that balances a prescribed displacement ``direction`` to first order.
 
     Solves ``H_ff v = -(H direction)_f`` at displacements ``disp``; ``direction + v`` is the tangent of the
-    equilibrium path, so ``d(reaction)/du`` comes out exactly (no fitted slope). ``use_direct``:
-    CG preconditioned by a one-off sparse LU (``solvers.direct``) instead of the two-level one.
+    equilibrium path, so ``d(reaction)/du`` comes out exactly (no fitted slope). ``solver``: a
+    ``direct.HostSolver`` to solve on the host (not traceable) instead of by the two-level CG.
     ``rtol`` is floored at 100 times the precision's epsilon (1.2e-5 in float32).
     """
     rtol = max(rtol, 100 * float(jnp.finfo(disp.dtype).eps))
-    hessian = pair_hessian(disp, alive, scene)
-    rhs = -hessian.matvec(direction) * free
-    if use_direct:
-        v, k, _ = direct.newton_direction(-1, hessian, free, rhs, rtol, max_cg, keep=False)
-    else:
-        hvp, precond = _masked_system(hessian, free, scene)
-        v, k = _pcg(hvp, rhs, precond, rtol, max_cg)
+    if solver is not None:
+        hessian, rhs = _response_system_jit(disp, free, alive, scene, direction)
+        v, k = solver.solve(hessian, free, rhs, rtol, max_cg)
+        return jnp.asarray(v, disp.dtype) * free, k
+    hessian, rhs = _response_system(disp, free, alive, scene, direction)
+    hvp, precond = _masked_system(hessian, free, scene)
+    v, k = pcg(hvp, rhs, precond, rtol, max_cg)
     return v * free, k
+
+
+def _response_system(disp, free, alive, scene, direction):
+    hessian = pair_hessian(disp, alive, scene)
+    return hessian, -hessian.matvec(direction) * free
+
+
+_response_system_jit = jax.jit(_response_system)
 
 
 def hessian_diagonal(disp, alive, scene):

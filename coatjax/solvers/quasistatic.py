@@ -25,7 +25,7 @@ import numpy as np
 
 from coatjax import scene as scene_lib
 from coatjax import _validate
-from coatjax.solvers import direct, newton
+from coatjax.solvers import newton
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,10 +45,11 @@ class QuasiStatic:
       cg_rtol: relative residual at which each Newton step's conjugate-gradient solve stops.
       tail: after failure, loading goes on to ``tail`` times the failure displacement.
       linear_solver: how each Newton step solves ``H p = -g``: ``"direct"`` (CG preconditioned by
-        a reused sparse LU on the host, ``solvers.direct``: 4-5x faster on full-size samples),
-        ``"iterative"`` (CG with the two-level preconditioner: no host callbacks) or
-        ``"auto"`` (the default): direct for a single run of at least ``DIRECT_FROM`` position
-        components and for vmapped batches on the CPU, iterative otherwise (``resolved``).
+        a reused direct factor on the host, ``solvers.direct.HostSolver``; the loading
+        loop then runs in Python around compiled steps), ``"iterative"`` (CG with the two-level
+        preconditioner; the whole loop is one XLA program, so it vmaps and runs on an
+        accelerator) or ``"auto"`` (the default): direct for a single run of at least
+        ``DIRECT_FROM`` position components on the CPU, iterative otherwise (``resolved``).
       dtype: ``"float64"`` (default) or ``"float32"``: the precision the scene is solved in
         (the hard model only; results come back as float64). Float32 works because the state is
         displacements (``scene``); each equilibrium's force tolerance is raised to
@@ -56,18 +57,16 @@ class QuasiStatic:
         displacements) where that is higher: round-off of the displacements stops Newton's
         method near a fifth of it.
 
-    ``force_tol`` 1e-3 is 1.6 times faster than 1e-6 in the 3D scenes of ``coatjax.bench``
-    (stop 18), for errors within 4.3e-5 of its. Equilibria that are not
-    recorded (a trial step that is cut back, a round of a cascade that breaks more bonds) are
-    solved to ``10 * force_tol`` (at most ``LOOSE_TOL`` of a bridge's strength); one that is
-    recorded is polished to ``force_tol`` before anything is decided on it. On 3D
-    100 x 10 x 10 tension (Zhu 77 %, stop 17) that takes 8 % fewer Newton steps (1 246 against 1 356)
-    and 7 % fewer CG iterations, and moves the peak and failure strain by 1e-8 and 3e-6.
-    ``break_tol`` is 5e-4 since stop 18 (0.001 in stop 17, 0.002 before): on that scene, against
-    a reference at ``force_tol=1e-6, break_tol=2e-4``, 0.002 was off by 3.8e-4 (peak) and 7.0e-4
-    (failure strain) in stop 17; in stop 18, 0.001 by 8.8e-5 and 3.2e-4 and 5e-4 by 2.8e-5 and
-    1.1e-4, in the same time (7.1 and 7.6 s against 7.4 and 7.5 s, alternated). On 2D 300 x 30
-    bending, 5e-4 is off by 3.1e-5 and 3.9e-5 against 7.9e-5 and 1.1e-4.
+    ``force_tol`` 1e-3 is 1.6 times faster than 1e-6 in the 3D scenes of ``coatjax.bench``, for
+    errors within 4.3e-5 of its. Equilibria that are not recorded (a trial step that is cut
+    back, a round of a cascade that breaks more bonds) are solved to ``10 * force_tol`` (at most
+    ``LOOSE_TOL`` of a bridge's strength); one that is recorded is polished to ``force_tol``
+    before anything is decided on it. On 3D 100 x 10 x 10 tension (Zhu 77 %) that takes 8 %
+    fewer Newton steps (1 246 against 1 356) and 7 % fewer CG iterations, and moves the peak and
+    failure strain by 1e-8 and 3e-6. ``break_tol`` 5e-4: on that scene, against a reference at
+    ``force_tol=1e-6, break_tol=2e-4``, it is off by 2.8e-5 (peak) and 1.1e-4 (failure strain),
+    against 8.8e-5 and 3.2e-4 at 0.001, in the same time (7.6 s against 7.5 s, alternated); on
+    2D 300 x 30 bending by 3.1e-5 and 3.9e-5 against 7.9e-5 and 1.1e-4.
     """
 
     step: float = 0.1
@@ -108,6 +107,13 @@ class LoadPath:
         ``d load / d u`` at ``u = 0``. x, alive: final positions and bond state. stats: solver
         counters and timings. x_failure: positions at the equilibrium where the sample failed
         (None if it did not, or if the solver does not record it).
+
+    The smooth model's runs (``sensitivity.Softening``) also record, with ``P`` parameters
+    (``sensitivity.PARAMS``): du, dload: (K, P) the derivatives of ``u`` and ``load``; event:
+    (K,) whether a point is a located failure onset; dtangent: (P,) the gradient of
+    ``tangent``; kappa: (M,) the bonds' history-maximum strains; weights: (M,) the smooth bond
+    criterion. Their ``alive`` is ``weights`` times the bonds' survival, and ``broken`` counts
+    the bonds whose survival has reached 0.
     """
 
     u: np.ndarray
@@ -119,71 +125,94 @@ class LoadPath:
     alive: np.ndarray
     stats: dict
     x_failure: np.ndarray | None = None
+    du: np.ndarray | None = None
+    dload: np.ndarray | None = None
+    event: np.ndarray | None = None
+    dtangent: np.ndarray | None = None
+    kappa: np.ndarray | None = None
+    weights: np.ndarray | None = None
 
 
 # Where the direct solver starts to win (after compilation, Zhu 77 % tension to failure at rn = 1,
-# seed 0, medians of 5, alternated twice in one process; stop 18's host kernels): 2D 60 x 12 (398
+# seed 0, medians of 5, alternated twice in one process): 2D 60 x 12 (398
 # components) 0.099-0.108 s direct against 0.079-0.082 s iterative; 2D 80 x 12 (532) 0.18-0.20
 # against 0.21-0.23 s; 2D 100 x 12 (664) 0.52-0.56 against 1.03-1.09 s; 3D 30 x 8 x 8 (879) 1.17
 # against 1.71-1.76 s; 2D 150 x 20 (1 662) 0.64-0.78 against 1.89-1.95 s.
 DIRECT_FROM = 500
 
-# Smallest step a cut-back may make, as a fraction of the first step (``_iterate``).
+# Smallest step a cut-back may make, as a fraction of the first step (``_decide``).
 MIN_STEP = 1e-3
 
 # Largest force tolerance of an equilibrium that is not recorded, relative to a bridge's strength
 # (``_loose_tol``): the loosest ``force_tol`` accepts. With every equilibrium this loose,
-# ``coatjax.bench`` found errors of 4.6e-4 to 1.3e-3 (stop 17); used for unrecorded ones only
+# ``coatjax.bench`` found errors of 4.6e-4 to 1.3e-3; used for unrecorded ones only
 # (the default), they are 6.3e-5 to 2.9e-4.
 LOOSE_TOL = 1e-2
 
 
 def resolved(options: QuasiStatic, scene, batched=False) -> QuasiStatic:
     """``options`` with ``linear_solver="auto"`` replaced by the choice it makes for ``scene``:
-    the direct solver for one run of at least ``DIRECT_FROM`` position components and for a
-    vmapped batch on the CPU, the iterative one otherwise.
-
-    Why direct for batches whatever their size: its host callback solves every lane of a batch
-    in one call, each lane's CG running as long as that lane needs (``direct.newton_direction``),
-    while the iterative solver's CG, vmapped, runs every lane as long as the slowest one. On 64
-    tension runs of 2D 60 x 12 (``benchmarks/sweep_throughput.py``) that is 7.4 and 9.7 s in
-    stop 19 (6.6 and 7.1 s in stop 20) against stop 18's 75.5 s.
-    On an accelerator the callback would copy each Newton step to the host and back, so batches
-    there stay iterative.
+    the direct solver (a host loop, ``direct.HostSolver``) for one run of at least
+    ``DIRECT_FROM`` position components on the CPU, the iterative one (all XLA) otherwise: for
+    smaller runs, for vmapped batches (a host loop runs one run at a time) and on an accelerator
+    (where the host solves would copy every Newton step off the device and back).
     """
+    if batched and options.linear_solver == "direct":
+        raise ValueError("linear_solver='direct' solves on the host, one run at a time; a vmapped batch needs "
+                         "linear_solver='iterative' or 'auto' (or run the rows one after another)")
     if options.linear_solver != "auto":
         return options
     large = scene.x0.shape[-2] * scene.x0.shape[-1] >= DIRECT_FROM
-    use_direct = (batched and jax.default_backend() == "cpu") or (large and not batched)
+    use_direct = large and not batched and jax.default_backend() == "cpu"
     return dataclasses.replace(options, linear_solver="direct" if use_direct else "iterative")
 
 
-@partial(jax.jit, static_argnames=("max_newton", "max_cg"))
-def _equilibrium(x, free, alive, scene, force_tol, cg_rtol, factor=None, max_newton=60, max_cg=4000):
-    x, info = newton.minimise(x, free, alive, scene, force_tol=force_tol, cg_rtol=cg_rtol, max_newton=max_newton,
-                              max_cg=max_cg, factor=factor)
-    g = info.gradient
+def _measured(x, alive, scene, info):
+    """``(x, gradient, bond strains, smallest bond gap, info)`` of an equilibrium."""
     # (XLA merges the stretches computed here and in ``strains``.)
     gap = scene_lib.bond_gap(scene_lib.bond_stretch(x, scene)[2], scene)
     gap = jnp.where(scene.bond_mask > 0, gap, jnp.inf)  # padded slots: no overlap
-    return x, g, scene_lib.strains(x, scene), jnp.min(gap, initial=jnp.inf), info
+    return x, info.gradient, scene_lib.strains(x, scene), jnp.min(gap, initial=jnp.inf), info
 
 
-@partial(jax.jit, static_argnames="use_direct")
-def _initial_tangent(free, scene, probe, alive, use_direct=False):
+@partial(jax.jit, static_argnames=("max_newton", "max_cg"))
+def _equilibrium(x, free, alive, scene, force_tol, cg_rtol, max_newton=60, max_cg=4000):
+    x, info = newton.minimise(x, free, alive, scene, force_tol=force_tol, cg_rtol=cg_rtol, max_newton=max_newton,
+                              max_cg=max_cg)
+    return _measured(x, alive, scene, info)
+
+
+@jax.jit
+def _tangent_of(v, free, scene, probe, alive):
+    """``(d load/du, d eps/du, dx/du, d grad/du)`` at ``probe`` from the free response ``v`` to
+    the drive (``newton.linear_response``)."""
+    path = scene.drive + v
+    grad = jax.grad(scene_lib.energy)
+    dg = jax.jvp(lambda y: grad(y, alive, scene), (probe,), (path,))[1]
+    deps = jax.jvp(lambda y: scene_lib.strains(y, scene), (probe,), (path,))[1]
+    return jnp.vdot(dg, scene.drive), deps, path, dg
+
+
+@jax.jit
+def _iterative_tangent(free, scene, probe, alive):
+    v, _ = newton.linear_response(probe, free, alive, scene, scene.drive)
+    return _tangent_of(v, free, scene, probe, alive)
+
+
+def _initial_tangent(free, scene, probe, alive, on_host=False):
     """``(d load/du, d eps/du, dx/du, d grad/du)`` at the unloaded state, bonds weighted ``alive``.
 
     ``probe`` is a vanishing displacement (~1e-10 radii) along the expected loading path: where
     the compressive and tensile stiffness of a bond differ (the literal law), it puts each bond
-    on the branch that loading takes it to; elsewhere it changes nothing.
+    on the branch that loading takes it to; elsewhere it changes nothing. ``on_host``: the
+    response solved by a one-off ``direct.HostSolver``.
     """
-    x = probe  # displacements
-    v, _ = newton.linear_response(x, free, alive, scene, scene.drive, use_direct=use_direct)
-    path = scene.drive + v
-    grad = jax.grad(scene_lib.energy)
-    dg = jax.jvp(lambda y: grad(y, alive, scene), (x,), (path,))[1]
-    deps = jax.jvp(lambda y: scene_lib.strains(y, scene), (x,), (path,))[1]
-    return jnp.vdot(dg, scene.drive), deps, path, dg
+    if not on_host:
+        return _iterative_tangent(free, scene, probe, alive)
+    from coatjax.solvers import direct
+
+    v, _ = newton.linear_response(probe, free, alive, scene, scene.drive, solver=direct.HostSolver())
+    return _tangent_of(v, free, scene, probe, alive)
 
 
 def initial_tangent(scene, free, held, alive=None, options: QuasiStatic = QuasiStatic()):
@@ -192,21 +221,21 @@ def initial_tangent(scene, free, held, alive=None, options: QuasiStatic = QuasiS
     stiffness of the side, tension or compression, that loading moves it to. ``alive``: bond
     weights (default all real bonds intact). ``options.linear_solver`` picks the linear solver."""
     free = free.copy()
-    use_direct = resolved(options, scene).linear_solver == "direct"
+    on_host = resolved(options, scene).linear_solver == "direct"
     f = lambda a: jnp.asarray(a, scene.x0.dtype)  # the scene's precision (float32 scenes stay so)
     alive = scene.bond_mask if alive is None else f(alive)
     probe = np.zeros(scene.x0.shape)
     if scene.structure.compression == "literal":
         # Start from the path of a bond law equally stiff both ways.
         smooth = dataclasses.replace(scene, structure=dataclasses.replace(scene.structure, compression="bridge"))
-        _, deps, path, _ = (np.asarray(a) for a in _initial_tangent(f(free), smooth, f(probe), alive, use_direct))
+        _, deps, path, _ = (np.asarray(a) for a in _initial_tangent(f(free), smooth, f(probe), alive, on_host))
         probe = 1e-10 * float(scene.r_mean) * path / np.abs(path).max()
         signs = np.sign(deps)
     else:
         signs = None
     previous = np.inf
     for _ in range(50):
-        tangent, deps, path, dg = (np.asarray(a) for a in _initial_tangent(f(free), scene, f(probe), alive, use_direct))
+        tangent, deps, path, dg = (np.asarray(a) for a in _initial_tangent(f(free), scene, f(probe), alive, on_host))
         release = held & (dg[:, 1] > 1e-9 * max(abs(float(tangent)), 1e-300))
         held = held & ~release
         free[release, 1] = 1.0
@@ -223,6 +252,15 @@ def initial_tangent(scene, free, held, alive=None, options: QuasiStatic = QuasiS
     return float(tangent), deps, path, held
 
 
+def load_rate(deps_du) -> float:
+    """The largest bond strain rate ``max |d eps/du|`` of the initial tangent (1/length), which
+    sets the first load step; a ``ValueError`` if the load reaches no bond."""
+    rate = float(np.max(np.abs(deps_du))) if np.size(deps_du) else 0.0
+    if not rate > 0:
+        raise ValueError("the load reaches no bond: no bonded path joins the loaded particles (check rn and grip)")
+    return rate
+
+
 def load_axis(scene) -> int:
     return int(np.argmax(np.abs(np.asarray(scene.drive)).sum(axis=0)))
 
@@ -232,11 +270,11 @@ class Constraints:
 
     ``equilibrate`` brings the free particles to equilibrium for the given bonds at load ``u``
     and resolves which supported particles stay held; ``counters`` collects solver statistics.
+    With the direct linear solver the run's ``direct.HostSolver`` lives here, and goes with it.
     """
 
     def __init__(self, scene, options: QuasiStatic, counters: dict):
         options = resolved(options, scene)
-        self.factor = -1
         self.prescribed = np.asarray(scene.prescribed)
         self.drive = np.asarray(scene.drive)
         self.support = np.asarray(scene.support)
@@ -244,6 +282,7 @@ class Constraints:
         self.axis = load_axis(scene)
         self.options, self.counters = options, counters
         self.force_tol = options.force_tol * float(scene.A * scene.area)
+        self.host = _host_solver(options)
 
     def free_mask(self):
         free = (~self.prescribed).astype(float)
@@ -258,12 +297,15 @@ class Constraints:
 
     def equilibrate(self, scene, x, alive, u):
         """``(x, eps, load, counter)`` at equilibrium, supports' active set resolved (the loading
-        loop's own ``_equilibrate``, one jitted call), with the solver counters updated."""
+        loop's own ``_equilibrate``), with the solver counters updated."""
         # Fixed argument types (a Python int or float is weakly typed, an array is not): each
         # change of type would compile the whole equilibrium again.
-        x, eps, load, counter, held, counts, residual, overlap, self.factor = _equilibrate_jit(
-            jnp.asarray(x), jnp.asarray(alive), np.asarray(u, scene.x0.dtype), jnp.asarray(self.held), scene,
-            self.force_tol, self.options, self.axis, np.asarray(self.factor, np.int32))
+        args = (jnp.asarray(x), jnp.asarray(alive), np.asarray(u, scene.x0.dtype), jnp.asarray(self.held), scene,
+                np.asarray(self.force_tol, scene.x0.dtype), self.options, self.axis)
+        if self.host is None:
+            x, eps, load, counter, held, counts, residual, overlap = _equilibrate_jit(*args)
+        else:
+            x, eps, load, counter, held, counts, residual, overlap = _equilibrate_on_host(*args, self.host)
         self.held = np.array(held)
         c = self.counters
         if bool(overlap) and c.get("first_overlap_u") is None:
@@ -274,9 +316,18 @@ class Constraints:
         return np.array(x), np.asarray(eps), float(load), float(counter)
 
     def close(self):
-        """Free the direct solver's factor (if any) on the host."""
-        direct.release(self.factor)
-        self.factor = -1
+        """Drop the direct solver's factor (if any)."""
+        self.host = _host_solver(self.options)
+
+
+def _host_solver(options):
+    """A fresh ``direct.HostSolver`` for a run on the direct linear solver, else None."""
+    if options.linear_solver != "direct":
+        return None
+    from coatjax.solvers import direct
+
+    return direct.HostSolver()
+
 
 class Lane(NamedTuple):
     """What one loading run needs besides its scene and the static options (a PyTree: a batch of
@@ -326,7 +377,6 @@ class _Loop(NamedTuple):
     records: jax.Array    # (R, 4): u, load, counter, broken
     counts: jax.Array     # (5,) minimisations, Newton steps, CG steps, unconverged, refinements
     max_residual: jax.Array
-    factor: jax.Array     # the direct solver's factor handle (-1: none)
 
 
 def _place(x, u, held, scene):
@@ -339,46 +389,100 @@ def _free(held, scene):
     return free.at[:, 1].set(jnp.where(held, 0.0, free[:, 1]))
 
 
-def _equilibrate(x, alive, u, held, scene, force_tol, options, axis, factor):
-    """Equilibrium of the free particles at load ``u``, the supports' active set resolved
-    (a support lets go where it would have to pull, and holds again a particle that rose above
-    its start). ``factor``: the direct solver's factor handle (``-1`` none yet; ignored by the
-    iterative solver). Returns ``(x, eps, load, counter, held, counts, max_residual, overlapped,
-    factor)``."""
-    zero = jnp.zeros((), scene.x0.dtype)
-    use_direct = options.linear_solver == "direct"
-    # Forces cannot be resolved below the round-off of the displacements times the stiffest pair:
-    # in float32 Newton's method stalls near 0.2 eps k_max max|x| (2D 60 x 12 tension), so the
-    # tolerance rises to eps k_max max|x| where that is above it (never, in float64, at 1e-9).
-    force_tol = jnp.maximum(force_tol, jnp.finfo(scene.x0.dtype).eps * scene_lib.bond_stiffness_bound(scene)
-                            * jnp.max(jnp.abs(x)))
+def _force_floor(force_tol, x, scene):
+    """Forces cannot be resolved below the round-off of the displacements times the stiffest
+    pair: in float32 Newton's method stalls near 0.2 eps k_max max|x| (2D 60 x 12 tension), so
+    the tolerance rises to eps k_max max|x| where that is above it (never, in float64, at 1e-9)."""
+    return jnp.maximum(force_tol, jnp.finfo(scene.x0.dtype).eps * scene_lib.bond_stiffness_bound(scene)
+                       * jnp.max(jnp.abs(x)))
 
-    settling = lambda c: (c[0] < 50) & ~c[5]
 
-    def body(c):
-        k, x, g, eps, held, _, counts, residual, overlap, factor = c
-        # Vmapped, the body runs for lanes that have settled too (their result is discarded): an
-        # infinite tolerance keeps them from taking Newton steps, and host solves with side
-        # effects on their factors.
-        tol = jnp.where(settling(c), force_tol, jnp.inf)
-        x, g, eps, min_gap, info = _equilibrium(x, _free(held, scene), alive, scene, tol, options.cg_rtol,
-                                                factor if use_direct else None)
-        counts = counts + jnp.stack([1, info.newton_steps, info.cg_steps, 1 - info.converged.astype(int), 0])
-        release = held & (g[:, 1] > force_tol)
-        rehold = scene.support & ~held & (x[:, 1] > 1e-12)
-        change = jnp.any(release | rehold)
-        new_held = (held & ~release) | rehold
-        x = jnp.where(change, _place(x, u, new_held, scene), x)
-        return (k + 1, x, g, eps, jnp.where(change, new_held, held), ~change, counts,
-                jnp.maximum(residual, info.residual), overlap | (min_gap < 0), info.factor)
+def _settle_start(x, alive, held):
+    zero = jnp.zeros((), x.dtype)
+    return (0, x, jnp.zeros_like(x), jnp.zeros_like(alive), held, False, jnp.zeros(5, int), zero, False)
 
-    init = (0, x, jnp.zeros_like(x), jnp.zeros_like(alive), held, False, jnp.zeros(5, int), zero, False,
-            jnp.asarray(factor, jnp.int32))
-    _, x, g, eps, held, _, counts, residual, overlap, factor = jax.lax.while_loop(settling, body, init)
+
+def _settling(c):
+    return (c[0] < 50) & ~c[5]
+
+
+def _settle(c, equilibrium, u, scene, force_tol):
+    """The supports' active set after one equilibrium (``equilibrium`` from ``_measured``): a
+    support lets go where it would have to pull, and holds again a particle that rose above its
+    start; where it changed, the next equilibrium starts from the new set."""
+    k, _, _, _, held, _, counts, residual, overlap = c
+    x, g, eps, min_gap, info = equilibrium
+    counts = counts + jnp.stack([1, info.newton_steps, info.cg_steps, 1 - info.converged.astype(int), 0])
+    release = held & (g[:, 1] > force_tol)
+    rehold = scene.support & ~held & (x[:, 1] > 1e-12)
+    change = jnp.any(release | rehold)
+    new_held = (held & ~release) | rehold
+    x = jnp.where(change, _place(x, u, new_held, scene), x)
+    return (k + 1, x, g, eps, jnp.where(change, new_held, held), ~change, counts,
+            jnp.maximum(residual, info.residual), overlap | (min_gap < 0))
+
+
+def _settled(c, scene, axis):
+    """``(x, eps, load, counter, held, counts, max_residual, overlapped)`` of a settled active set."""
+    _, x, g, eps, held, _, counts, residual, overlap = c
     load = jnp.sum(g * scene.drive)
     constrained = scene.prescribed[:, axis] | (held if axis == 1 else jnp.zeros_like(held))
     counter = jnp.sum(jnp.where(constrained & (scene.drive[:, axis] == 0), g[:, axis], 0.0))
-    return x, eps, load, counter, held, counts, residual, overlap, factor
+    return x, eps, load, counter, held, counts, residual, overlap
+
+
+def _equilibrate(x, alive, u, held, scene, force_tol, options, axis):
+    """Equilibrium of the free particles at load ``u``, the supports' active set resolved
+    (``_settle``), by the iterative solver (traced). Returns ``(x, eps, load, counter, held,
+    counts, max_residual, overlapped)``."""
+    force_tol = _force_floor(force_tol, x, scene)
+
+    def body(c):
+        # Vmapped, the body runs for lanes that have settled too (their result is discarded): an
+        # infinite tolerance keeps them from taking Newton steps.
+        tol = jnp.where(_settling(c), force_tol, jnp.inf)
+        result = _equilibrium(c[1], _free(c[4], scene), alive, scene, tol, options.cg_rtol)
+        return _settle(c, result, u, scene, force_tol)
+
+    return _settled(jax.lax.while_loop(_settling, body, _settle_start(x, alive, held)), scene, axis)
+
+
+@jax.jit
+def _host_start(x, alive, held, scene, force_tol):
+    """The host loop's start of an equilibrium: its tolerance, the active set's loop state, and
+    the first minimisation's Newton state (``newton._start``) with whether it is unconverged."""
+    force_tol = _force_floor(force_tol, x, scene)
+    c = _settle_start(x, alive, held)
+    free = _free(held, scene)
+    s = newton._start(x, alive, scene)
+    return force_tol, c, free, s, newton._unconverged(s, free, force_tol, 60), newton.host_terms(s, free)
+
+
+@partial(jax.jit, static_argnames="axis")
+def _host_settle(c, s, free, alive, u, scene, force_tol, axis):
+    """After a minimisation on the host: ``_settle``; whether the active set still changes; the
+    next minimisation's free mask, Newton state and whether it is unconverged (made only if the
+    set changed); and ``_settled``'s figures."""
+    x, info = newton._info(s, free, force_tol)
+    c = _settle(c, _measured(x, alive, scene, info), u, scene, force_tol)
+    settling = _settling(c)
+    free = _free(c[4], scene)
+    s = jax.lax.cond(settling, lambda: newton._start(c[1], alive, scene), lambda: s)
+    going = settling & newton._unconverged(s, free, force_tol, 60)
+    return c, settling, free, s, going, newton.host_terms(s, free), _settled(c, scene, axis)
+
+
+def _equilibrate_on_host(x, alive, u, held, scene, force_tol, options, axis, solver):
+    """``_equilibrate`` with the Newton directions from ``solver`` (a ``direct.HostSolver``): the
+    loops run here, their steps are compiled kernels."""
+    force_tol, c, free, s, going, terms = _host_start(x, alive, held, scene, force_tol)
+    settling = True
+    while settling:
+        s = newton.iterate_on_host(s, going, terms, free, alive, scene, force_tol=force_tol, cg_rtol=options.cg_rtol,
+                                   solver=solver)
+        c, settling, free, s, going, terms, result = _host_settle(c, s, free, alive, u, scene, force_tol, axis)
+        settling = bool(settling)
+    return result
 
 
 _equilibrate_jit = jax.jit(_equilibrate, static_argnames=("options", "axis"))
@@ -400,11 +504,11 @@ def _running(c: _Loop, lane, options):
     return ~c.ended & (c.cascade | c.polish | (c.refinements > 0) | within)
 
 
-def _iterate(c: _Loop, lane: Lane, options: QuasiStatic, failure_drop, axis, running=True) -> _Loop:
-    """One equilibrium of the loading loop (see ``run`` for what the steps do). ``running``
-    False (a lane of a vmapped batch that has stopped; its result is discarded): no Newton step."""
+def _trial(c: _Loop, lane: Lane, running=True):
+    """Where the loading loop's next equilibrium is sought: ``(du, u_try, x_start, force_tol)``.
+    ``running`` False (a lane of a vmapped batch that has stopped; its result is discarded): an
+    infinite tolerance, so no Newton step."""
     scene = lane.scene
-    stf, B, tol = scene.stf, scene.B, options.break_tol
     trial = ~c.cascade
     du = jnp.where(trial & (c.refinements == 0), jnp.minimum(c.du, lane.u_max - c.u), c.du)
     u_try = jnp.where(trial, c.u + du, c.u_try)
@@ -413,9 +517,25 @@ def _iterate(c: _Loop, lane: Lane, options: QuasiStatic, failure_drop, axis, run
     # cascade that breaks more bonds) are solved to a looser tolerance; one that is recorded is
     # redone from there to force_tol (a polish, mostly one Newton step) and decided again.
     loose = _loose_tol(lane.force_tol, scene)
-    x_eq, eps, load, counter, held, counts, residual, overlap, factor = _equilibrate(
-        x_start, c.alive, u_try, c.held, scene, jnp.where(running, jnp.where(c.polish, lane.force_tol, loose), jnp.inf),
-        options, axis, c.factor)
+    return du, u_try, x_start, jnp.where(running, jnp.where(c.polish, lane.force_tol, loose), jnp.inf)
+
+
+def _iterate(c: _Loop, lane: Lane, options: QuasiStatic, failure_drop, axis, running=True) -> _Loop:
+    """One equilibrium of the loading loop on the iterative solver (see ``run`` for what the
+    steps do)."""
+    du, u_try, x_start, force_tol = _trial(c, lane, running)
+    equilibrium = _equilibrate(x_start, c.alive, u_try, c.held, lane.scene, force_tol, options, axis)
+    return _decide(c, lane, options, failure_drop, du, u_try, equilibrium)
+
+
+def _decide(c: _Loop, lane: Lane, options: QuasiStatic, failure_drop, du, u_try, equilibrium) -> _Loop:
+    """The loading loop's state after the equilibrium ``equilibrium`` (``_equilibrate``'s) at
+    ``u_try``: cut back, break, polish, record, or step on."""
+    scene = lane.scene
+    stf, B, tol = scene.stf, scene.B, options.break_tol
+    trial = ~c.cascade
+    loose = _loose_tol(lane.force_tol, scene)
+    x_eq, eps, load, counter, held, counts, residual, overlap = equilibrium
     # A trial that overshoots a bond's stf is cut back: a secant on each overshooting bond's
     # strain says where it would have crossed. Where a bond's strain jumps past the band at some
     # u* (a snap of the network), every cut-back lands short of u*, is accepted, and the next
@@ -466,7 +586,7 @@ def _iterate(c: _Loop, lane: Lane, options: QuasiStatic, failure_drop, axis, run
         n_records=c.n_records + record, records=records, counts=counts.at[4].add(refine) + c.counts,
         # (Of the equilibria solved to force_tol: a loose one that missed its own is ``unconverged``.)
         max_residual=jnp.where(c.polish | (loose <= lane.force_tol), jnp.maximum(c.max_residual, residual),
-                               c.max_residual), factor=factor)
+                               c.max_residual))
 
 
 def _loose_tol(force_tol, scene):
@@ -484,7 +604,7 @@ def _start(lane: Lane, options: QuasiStatic) -> _Loop:
                  velocity=lane.path, x_new=rest, x_failed=rest, u=zero, du=lane.du, u_try=zero, peak=zero, u_failed=inf,
                  deps=zero, dforce=zero, first_overlap=inf, steps=0, refinements=0, cascade=False, polish=False,
                  ended=False, iterations=0, n_records=1, records=jnp.zeros((n_rec, 4), dtype), counts=jnp.zeros(5, int),
-                 max_residual=zero, factor=jnp.asarray(-1, jnp.int32))
+                 max_residual=zero)
 
 
 @partial(jax.jit, static_argnames=("options", "failure_drop", "axis"))
@@ -510,9 +630,7 @@ def prepare(scene, options: QuasiStatic = QuasiStatic(), u_max=None):
     constraints = Constraints(scene, options, {})
     tangent, deps_du, path, held = initial_tangent(scene, constraints.free_mask(), constraints.held,
                                                    options=options)
-    rate = float(np.max(np.abs(deps_du))) if deps_du.size else 0.0
-    if rate <= 0:
-        raise ValueError("the load reaches no bond: no bonded path joins the loaded particles (check rn and grip)")
+    rate = load_rate(deps_du)
     stf = float(scene.stf)
     u_first_break = stf / rate
     du = options.step * u_first_break * min(1.0, 1.0 / (float(scene.B) * stf))
@@ -523,52 +641,76 @@ def prepare(scene, options: QuasiStatic = QuasiStatic(), u_max=None):
     return lane, tangent, time.perf_counter() - t0
 
 
+# The loop state is donated: its records are updated in place, not copied at every equilibrium.
+@partial(jax.jit, static_argnames=("options", "failure_drop"), donate_argnums=0)
+def _decide_on_host(c, lane, options, failure_drop, du, u_try, equilibrium):
+    """``_decide``, then the next equilibrium's ``_trial`` and whether the loop goes on."""
+    c = _decide(c, lane, options, failure_drop, du, u_try, equilibrium)
+    return c, _trial(c, lane), _running(c, lane, options)
+
+
+_trial_jit = jax.jit(_trial)
+
+
+def _load_on_host(state, lane, options, failure_drop, axis, progress, chunk):
+    """The loading loop of one lane with the direct solver: each equilibrium is sought by
+    ``_equilibrate_on_host``, each decision is the compiled ``_decide``."""
+    from coatjax.solvers import direct
+
+    solver = direct.HostSolver()  # this run's factor: made here, dropped with the run
+    trial, running, done = _trial_jit(state, lane), _running_jit(state, lane, options), 0
+    while bool(running):
+        du, u_try, x_start, force_tol = trial
+        equilibrium = _equilibrate_on_host(x_start, state.alive, u_try, state.held, lane.scene, force_tol, options,
+                                           axis, solver)
+        state, trial, running = _decide_on_host(state, lane, options, failure_drop, du, u_try, equilibrium)
+        done += 1
+        if progress is not None and done % chunk == 0:
+            progress(state)
+    if progress is not None:
+        progress(state)
+    return state
+
+
+_running_jit = jax.jit(_running, static_argnames="options")
+
+
 def load(lane: Lane, options: QuasiStatic, failure_drop, axis, *, progress=None, chunk=64) -> _Loop:
     """Run the loading loop of one lane, or of a batch of lanes stacked along a leading axis
     (vmapped: one computation), in chunks of ``chunk`` equilibria between progress updates.
-    ``progress(state)`` is called after every chunk."""
+    ``progress(state)`` is called after every chunk. With the direct linear solver (one lane,
+    ``resolved``) the loop runs on the host (``_load_on_host``), else it is one XLA program."""
     batched = lane.du.ndim == 1
     options = resolved(options, lane.scene, batched)
-    if batched and options.linear_solver == "direct" and lane.du.shape[0] > direct.CAPACITY:
-        raise ValueError(f"a vmapped batch on the direct solver holds a host factor per lane, at most "
-                         f"{direct.CAPACITY}; got {lane.du.shape[0]} lanes: split the batch or use "
-                         "linear_solver='iterative'")
     start = jax.vmap(_start_jit, in_axes=(0, None)) if batched else _start_jit
-    advance = jax.vmap(_advance, in_axes=(0, 0, None, None, None, None)) if batched else _advance
-    running = jax.jit(jax.vmap(_running, in_axes=(0, 0, None)) if batched else _running, static_argnames="options")
     state = start(lane, options)
+    if options.linear_solver == "direct":
+        return _load_on_host(state, lane, options, float(failure_drop), int(axis), progress, chunk)
+    advance = jax.vmap(_advance, in_axes=(0, 0, None, None, None, None)) if batched else _advance
+    running = jax.jit(jax.vmap(_running, in_axes=(0, 0, None)), static_argnames="options") if batched else _running_jit
     limit = 0
-    try:
-        while True:
-            limit += chunk
-            state = advance(state, lane, limit, options, float(failure_drop), int(axis))
-            if progress is not None:
-                progress(state)
-            if not bool(np.any(np.asarray(running(state, lane, options)))):
-                return state
-    finally:  # every lane's factor, also when a run is interrupted
-        for handle in np.asarray(state.factor).reshape(-1):
-            direct.release(handle)
+    while True:
+        limit += chunk
+        state = advance(state, lane, limit, options, float(failure_drop), int(axis))
+        if progress is not None:
+            progress(state)
+        if not bool(np.any(np.asarray(running(state, lane, options)))):
+            return state
 
 
-def path_of(state: _Loop, lane: Lane, tangent, options, *, u_max_chosen, label="", t_start=None,
-            t_tangent=0.0) -> LoadPath:
-    """The ``LoadPath`` of one lane's final loop state, with its warnings."""
+def path_of(state: _Loop, lane: Lane, tangent, options, *, u_max_chosen, t_start=None, t_tangent=0.0) -> LoadPath:
+    """The ``LoadPath`` of one lane's final loop state (``warn_incomplete`` says what its stats
+    show it did not finish)."""
     n = int(state.n_records)
     records = np.asarray(state.records)[:n]
     counts = [int(v) for v in np.asarray(state.counts)]
     u, steps, ended = float(state.u), int(state.steps), bool(state.ended)
-    if not ended and not (u_max_chosen and u >= float(lane.u_max) * (1 - 1e-12)):
-        warnings.warn(f"{label or 'the run'} stopped at u={u:.4g} after {steps} steps before the sample "
-                      "failed; raise max_steps or max_strain", RuntimeWarning, stacklevel=4)
-    if counts[3]:
-        warnings.warn(f"{counts[3]} of {counts[0]} minimisations stopped above the force tolerance",
-                      RuntimeWarning, stacklevel=4)
     first = float(state.first_overlap)
     stats = dict(first_overlap_u=first if np.isfinite(first) else None, minimisations=counts[0],
                  newton_steps=counts[1], cg_steps=counts[2], unconverged=counts[3], max_residual=float(state.max_residual),
                  refinements=counts[4], steps=steps, failed=ended, tangent_seconds=t_tangent,
-                 seconds=0.0 if t_start is None else time.perf_counter() - t_start, force_tol=float(lane.force_tol))
+                 seconds=0.0 if t_start is None else time.perf_counter() - t_start, force_tol=float(lane.force_tol),
+                 u_end=u, stopped_early=not ended and not (u_max_chosen and u >= float(lane.u_max) * (1 - 1e-12)))
     x0 = np.asarray(lane.scene.x0, np.float64)
     position = lambda disp: x0 + np.asarray(disp, np.float64)
     return LoadPath(u=records[:, 0].astype(np.float64), load=records[:, 1].astype(np.float64),
@@ -577,40 +719,82 @@ def path_of(state: _Loop, lane: Lane, tangent, options, *, u_max_chosen, label="
                     x_failure=position(state.x_failed) if np.isfinite(float(state.u_failed)) else None)
 
 
-def run(scene, options: QuasiStatic = QuasiStatic(), *, u_max=None, failure_drop=0.5, progress=False,
-        label="") -> LoadPath:
-    """Load ``scene`` quasi-statically until it fails (or ``u_max`` / ``max_steps``).
+@dataclasses.dataclass(frozen=True)
+class Breakage:
+    """The hard model's failure: a bond past ``stf`` breaks for good.
 
     Each load step: predict the equilibrium along the last step's velocity ``dx/du``, bring the
     free particles to equilibrium; if a bond overshot ``stf`` by more than ``break_tol``, cut
     the step back (secant) and retry (at most 12 times, and not below ``MIN_STEP`` of the first
-    step, where a bond's strain jumps rather than crosses). Then break the bonds past ``stf`` that
-    are within ``break_tol`` of the most strained, re-equilibrate at the same ``u``, and repeat
-    until none fails (the cascade). The next step grows or shrinks (by at most 2x) so that no
-    intact bond's strain grows by more than ``step * stf`` and its force by more than ``step``
-    of its strength. The whole loop is one jitted ``while_loop`` (``_advance``), so a batch of
-    runs vmaps (``coatjax.sweep``).
+    step, where a bond's strain jumps rather than crosses): the first failure is located. Then
+    break the bonds past ``stf`` that are within ``break_tol`` of the most strained,
+    re-equilibrate at the same ``u``, and repeat until none fails (the cascade). The next step
+    grows or shrinks (by at most 2x) so that no intact bond's strain grows by more than
+    ``step * stf`` and its force by more than ``step`` of its strength. On the iterative solver
+    the whole loop is one jitted ``while_loop`` (``_advance``), so a batch of runs vmaps
+    (``coatjax.sweep``); on the direct one it runs here around the same compiled decisions.
 
     The sample has failed once the load after a breakage cascade is at most ``failure_drop``
     times the peak; loading goes on to ``tail`` times that displacement (to show the curve past
     failure), or until the load falls below ``stop_fraction`` of the peak.
     """
+
+    def load(self, scene, options: QuasiStatic, *, u_max, failure_drop, bar, label) -> LoadPath:
+        t_start = time.perf_counter()
+        lane, tangent, t_tangent = prepare(scene, options, u_max)
+        seen = [0]
+
+        def update(state):
+            steps = int(state.steps)
+            bar.update(steps - seen[0])
+            seen[0] = steps
+            last = np.asarray(state.records)[max(int(state.n_records) - 1, 0)]
+            bar.set_postfix(u=f"{last[0]:.3g}", load=f"{last[1]:.3g}", broken=int(last[3]))
+
+        state = load(lane, options, failure_drop, load_axis(scene), progress=update if bar is not None else None)
+        return path_of(state, lane, tangent, options, u_max_chosen=u_max is not None, t_start=t_start,
+                       t_tangent=t_tangent)
+
+
+def run(scene, options: QuasiStatic = QuasiStatic(), *, failure=Breakage(), u_max=None, failure_drop=0.5,
+        progress=False, label="") -> LoadPath:
+    """Load ``scene`` quasi-statically until it fails (or ``u_max`` / ``max_steps``).
+
+    The one load-path driver of both bond models: ``failure`` is the strategy that steps the
+    load and decides what fails, ``Breakage()`` (the hard model) or ``sensitivity.Softening``
+    (the smooth model, with the path's derivatives). Both start from the exact initial tangent
+    (``initial_tangent``), size their first step by its largest bond strain rate
+    (``load_rate``), solve each equilibrium with ``Constraints.equilibrate``'s Newton solver, and
+    end once the load has fallen well below ``failure_drop`` times the peak. The driver shows the
+    progress bar and warns (``warn_incomplete``) about a run that stopped before the sample
+    failed, equilibria left above the force tolerance and inexact derivatives.
+    """
     t_start = time.perf_counter()
-    lane, tangent, t_tangent = prepare(scene, options, u_max)
     bar = _progress(progress, label)
-    seen = [0]
+    try:
+        path = failure.load(scene, options, u_max=u_max, failure_drop=failure_drop, bar=bar if progress else None,
+                            label=label)
+    finally:
+        bar.close()
+    path.stats["seconds"] = time.perf_counter() - t_start
+    warn_incomplete(path.stats, label, stacklevel=4)
+    return path
 
-    def update(state):
-        steps = int(state.steps)
-        bar.update(steps - seen[0])
-        seen[0] = steps
-        last = np.asarray(state.records)[max(int(state.n_records) - 1, 0)]
-        bar.set_postfix(u=f"{last[0]:.3g}", load=f"{last[1]:.3g}", broken=int(last[3]))
 
-    state = load(lane, options, failure_drop, load_axis(scene), progress=update if progress else None)
-    bar.close()
-    return path_of(state, lane, tangent, options, u_max_chosen=u_max is not None, label=label, t_start=t_start,
-                   t_tangent=t_tangent)
+def warn_incomplete(stats, label, stacklevel=5):
+    """RuntimeWarnings for what a run's ``stats`` say it did not finish: loading that stopped
+    before the sample failed (``stopped_early``), equilibria above the force tolerance, and
+    derivative solves left inexact."""
+    if stats.get("stopped_early"):
+        warnings.warn(f"{label or 'the run'} stopped at u={stats['u_end']:.4g} after {stats['steps']} steps before "
+                      "the sample failed; raise max_steps or max_strain", RuntimeWarning, stacklevel=stacklevel)
+    if stats.get("unconverged"):
+        warnings.warn(f"{stats['unconverged']} of {stats['minimisations']} minimisations stopped above the force "
+                      "tolerance", RuntimeWarning, stacklevel=stacklevel)
+    if stats.get("inexact_tangents"):
+        warnings.warn(f"{stats['inexact_tangents']} sensitivity solves left a relative residual above 1e-6 (the "
+                      "Hessian was indefinite or CG hit its cap): derivatives there are approximate",
+                      RuntimeWarning, stacklevel=stacklevel)
 
 
 def _progress(enabled, label):

@@ -42,8 +42,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import time
-import warnings
 from functools import partial
 
 import jax
@@ -124,7 +122,7 @@ def _sensitivities(x, kappa_prev, dtheta, dkappa_prev, du, theta, free, base, co
     def one(e_p, dk_p, du_p):
         dx_prescribed = du_p * drive
         _, dg = jax.jvp(gradient, (x, theta, kappa_prev), (dx_prescribed, e_p, dk_p))
-        v, _ = newton._pcg(hvp, -dg * free, precond, rtol, max_cg)
+        v, _ = newton.pcg(hvp, -dg * free, precond, rtol, max_cg)
         # CG may stop early (iteration cap, negative curvature): measure what it left.
         residual = jnp.linalg.norm(hvp(v * free) + dg * free) / jnp.maximum(jnp.linalg.norm(dg * free), 1e-300)
         dx = dx_prescribed + v * free
@@ -136,208 +134,191 @@ def _sensitivities(x, kappa_prev, dtheta, dkappa_prev, du, theta, free, base, co
     return jax.vmap(one)(dtheta, dkappa_prev, du)
 
 
-@dataclasses.dataclass(frozen=True)
-class SmoothPath:
-    """The smooth model's load path and its derivatives (NumPy; ``P = len(PARAMS)``).
+@dataclasses.dataclass(frozen=True, eq=False)
+class Softening:
+    """The smooth model's failure: each bridge softens along its survival factor, tracked with
+    the load path's derivatives to ``theta`` (a failure strategy of ``quasistatic.run``).
 
-    u, load, counter: (K,) load displacement, reaction, counter-force (as ``quasistatic.LoadPath``);
-    du, dload: (K, P)
-    their derivatives. tangent, dtangent: ``d load/du`` at 0 and its (P,) gradient. x, kappa:
-    final positions and bond histories; weights: bond weights; stats: counters and timings.
+    Attributes:
+      theta: the parameters ``(A, B, stf, rn, rb)`` (MPa, -, -, mean radii, mean radii); the
+        scene's A, B, stf, area and C are replaced by them (``scene_at``). The scene must be
+        built with ``Structure(smooth=True)``.
+      contact_factor: if not None, the overlap stiffness follows the binder (``scene_at``).
+      derivatives: track the sensitivities (else only the path).
+
+    Load steps are uniform (``load_step``) and a failure onset within a step is located by
+    regula falsi (see the module's docstring); loading ends once the load has fallen well below
+    ``failure_drop`` times the peak, or at ``u_max`` / ``options.max_steps``.
     """
 
-    u: np.ndarray
-    load: np.ndarray
-    counter: np.ndarray
-    du: np.ndarray
-    dload: np.ndarray
-    event: np.ndarray
-    tangent: float
-    dtangent: np.ndarray
-    x: np.ndarray
-    kappa: np.ndarray
-    weights: np.ndarray
-    stats: dict
-    x_failure: np.ndarray | None = None
+    theta: tuple
+    contact_factor: float | None = None
+    derivatives: bool = True
 
+    def load(self, base, options, *, u_max, failure_drop, bar, label) -> quasistatic.LoadPath:
+        contact_factor, derivatives = self.contact_factor, self.derivatives
+        theta = jnp.asarray(self.theta, dtype=float)
+        n_params = theta.shape[0]
+        scene = scene_at(base, theta, contact_factor)
+        weights = bond_weights(base, theta)
+        counters = dict(minimisations=0, newton_steps=0, cg_steps=0, unconverged=0, max_residual=0.0, inexact_tangents=0)
+        constraints = quasistatic.Constraints(scene, options, counters)
+        # The step's rate from the unweighted tangent: it then depends on no parameter value (only on
+        # which pairs rn lists).
+        _, deps_unit, _, _ = quasistatic.initial_tangent(scene, constraints.free_mask(), constraints.held.copy(),
+                                                         options=options)
+        rate = quasistatic.load_rate(deps_unit)
+        tangent, _, path, constraints.held = quasistatic.initial_tangent(scene, constraints.free_mask(),
+                                                                         constraints.held, alive=weights,
+                                                                         options=options)
+        free0 = jnp.asarray(constraints.free_mask())
+        dtangent = np.zeros(n_params)
+        if derivatives:
+            _, dtangent = _tangent_and_gradient(base, theta, free0, jnp.asarray(path), contact_factor)
+            dtangent = np.asarray(dtangent)
+        du_fn = lambda th: load_step(th, rate, options.step)
+        du, ddu = float(du_fn(theta)), np.asarray(jax.grad(du_fn)(theta))
+        limit_chosen = u_max is not None
+        u_max = 100.0 * float(scene.stf) / rate if u_max is None else u_max
+        n_bonds = base.bond_i.shape[0]
+        eye = np.eye(n_params)
+        # Bridges start failing at stf/(1+w); just below it every step's equilibrium is still stable.
+        onset = float(scene.stf) / (1.0 + float(base.width)) * (1.0 - EVENT_MARGIN)
+        donset = eye[PARAMS.index("stf")] * onset / float(scene.stf)
+        state = dict(x=np.zeros(np.shape(scene.x0)), u=0.0, kappa=jnp.zeros(n_bonds), dkappa=jnp.zeros((n_params, n_bonds)),
+                     velocity=path)
+        rec = dict(u=[0.0], load=[0.0], counter=[0.0], du=[np.zeros(n_params)], dload=[np.zeros(n_params)], event=[False],
+                   broken=[0])
+        stf, width, bonded = float(scene.stf), float(base.width), np.asarray(weights) > 0
+        survival = lambda kappa: np.asarray(smooth_lib.survival(np.asarray(kappa), stf, width))
+        peak, ended, k = 0.0, False, 0
 
-def run(base, theta, options=quasistatic.SMOOTH, *, contact_factor=None, derivatives=True, u_max=None,
-        failure_drop=0.5, progress=False, label="") -> SmoothPath:
-    """Load the smooth scene ``base`` at ``theta`` until its load has fallen well below
-    ``failure_drop`` times the peak (or ``u_max`` / ``options.max_steps``).
+        def solve(u):
+            """Equilibrium at ``u`` from the current state's history, extrapolated along its path."""
+            guess = constraints.place(state["x"] + (u - state["u"]) * state["velocity"], u)
+            step_scene = dataclasses.replace(scene, kappa=state["kappa"])
+            return constraints.equilibrate(step_scene, guess, weights, u)[:4]
 
-    ``base`` must be built with ``Structure(smooth=True)``; its A, B, stf, area, C are replaced
-    by ``theta`` (``scene_at``). With ``derivatives`` the sensitivities are tracked.
-    """
-    t_start = time.perf_counter()
-    theta = jnp.asarray(theta, dtype=float)
-    n_params = theta.shape[0]
-    scene = scene_at(base, theta, contact_factor)
-    weights = bond_weights(base, theta)
-    counters = dict(minimisations=0, newton_steps=0, cg_steps=0, unconverged=0, max_residual=0.0, inexact_tangents=0)
-    constraints = quasistatic.Constraints(scene, options, counters)
-    # The step's rate from the unweighted tangent: it then depends on no parameter value (only on
-    # which pairs rn lists).
-    _, deps_unit, _, _ = quasistatic.initial_tangent(scene, constraints.free_mask(), constraints.held.copy(),
-                                                     options=options)
-    rate = float(np.max(np.abs(deps_unit)))
-    if rate <= 0:
-        raise ValueError("the load reaches no bond: no bonded path joins the loaded particles (check rn and grip)")
-    tangent, _, path, constraints.held = quasistatic.initial_tangent(scene, constraints.free_mask(),
-                                                                     constraints.held, alive=weights,
-                                                                     options=options)
-    free0 = jnp.asarray(constraints.free_mask())
-    dtangent = np.zeros(n_params)
-    if derivatives:
-        _, dtangent = _tangent_and_gradient(base, theta, free0, jnp.asarray(path), contact_factor)
-        dtangent = np.asarray(dtangent)
-    du_fn = lambda th: load_step(th, rate, options.step)
-    du, ddu = float(du_fn(theta)), np.asarray(jax.grad(du_fn)(theta))
-    limit_chosen = u_max is not None
-    u_max = 100.0 * float(scene.stf) / rate if u_max is None else u_max
-    n_bonds = base.bond_i.shape[0]
-    eye = np.eye(n_params)
-    # Bridges start failing at stf/(1+w); just below it every step's equilibrium is still stable.
-    onset = float(scene.stf) / (1.0 + float(base.width)) * (1.0 - EVENT_MARGIN)
-    donset = eye[PARAMS.index("stf")] * onset / float(scene.stf)
-    state = dict(x=np.zeros(np.shape(scene.x0)), u=0.0, kappa=jnp.zeros(n_bonds), dkappa=jnp.zeros((n_params, n_bonds)),
-                 velocity=path)
-    rec = dict(u=[0.0], load=[0.0], counter=[0.0], du=[np.zeros(n_params)], dload=[np.zeros(n_params)], event=[False])
-    peak, ended, k = 0.0, False, 0
+        def accept(u, x_new, eps, load, counter, du_dtheta, event=False):
+            """Record an equilibrium and move the state (history, tangents) to it."""
+            nonlocal peak
+            dload = np.zeros(n_params)
+            if du_dtheta is None:
+                du_dtheta = np.zeros(n_params)  # an event's, until the derivatives place it
+            # A network that has come apart carries no load, nor does it near these parameters: its
+            # load's derivatives are 0 (and a tangent solve on its loose fragments, some far away,
+            # is ill-posed: it gave NaN on a 3D bending sample).
+            separated = not event and peak > 0 and abs(load) <= 1e-12 * peak
+            if derivatives and not separated:
+                free = jnp.asarray(constraints.free_mask())
+                rows, dk_rows, du_rows = eye, state["dkappa"], du_dtheta
+                if event:  # one more direction: the load displacement alone
+                    rows = np.vstack([eye, np.zeros(n_params)])
+                    dk_rows = jnp.vstack([state["dkappa"], jnp.zeros((1, n_bonds))])
+                    du_rows = np.append(np.zeros(n_params), 1.0)
+                dk, dl, residual = _sensitivities(jnp.asarray(x_new), state["kappa"], jnp.asarray(rows), dk_rows,
+                                                  jnp.asarray(du_rows), theta, free, base, contact_factor, 1e-10)
+                dk, dl = np.asarray(dk), np.asarray(dl)
+                counters["inexact_tangents"] += int(np.sum(np.asarray(residual) > 1e-6))
+                if event:
+                    # The event sits where the critical bridge reaches the onset: d eps*/dtheta = d onset/dtheta.
+                    critical = int(np.argmax(np.where(np.asarray(state["kappa"]) < onset, eps, -np.inf)))
+                    rate_u = dk[n_params, critical]
+                    if eps[critical] >= onset * (1.0 - 1e-6) and rate_u > 0:
+                        du_dtheta = (donset - dk[:n_params, critical]) / rate_u
+                    else:
+                        # The stable branch ended before any bridge reached the onset (a snap of another
+                        # kind): the point stays where the search stopped.
+                        du_dtheta = np.zeros(n_params)
+                    dk = dk[:n_params] + np.outer(du_dtheta, dk[n_params])
+                    dl = dl[:n_params] + du_dtheta * dl[n_params]
+                state["dkappa"], dload = jnp.asarray(dk), dl
+            # An event located at the state's own u (a bracket that collapsed onto its lower end, where
+            # the network snaps at once) has no length to divide by: the last velocity stays.
+            if u - state["u"] > 1e-9 * du:
+                state["velocity"] = (x_new - state["x"]) / (u - state["u"])
+            state.update(x=x_new, u=u, kappa=jnp.maximum(state["kappa"], jnp.asarray(eps)))
+            broken = int(np.sum(bonded & (survival(state["kappa"]) <= 0)))
+            for key, value in zip(rec, (u, load, counter, du_dtheta, dload, event, broken)):
+                rec[key].append(value)
+            peak = max(peak, load)
 
-    def solve(u):
-        """Equilibrium at ``u`` from the current state's history, extrapolated along its path."""
-        guess = constraints.place(state["x"] + (u - state["u"]) * state["velocity"], u)
-        step_scene = dataclasses.replace(scene, kappa=state["kappa"])
-        return constraints.equilibrate(step_scene, guess, weights, u)[:4]
-
-    def accept(u, x_new, eps, load, counter, du_dtheta, event=False):
-        """Record an equilibrium and move the state (history, tangents) to it."""
-        nonlocal peak
-        dload = np.zeros(n_params)
-        if du_dtheta is None:
-            du_dtheta = np.zeros(n_params)  # an event's, until the derivatives place it
-        # A network that has come apart carries no load, nor does it near these parameters: its
-        # load's derivatives are 0 (and a tangent solve on its loose fragments, some far away,
-        # is ill-posed: it gave NaN on a 3D bending sample).
-        separated = not event and peak > 0 and abs(load) <= 1e-12 * peak
-        if derivatives and not separated:
-            free = jnp.asarray(constraints.free_mask())
-            rows, dk_rows, du_rows = eye, state["dkappa"], du_dtheta
-            if event:  # one more direction: the load displacement alone
-                rows = np.vstack([eye, np.zeros(n_params)])
-                dk_rows = jnp.vstack([state["dkappa"], jnp.zeros((1, n_bonds))])
-                du_rows = np.append(np.zeros(n_params), 1.0)
-            dk, dl, residual = _sensitivities(jnp.asarray(x_new), state["kappa"], jnp.asarray(rows), dk_rows,
-                                              jnp.asarray(du_rows), theta, free, base, contact_factor, 1e-10)
-            dk, dl = np.asarray(dk), np.asarray(dl)
-            counters["inexact_tangents"] += int(np.sum(np.asarray(residual) > 1e-6))
-            if event:
-                # The event sits where the critical bridge reaches the onset: d eps*/dtheta = d onset/dtheta.
-                critical = int(np.argmax(np.where(np.asarray(state["kappa"]) < onset, eps, -np.inf)))
-                rate_u = dk[n_params, critical]
-                if eps[critical] >= onset * (1.0 - 1e-6) and rate_u > 0:
-                    du_dtheta = (donset - dk[:n_params, critical]) / rate_u
+        def locate_onset(u_lo, u_hi, eps_hi):
+            """Regula falsi (Illinois) for the load at which the most strained intact bridge reaches
+            the onset of failure. Past the onset the network may snap to another branch, so the
+            bracket's lower side (still on the stable branch) is what is returned."""
+            intact = np.asarray(state["kappa"]) < onset
+            g = lambda e: float(np.max(np.where(intact, e, -np.inf))) - onset
+            g_lo, g_hi = g(np.asarray(scene_lib.strains(jnp.asarray(state["x"]), scene))), g(eps_hi)
+            lower, g_lower, side = None, -np.inf, 0
+            for _ in range(80):
+                u_try = u_lo + (u_hi - u_lo) * g_lo / (g_lo - g_hi)
+                result = solve(u_try)
+                g_try = g(result[1])
+                if g_try <= 0:
+                    u_lo, g_lo, lower, g_lower = u_try, g_try, result, g_try
+                    g_hi = g_hi / 2 if side == -1 else g_hi
+                    side = -1
                 else:
-                    # The stable branch ended before any bridge reached the onset (a snap of another
-                    # kind): the point stays where the search stopped.
-                    du_dtheta = np.zeros(n_params)
-                dk = dk[:n_params] + np.outer(du_dtheta, dk[n_params])
-                dl = dl[:n_params] + du_dtheta * dl[n_params]
-            state["dkappa"], dload = jnp.asarray(dk), dl
-        # An event located at the state's own u (a bracket that collapsed onto its lower end, where
-        # the network snaps at once) has no length to divide by: the last velocity stays.
-        if u - state["u"] > 1e-9 * du:
-            state["velocity"] = (x_new - state["x"]) / (u - state["u"])
-        state.update(x=x_new, u=u, kappa=jnp.maximum(state["kappa"], jnp.asarray(eps)))
-        for key, value in zip(rec, (u, load, counter, du_dtheta, dload, event)):
-            rec[key].append(value)
-        peak = max(peak, load)
+                    u_hi, g_hi = u_try, g_try
+                    g_lo = g_lo / 2 if side == 1 else g_lo  # Illinois: only the secant's weight
+                    side = 1
+                # The stop looks at the lower point's own residual, not at the halved weight.
+                if (lower is not None and g_lower >= -1e-9 * onset) or u_hi - u_lo <= 1e-13 * u_hi:
+                    break
+            if lower is None:
+                lower = solve(u_lo)
+            return u_lo, lower
 
-    def locate_onset(u_lo, u_hi, eps_hi):
-        """Regula falsi (Illinois) for the load at which the most strained intact bridge reaches
-        the onset of failure. Past the onset the network may snap to another branch, so the
-        bracket's lower side (still on the stable branch) is what is returned."""
-        intact = np.asarray(state["kappa"]) < onset
-        g = lambda e: float(np.max(np.where(intact, e, -np.inf))) - onset
-        g_lo, g_hi = g(np.asarray(scene_lib.strains(jnp.asarray(state["x"]), scene))), g(eps_hi)
-        lower, g_lower, side = None, -np.inf, 0
-        for _ in range(80):
-            u_try = u_lo + (u_hi - u_lo) * g_lo / (g_lo - g_hi)
-            result = solve(u_try)
-            g_try = g(result[1])
-            if g_try <= 0:
-                u_lo, g_lo, lower, g_lower = u_try, g_try, result, g_try
-                g_hi = g_hi / 2 if side == -1 else g_hi
-                side = -1
-            else:
-                u_hi, g_hi = u_try, g_try
-                g_lo = g_lo / 2 if side == 1 else g_lo  # Illinois: only the secant's weight
-                side = 1
-            # The stop looks at the lower point's own residual, not at the halved weight.
-            if (lower is not None and g_lower >= -1e-9 * onset) or u_hi - u_lo <= 1e-13 * u_hi:
-                break
-        if lower is None:
-            lower = solve(u_lo)
-        return u_lo, lower
-
-    bar = quasistatic._progress(progress, label)
-    failed = False  # has an accepted point fallen below failure_drop * peak?
-    while k < options.max_steps and (k + 1) * du <= u_max * (1 + 1e-12):
-        k += 1
-        u = k * du
-        x_new, eps, load, counter = solve(u)
-        kappa_now = np.asarray(state["kappa"])
-        settled = not np.any((kappa_now > onset) & (np.asarray(smooth_lib.survival(kappa_now, float(scene.stf), float(base.width))) > 0))
-        fails_here = not failed and load < failure_drop * peak
-        take_grid, n_before = True, len(rec["load"])
-        if (settled or fails_here) and np.any((kappa_now < onset) & (eps > onset)):
-            # A bridge starts to fail within this step, the first one or the one whose failure
-            # brings the sample down: put an equilibrium exactly at the onset, so that the peak
-            # and the drop after it move smoothly with the parameters.
-            u_event, (x_e, eps_e, load_e, counter_e) = locate_onset(state["u"], u, eps)
-            accept(u_event, x_e, eps_e, load_e, counter_e, None, event=True)
+        failed = False  # has an accepted point fallen below failure_drop * peak?
+        while k < options.max_steps and (k + 1) * du <= u_max * (1 + 1e-12):
+            k += 1
+            u = k * du
             x_new, eps, load, counter = solve(u)
-            if not failed and load < failure_drop * peak:
-                # The sample fails in this snap: its first point below failure_drop * peak (the
-                # failure strain) goes just past the onset, at u_e (1 + rho) with the smallest
-                # rho of SNAP_OFFSETS at which the network has snapped, not at the grid point, so
-                # that it too moves with the parameters. It takes the grid point's place if it
-                # lies beyond it.
-                for rho in SNAP_OFFSETS:
-                    u_after = u_event * (1.0 + rho)
-                    if u_after >= u + 0.5 * du:
-                        break
-                    after = solve(u_after)
-                    if after[2] < failure_drop * peak:
-                        accept(u_after, *after, (1.0 + rho) * rec["du"][-1])
-                        take_grid = u_after < u
-                        x_new, eps, load, counter = solve(u) if take_grid else after
-                        break
-        if take_grid:
-            accept(u, x_new, eps, load, counter, k * ddu)
-        failed = failed or min(rec["load"][n_before:]) < failure_drop * peak
-        bar.update(1)
-        bar.set_postfix(u=f"{u:.3g}", load=f"{load:.3g}")
-        # Far enough below the failure level that the soft failure strain no longer sees the
-        # points to come (its sigmoid argument below -30), or nearly unloaded.
-        if load < max(failure_drop - 30 * smooth_lib.FIGURE_SOFTNESS * float(base.width), options.stop_fraction) * peak:
-            ended = True
-            break
-    bar.close()
-    constraints.close()
-    if not ended and not limit_chosen:
-        warnings.warn(f"{label or 'the run'} stopped at u={k * du:.4g} after {k} steps before the sample failed",
-                      RuntimeWarning, stacklevel=3)
-    if counters["unconverged"]:
-        warnings.warn(f"{counters['unconverged']} of {counters['minimisations']} minimisations stopped above the force "
-                      "tolerance", RuntimeWarning, stacklevel=3)
-    if counters["inexact_tangents"]:
-        warnings.warn(f"{counters['inexact_tangents']} sensitivity solves left a relative residual above 1e-6 (the "
-                      "Hessian was indefinite or CG hit its cap): derivatives there are approximate",
-                      RuntimeWarning, stacklevel=3)
-    stats = dict(counters, steps=k, failed=ended, seconds=time.perf_counter() - t_start,
-                 force_tol=constraints.force_tol)
-    return SmoothPath(u=np.array(rec["u"]), load=np.array(rec["load"]), counter=np.array(rec["counter"]),
-                      du=np.array(rec["du"]), dload=np.array(rec["dload"]), event=np.array(rec["event"]), tangent=float(tangent), dtangent=dtangent,
-                      x=np.asarray(scene.x0) + state["x"], kappa=np.asarray(state["kappa"]), weights=np.asarray(weights), stats=stats)
+            kappa_now = np.asarray(state["kappa"])
+            settled = not np.any((kappa_now > onset) & (survival(kappa_now) > 0))
+            fails_here = not failed and load < failure_drop * peak
+            take_grid, n_before = True, len(rec["load"])
+            if (settled or fails_here) and np.any((kappa_now < onset) & (eps > onset)):
+                # A bridge starts to fail within this step, the first one or the one whose failure
+                # brings the sample down: put an equilibrium exactly at the onset, so that the peak
+                # and the drop after it move smoothly with the parameters.
+                u_event, (x_e, eps_e, load_e, counter_e) = locate_onset(state["u"], u, eps)
+                accept(u_event, x_e, eps_e, load_e, counter_e, None, event=True)
+                x_new, eps, load, counter = solve(u)
+                if not failed and load < failure_drop * peak:
+                    # The sample fails in this snap: its first point below failure_drop * peak (the
+                    # failure strain) goes just past the onset, at u_e (1 + rho) with the smallest
+                    # rho of SNAP_OFFSETS at which the network has snapped, not at the grid point, so
+                    # that it too moves with the parameters. It takes the grid point's place if it
+                    # lies beyond it.
+                    for rho in SNAP_OFFSETS:
+                        u_after = u_event * (1.0 + rho)
+                        if u_after >= u + 0.5 * du:
+                            break
+                        after = solve(u_after)
+                        if after[2] < failure_drop * peak:
+                            accept(u_after, *after, (1.0 + rho) * rec["du"][-1])
+                            take_grid = u_after < u
+                            x_new, eps, load, counter = solve(u) if take_grid else after
+                            break
+            if take_grid:
+                accept(u, x_new, eps, load, counter, k * ddu)
+            failed = failed or min(rec["load"][n_before:]) < failure_drop * peak
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(u=f"{u:.3g}", load=f"{load:.3g}")
+            # Far enough below the failure level that the soft failure strain no longer sees the
+            # points to come (its sigmoid argument below -30), or nearly unloaded.
+            if load < max(failure_drop - 30 * smooth_lib.FIGURE_SOFTNESS * float(base.width), options.stop_fraction) * peak:
+                ended = True
+                break
+        constraints.close()
+        stats = dict(counters, steps=k, failed=ended, force_tol=constraints.force_tol, u_end=k * du,
+                     stopped_early=not ended and not limit_chosen)
+        kappa = np.asarray(state["kappa"])
+        f = lambda key: np.array(rec[key])
+        return quasistatic.LoadPath(
+            u=f("u"), load=f("load"), counter=f("counter"), broken=f("broken"), tangent=float(tangent),
+            x=np.asarray(scene.x0) + state["x"], alive=np.asarray(weights) * survival(kappa), stats=stats,
+            du=f("du"), dload=f("dload"), event=f("event"), dtangent=dtangent, kappa=kappa, weights=np.asarray(weights))

@@ -1,0 +1,171 @@
+"""Neighbour searches: which pairs of particles are within a distance of each other.
+
+Three searches, for three kinds of geometry, all here:
+
+- ``pairs_within_gap``: a test sample in free space (real ends and surfaces), by jax-md's cell
+  list (``jax_md.partition.neighbor_list``): bonds and contact candidates at set-up.
+- ``overlapping_pairs``: a deformed sample after a run, by scipy's k-d tree: its extent follows
+  the deformation, which a cell list would compile anew for.
+- ``periodic_pairs``: the packing generator's periodic box, by a NumPy cell list: jamming
+  rebuilds its list hundreds of times, and must round alike on every CPU (``packing``).
+"""
+from __future__ import annotations
+
+import functools
+import importlib
+import importlib.util
+import itertools
+import math
+import sys
+import types
+
+import jax.numpy as jnp
+import numpy as np
+
+
+def _import_jax_md():
+    """jax-md's ``partition`` and ``space``, without the rest of the package.
+
+    ``import jax_md`` imports every submodule, and some of them (``rigid_body``, ``energy``,
+    ``nn``) compile about 130 small XLA programs at import. That took 7.0 s of each process's
+    start on this project's machine, against 0.07 s for the two modules used here. Unless
+    ``jax_md`` is imported already, they are loaded under a bare stand-in for the package,
+    which is then dropped. A later ``import jax_md`` runs the real package, which takes up the
+    loaded submodules.
+    """
+    if "jax_md" not in sys.modules:
+        stand_in = types.ModuleType("jax_md")
+        stand_in.__path__ = list(importlib.util.find_spec("jax_md").submodule_search_locations)
+        sys.modules["jax_md"] = stand_in
+        try:
+            importlib.import_module("jax_md.partition")
+        finally:
+            del sys.modules["jax_md"]
+    return sys.modules["jax_md.partition"], sys.modules["jax_md.space"]
+
+
+partition, space = _import_jax_md()
+
+
+partition, space = _import_jax_md()
+
+
+@functools.lru_cache(maxsize=32)
+def _neighbor_fn(cell_box: tuple, cutoff: float):
+    displacement, _ = space.free()
+    return partition.neighbor_list(displacement, jnp.asarray(cell_box), cutoff, format=partition.OrderedSparse,
+                                   capacity_multiplier=1.5)
+
+
+def pairs_within_gap(positions, radii, box, max_gap: float):
+    """All pairs whose surface gap is below ``max_gap``, found with a jax-md neighbour list.
+
+    Free space (no periodic images): a test sample has real ends and surfaces.
+
+    Returns ``(i, j, h)`` NumPy arrays, ``i < j``, with ``h`` the current surface gap, sorted
+    by ``(i, j)``.
+    """
+    positions = np.ascontiguousarray(positions, dtype=float)
+    radii = np.ascontiguousarray(radii, dtype=float)
+    if positions.shape[0] < 2:
+        empty = np.zeros(0, dtype=int)
+        return empty, empty, np.zeros(0)
+    # Rounded up to a 2^(1/16) grid (at most 4.4 % further; the filter below is exact): nearby
+    # gaps, such as the rn of a fit, then share one compiled neighbour list.
+    cutoff = 2.0 ** (math.ceil(16.0 * math.log2(2.0 * float(radii.max()) + float(max_gap))) / 16.0)
+    lo, hi, h = _search(positions, radii, box, cutoff)
+    sel = h < max_gap
+    return lo[sel], hi[sel], h[sel]
+
+
+def _search(positions, radii, box, cutoff):
+    """``(i, j, h)`` of every pair with centres closer than ``cutoff`` (jax-md cell list), sorted."""
+    n = positions.shape[0]
+    # The cell list needs a box that covers every centre: shift the (possibly deformed) sample
+    # to the origin and pad it, so nothing wraps around. Rounding the box up to whole cells lets
+    # calls on similar samples share one compiled neighbour list.
+    origin = np.minimum(positions.min(axis=0), 0.0)
+    cover = np.maximum(np.asarray(box, dtype=float), positions.max(axis=0)) - origin + cutoff
+    cell_box = tuple(float(c) for c in np.ceil(cover / cutoff) * cutoff)
+    shifted = jnp.asarray(positions - origin)
+    neighbor_fn = _neighbor_fn(cell_box, round(cutoff, 12))
+    nbrs = neighbor_fn.allocate(shifted)
+    # Capacity is fixed at allocation; overflow can only be detected on the host.
+    if bool(nbrs.did_buffer_overflow):
+        nbrs = neighbor_fn.allocate(shifted, extra_capacity=int(nbrs.idx.shape[1]))
+    i, j = (np.asarray(a) for a in nbrs.idx)
+    keep = i < n
+    i, j = i[keep], j[keep]
+    lo, hi = np.minimum(i, j), np.maximum(i, j)
+    h = np.linalg.norm(positions[hi] - positions[lo], axis=1) - radii[lo] - radii[hi]
+    order = np.lexsort((hi, lo))
+    return lo[order], hi[order], h[order]
+
+
+def overlapping_pairs(x, radii, keep=None):
+    """``(i, j)``, ``i < j``, of the pairs whose surfaces overlap at ``x`` (NumPy), among the
+    particles where ``keep`` is true (default all).
+
+    A k-d tree on the host (scipy's), not ``pairs_within_gap``: a jax-md cell list sized to the
+    final, deformed sample would compile anew for nearly every run (its shapes follow the
+    positions), and a particle may have flown far from the rest.
+    """
+    from scipy.spatial import cKDTree  # a dependency of jax
+
+    index = np.arange(x.shape[0]) if keep is None else np.flatnonzero(keep)
+    pairs = cKDTree(x[index]).query_pairs(2.0 * float(radii.max()), output_type="ndarray")
+    i, j = index[pairs.min(axis=1)], index[pairs.max(axis=1)]
+    overlap = np.linalg.norm(x[j] - x[i], axis=1) < radii[i] + radii[j]
+    return i[overlap], j[overlap]
+
+
+def periodic_pairs(positions: np.ndarray, box: np.ndarray, reach: float):
+    """All pairs ``i < j`` whose minimum-image distance is below ``reach`` (periodic box).
+
+    A NumPy cell list: cells of side >= reach, each pair of neighbouring cells visited once, the
+    candidates generated without padding (``np.repeat`` over cell occupancies). An axis with fewer
+    than 3 such cells is kept as one cell (all pairs along it are candidates), which keeps thin
+    boxes exact. jax-md's neighbour list does the same job, but on a CPU its rebuild costs
+    ~50 ms for 1500 particles and the first relaxation from random centres needs hundreds.
+
+    Returns (i, j) int arrays.
+    """
+    n, dim = positions.shape
+    cells = np.floor(box / reach).astype(np.int64)
+    cells = np.where(cells >= 3, cells, 1)
+    coord = np.minimum((positions / box * cells).astype(np.int64), cells - 1)
+    flat = np.ravel_multi_index(coord.T, cells)
+    ncell = int(np.prod(cells))
+    order = np.argsort(flat, kind="stable")
+    counts = np.bincount(flat, minlength=ncell)
+    starts = np.cumsum(counts) - counts
+    cell_coord = np.array(np.unravel_index(np.arange(ncell), cells)).T  # (ncell, dim)
+    axes = [(-1, 0, 1) if c >= 3 else (0,) for c in cells]
+    out_i, out_j = [], []
+    for offset in itertools.product(*axes):
+        nonzero = [o for o in offset if o != 0]
+        if nonzero and nonzero[0] < 0:
+            continue  # the opposite offset visits this pair of cells
+        other = np.ravel_multi_index(((cell_coord + offset) % cells).T, cells)[flat]  # per particle
+        cnt = counts[other]
+        a = np.repeat(np.arange(n), cnt)
+        k = np.arange(a.size) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+        b = order[np.repeat(starts[other], cnt) + k]
+        if not nonzero:
+            keep = a < b
+            a, b = a[keep], b[keep]
+        d = positions[a] - positions[b]
+        d -= box * np.round(d / box)
+        close = squared_norms(d) < reach**2
+        out_i.append(a[close])
+        out_j.append(b[close])
+    i, j = np.concatenate(out_i), np.concatenate(out_j)
+    return np.minimum(i, j), np.maximum(i, j)
+
+
+def squared_norms(d):
+    """Row-wise ``|d|^2``, summed axis by axis (``einsum`` may fuse multiply-adds on some CPUs)."""
+    out = d[:, 0] * d[:, 0]
+    for c in range(1, d.shape[1]):
+        out = out + d[:, c] * d[:, c]
+    return out
