@@ -10,7 +10,7 @@ other ... for ``--repeat`` rounds. Printed per scene: each round's medians and t
 (this / other), the median ratio, and the relative differences of modulus and max_stress.
 Writes JSON (``--out``) with the command, both commits and the machine (nproc, CPU model).
 
-Usage: python benchmarks/alternate.py --against /work/old_main [--repeat 3] [--runs 3]
+Usage: python benchmarks/alternate.py --against OTHER_CHECKOUT [--repeat 3] [--runs 3]
        [--scenes 3d-tension 2d-bending] [--out docs/results/alternate.json]
 """
 import argparse

@@ -13,8 +13,8 @@ the git commit of the coatjax imported (with its path and uncommitted files) and
 modulus or max_stress differ by more than 2e-3 relative, or strain_at_failure by more than 3 %.
 
 This checkout:   python benchmarks/answers.py [--scenes NAME ...] [--against FILE]
-Another one:     cd /work/old_main && PYTHONPATH=/work/old_main /work/main/.venv/bin/python \\
-                     /work/main/benchmarks/answers.py --out /work/main/docs/results/answers_main.json
+Another one:     cd OTHER && PYTHONPATH=OTHER python THIS/benchmarks/answers.py \\
+                     --out THIS/docs/results/answers_main.json
 """
 import argparse
 import json

@@ -5,7 +5,7 @@ loaded in uniaxial tension or three-point bending until they fail.
 """
 import jax
 
-# Physics in float64 by default: bridges at gaps of 0.005 radii need it (see README).
+# Physics in float64 by default: bridges at gaps of 0.005 radii need it (docs/model.md, *Precision*).
 jax.config.update("jax_enable_x64", True)
 
 from coatjax.binder import Binder, binder_from_table, binder_table, parse_binder  # noqa: E402

@@ -24,9 +24,9 @@ set from the smallest centre distance ``d_min`` (over periodic images) of that s
 so that the closest pair has surface gap exactly ``min_gap * r*`` and nothing overlaps, with or
 without periodic images. The fraction reached is phi_J (1 + min_gap / 2)^-dim, i.e. setting the
 default gap (0.5% of the radius) costs 0.75% of phi_J in 3D. Measured (gap set): 3D
-phi = 0.636-0.644 for (30, 10, 10) and (100, 10, 10); 2D area fraction 0.865-0.873 for
-(300, 30) with the JAX relaxation of earlier versions; 0.862-0.877 for seeds 0-2 now (equal discs
-partly crystallise into hexagonal patches, some seeds more than others).
+phi = 0.636-0.644 for (30, 10, 10) and (100, 10, 10); 2D area fraction 0.862-0.877 for
+(300, 30), seeds 0-2 (equal discs partly crystallise into hexagonal patches, some seeds more
+than others).
 
 Lengths: the box is exactly the requested ``size``; the unit is the radius the particles would have
 if the packing reached its nominal fraction, so ``r*`` comes out within ~1% of 1 (``N`` is an
@@ -419,7 +419,7 @@ class _Relaxer:
     against 8 800 on an earlier machine. Every step here is element-wise ufuncs, ``bincount``
     and ``sum`` reductions, which NumPy rounds alike on every CPU (no ``einsum`` or BLAS,
     which may fuse). It compiles nothing, but a step costs about 0.7 ms at 2 492 particles
-    (2D 300 x 30), which makes 2D packings slower than they were (README, *Packings*).
+    (2D 300 x 30): a 2D packing of that size takes tens of seconds.
     """
 
     def __init__(self, box: np.ndarray, n: int, cutoff: float):

@@ -17,6 +17,13 @@ smooth Jacobian is taken at the start; after that every trial step corrects it b
 rank-one secant update from the hard residuals' actual change, and a new smooth run is made only
 where a secant-updated Jacobian finds no lower loss (and once at the end, for the uncertainty). A
 trial step then costs one hard run per test.
+
+A measurement is a property of the coating, not of one sample: with a list of packings (an
+ensemble, e.g. several seeds of one size) every prediction is the ensemble mean of a figure and
+its Jacobian the mean of the members' Jacobians, so what is fitted is the coating's response,
+which is smoother in rn than any one realisation's. The ensemble's standard error of each mean,
+measured at the start of the fit, is added to each target's sigma in quadrature
+(``loss.sigmas``) and held for the rest of the fit, so that every step compares one objective.
 """
 from __future__ import annotations
 
@@ -52,6 +59,14 @@ class Fit:
         ``residuals="hard"`` the hard ones too).
       residuals: weighted residuals at the optimum. params_history: parameters per step.
       labels: the fitted coordinates, ``("A", "B", "rn")`` or ``("A[blend]", "B[blend]", ..., "rn")``.
+      converged: whether the fit ended on a minimum that meets the targets: stopped by its
+        tolerance or the model's floor with every residual within ``FIT_WITHIN`` (combined)
+        sigmas. False (with a RuntimeWarning) where the steps ran out or the loss stayed far
+        above the targets' noise.
+      reason: why the fit stopped, in words.
+      ensemble: the number of packings each prediction averages.
+      spread: (T,) the ensemble's standard error of each target's prediction, added to its
+        sigma in the residuals (zeros for one packing), in the targets' units.
     """
 
     params: dict
@@ -63,6 +78,15 @@ class Fit:
     residuals: np.ndarray
     params_history: list
     labels: tuple
+    converged: bool = True
+    reason: str = ""
+    ensemble: int = 1
+    spread: np.ndarray | None = None
+
+
+# A fit has met its targets when every residual is within this many sigmas (the measurement's
+# and the ensemble's together): a larger one is a misfit no noise explains.
+FIT_WITHIN = 3.0
 
 
 def calibrate(targets, packing, *, stf, init, steps=20, optimizer=None, smooth=0.05, residuals="smooth",
@@ -72,7 +96,9 @@ def calibrate(targets, packing, *, stf, init, steps=20, optimizer=None, smooth=0
 
     Args:
       targets: a list of ``Target``; targets of several ``blend``s make a multi-blend fit.
-      packing: the ``Packing`` to simulate on.
+      packing: the ``Packing`` to simulate on, or a list of them (an ensemble of realisations of
+        the coating, e.g. several seeds): predictions are then the ensemble means, and each
+        evaluation runs every packing (``Fit.simulations`` counts each sample-run).
       stf: the binder's strain to failure (fraction), held fixed; with several blends a mapping
         from blend to value (e.g. from Table 1).
       init: start, ``{"A": MPa, "B": -, "rn": mean radii}``; with several blends ``A`` and ``B``
@@ -82,7 +108,8 @@ def calibrate(targets, packing, *, stf, init, steps=20, optimizer=None, smooth=0
       smooth: the surrogate width of the simulations (``cj.tension(smooth=)``), a float.
       residuals: ``"smooth"`` (fit the surrogate: residuals and Jacobian from one smooth run) or
         ``"hard"`` (fit the hard model: residuals from hard runs, the Jacobian from smooth ones).
-      rn_range: ``(lo, hi)`` range of rn; default ``parameters.rn_range(packing)``.
+      rn_range: ``(lo, hi)`` range of rn; default ``parameters.rn_range(packing)`` (for an
+        ensemble the narrowest: every packing keeps some bonds at its lower end).
       fixed: names of parameters held at their ``init`` value (e.g. ``("rn",)``; ``"A"`` holds
         every blend's A).
       progress: show loss and parameters while it runs.
@@ -102,18 +129,28 @@ def calibrate(targets, packing, *, stf, init, steps=20, optimizer=None, smooth=0
         raise ValueError("smooth must be a surrogate width in (0, 0.5], not None: the fit's Jacobian comes from the "
                          "smooth model (residuals='hard' takes its residuals from the hard model)")
     _validate.choice("residuals", residuals, ("smooth", "hard"))
+    packing = loss_lib.ensemble(packing)
     blends = tuple(dict.fromkeys(t.blend for t in targets))
-    space = Space(tuple(rn_range) if rn_range is not None else packing_rn_range(packing), blends)
+    space = Space(tuple(rn_range) if rn_range is not None else ensemble_rn_range(packing), blends)
     free = np.array([n not in fixed for n in space.names()], dtype=float)
     stf = _per_blend("stf", stf, blends)
-    evaluate = lambda z, width: loss_lib.residuals(targets, packing, space, z, stf=stf, smooth=width, **options)
+    values = np.array([t.value for t in targets], dtype=float)
+
+    def evaluate(z, width):
+        """``(r, J, n)`` at ``z``; the first evaluation fixes the ensemble's spread."""
+        prediction, J, spread, n = loss_lib.predict(targets, packing, space, z, stf=stf, smooth=width, **options)
+        if state["spread"] is None:
+            state["spread"] = spread.tolist()
+        scale = loss_lib.sigmas(targets, state["spread"])
+        return (prediction - values) / scale, None if J is None else J / scale[:, None], n
+
     # What a saved state must match to be resumed: the problem, not the iteration.
     setup = dict(targets=[dataclasses.astuple(t) for t in targets], fixed=sorted(fixed), rn_range=list(space.rn_range),
-                 stf=stf, smooth=smooth, residuals=residuals,
+                 stf=stf, smooth=smooth, residuals=residuals, ensemble=len(packing),
                  optimizer=None if optimizer is None else repr(type(optimizer)),
                  options={k: repr(v) for k, v in sorted(options.items())})
     setup = json.loads(json.dumps(setup))
-    state = dict(z=space.to_z(init).tolist(), lam=1e-2, loss=[], params=[], simulations=0, setup=setup)
+    state = dict(z=space.to_z(init).tolist(), lam=1e-2, loss=[], params=[], simulations=0, setup=setup, spread=None)
     if resume and save is not None and Path(save).exists():
         saved = json.loads(Path(save).read_text())
         if saved.get("setup") != setup:
@@ -153,8 +190,12 @@ def calibrate(targets, packing, *, stf, init, steps=20, optimizer=None, smooth=0
         state["loss"].append(0.5 * float(r @ r))
         state["params"].append(space.to_params(z))
     opt, opt_state = (None, None) if optimizer is None else (optimizer, optimizer.init(z))
-    for _ in range(steps):
+    reason = f"stopped after {steps} steps (steps={steps}) before the loss settled"
+    for step in range(steps + 1):
         if np.abs(r).max() < 1e-2:  # every residual within 1 % of its sigma: nothing left to fit
+            reason = "every residual within 1 % of its sigma"
+            break
+        if step == steps:
             break
         current = 0.5 * float(r @ r)
         if optimizer is None:
@@ -183,12 +224,31 @@ def calibrate(targets, packing, *, stf, init, steps=20, optimizer=None, smooth=0
         bar.set_postfix(loss=f"{state['loss'][-1]:.4g}", **{k: f"{v:.4g}" for k, v in zip(space.labels, _values(space, z))})
         decrease = current - state["loss"][-1]
         if accepted and 0 <= decrease <= tol * max(current, 1e-300):
+            reason = f"the last step lowered the loss by less than tol={tol:g} of it"
             break
         if not accepted:  # no damping found a lower loss: the (slightly noisy) model's floor
+            reason = "no damped step lowered the loss (the model's floor)"
             break
     bar.close()
+    worst = float(np.abs(r).max())
+    met = worst <= FIT_WITHIN
+    converged = met and not reason.startswith("stopped after")
+    if not met:
+        reason += (f"; the largest residual is {worst:.3g} sigmas (more than {FIT_WITHIN:g}): the model does not "
+                   "meet the targets there")
+    if not converged:
+        warnings.warn(f"the fit did not converge: {reason}", RuntimeWarning, stacklevel=2)
     # The uncertainty is the surrogate's Gauss-Newton covariance at the optimum, not a secant's.
-    return _summarise(space, z, r, Jz if fresh else jacobian(), state, free)
+    fit = _summarise(space, z, r, Jz if fresh else jacobian(), state, free)
+    return dataclasses.replace(fit, converged=converged, reason=reason, ensemble=len(packing),
+                               spread=np.asarray(state["spread"], dtype=float))
+
+
+def ensemble_rn_range(packings) -> tuple[float, float]:
+    """The rn range a fit may explore on every packing of an ensemble (``parameters.rn_range``
+    of each, intersected)."""
+    ranges = [packing_rn_range(p) for p in loss_lib.ensemble(packings)]
+    return max(lo for lo, _ in ranges), min(hi for _, hi in ranges)
 
 
 def _values(space, z) -> np.ndarray:

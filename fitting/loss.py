@@ -38,24 +38,73 @@ def simulate(test, packing, params, *, stf, rb=1.0, smooth=0.05, **options):
     return np.asarray(value), np.stack([np.asarray(j) for j in jac], axis=1), bool(failed)
 
 
-def residuals(targets, packing, space, z, *, stf, smooth=0.05, **options):
-    """``(r, J, n)``: weighted residuals (T,), their Jacobian (T, len(z)) to the parameters (not
-    to ``z``; None with ``smooth=None``) and the number of simulations run: one per blend and test.
+def ensemble(packing) -> tuple:
+    """``packing`` as a tuple of packings: one ``Packing``, or a non-empty sequence of them (an
+    ensemble: realisations of one coating, e.g. ``[cj.pack(2, size, seed=s) for s in range(4)]``),
+    all of one dimension."""
+    members = (packing,) if isinstance(packing, cj.Packing) else tuple(packing) if packing is not None else ()
+    if not members or not all(isinstance(p, cj.Packing) for p in members):
+        raise ValueError("packing must be a coatjax.Packing or a non-empty list of them (an ensemble), got "
+                         f"{type(packing).__name__}")
+    if len({p.dim for p in members}) > 1:
+        raise ValueError(f"the packings of an ensemble must share one dimension, got {sorted({p.dim for p in members})}")
+    return members
 
-    ``space`` is the ``parameters.Space``, ``stf`` a mapping from blend to strain to failure.
-    """
-    r, J = np.zeros(len(targets)), np.zeros((len(targets), len(z)))
+
+def ensemble_figures(test, packings, params, *, stf, smooth=0.05, **options):
+    """``(figures, jacobian, spread, failed)`` of one virtual test over an ensemble of packings:
+    the mean of each figure (3,), the mean of their Jacobians (3, 3; None for the hard model),
+    the standard error of each mean (3,), ``std / sqrt(n)`` with ``n - 1`` degrees of freedom
+    (0 for one packing), and whether every sample failed."""
+    runs = [simulate(test, p, params, stf=stf, smooth=smooth, **options) for p in packings]
+    values = np.array([v for v, _, _ in runs])
+    n = len(runs)
+    spread = values.std(axis=0, ddof=1) / np.sqrt(n) if n > 1 else np.zeros(values.shape[1])
+    jac = None if smooth is None else np.mean([j for _, j, _ in runs], axis=0)
+    return values.mean(axis=0), jac, spread, all(f for _, _, f in runs)
+
+
+def predict(targets, packing, space, z, *, stf, smooth=0.05, **options):
+    """``(prediction, jacobian, spread, n)`` of every target at ``z``: the ensemble mean of its
+    figure (T,), the Jacobian of that mean to the parameters (T, len(z); None with
+    ``smooth=None``), its standard error over the ensemble (T,), and the sample-runs made (one
+    per packing, blend and test). ``packing``: one or a list (``ensemble``)."""
+    packings = ensemble(packing)
+    prediction, spread = np.zeros(len(targets)), np.zeros(len(targets))
+    J = np.zeros((len(targets), len(z)))
     runs = sorted({(t.blend, t.test) for t in targets})
     for blend, test in runs:
         params = space.blend_params(z, blend)
-        value, jac, failed = simulate(test, packing, params, stf=stf[blend], smooth=smooth, **options)
+        value, jac, sem, failed = ensemble_figures(test, packings, params, stf=stf[blend], smooth=smooth, **options)
         mine = [k for k, t in enumerate(targets) if (t.blend, t.test) == (blend, test)]
         if not failed and any(targets[k].quantity == "strain_at_failure" for k in mine):
             warnings.warn(f"the {test} run of {blend or 'the blend'} at {params} did not fail: its strain_at_failure "
-                          "is only where loading stopped (raise max_strain)", RuntimeWarning, stacklevel=3)
+                          "is only where loading stopped (raise max_strain)", RuntimeWarning, stacklevel=4)
         for k in mine:
             q = QUANTITIES.index(targets[k].quantity)
-            r[k] = (value[q] - targets[k].value) / targets[k].sigma
+            prediction[k], spread[k] = value[q], sem[q]
             if jac is not None:
-                J[k, space.columns(blend)] = jac[q] / targets[k].sigma
-    return r, None if smooth is None else J, len(runs)
+                J[k, space.columns(blend)] = jac[q]
+    return prediction, None if smooth is None else J, spread, len(runs) * len(packings)
+
+
+def sigmas(targets, spread=None) -> np.ndarray:
+    """The residuals' scale (T,): each target's sigma, with the ensemble's standard error
+    ``spread`` added in quadrature, ``sqrt(sigma^2 + spread^2)``: the measurement's uncertainty
+    and that of the model's ensemble mean."""
+    sigma = np.array([t.sigma for t in targets], dtype=float)
+    return sigma if spread is None else np.sqrt(sigma**2 + np.asarray(spread, dtype=float) ** 2)
+
+
+def residuals(targets, packing, space, z, *, stf, smooth=0.05, spread=None, **options):
+    """``(r, J, n)``: weighted residuals (T,), ``r = (prediction - value) / sigmas(targets,
+    spread)``, their Jacobian (T, len(z)) to the parameters (not to ``z``; None with
+    ``smooth=None``) and the sample-runs made (``predict``).
+
+    ``space`` is the ``parameters.Space``, ``stf`` a mapping from blend to strain to failure,
+    ``spread`` the standard errors added to the sigmas (None: the targets' own sigmas).
+    """
+    prediction, J, _, n = predict(targets, packing, space, z, stf=stf, smooth=smooth, **options)
+    scale = sigmas(targets, spread)
+    value = np.array([t.value for t in targets], dtype=float)
+    return (prediction - value) / scale, None if J is None else J / scale[:, None], n

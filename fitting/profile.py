@@ -2,7 +2,7 @@
 
 The hard model's loss over ``(A, B, rn)`` lies along a long, rough valley: rn changes which pairs
 are bonded, and A, B can absorb most of what that does to the modulus and the peak, so a joint
-Gauss-Newton step from a distant rn stalls in the valley (README, the 3D twin). The profile loss
+Gauss-Newton step from a distant rn stalls in the valley (docs/calibration.md, the 3D twin). The profile loss
 
     L_p(rn) = min_{A, B} L(A, B, rn)
 
@@ -35,8 +35,8 @@ from pathlib import Path
 import numpy as np
 
 from fitting import loss as loss_lib
-from fitting.calibrate import Fit, _per_blend, calibrate
-from fitting.parameters import Space, rn_range as packing_rn_range
+from fitting.calibrate import Fit, _per_blend, calibrate, ensemble_rn_range
+from fitting.parameters import Space
 
 
 @dataclasses.dataclass(frozen=True)
@@ -81,7 +81,7 @@ def profile_rn(targets, packing, *, stf, init, inner=None, bounds=None, xtol=0.0
     ``A``, ``B`` by ``calibrate`` at that rn.
 
     Args:
-      targets, packing, stf: as for ``calibrate``; the targets must determine A and B at a given
+      targets, packing, stf: as for ``calibrate`` (``packing`` one or a list: an ensemble); the targets must determine A and B at a given
         rn and depend on rn beyond that (e.g. tension and bending figures together).
       init: start of the first inner fit, ``{"A": MPa, "B": -}`` (per blend mappings allowed); an
         ``rn`` given is ignored: the search's bracket is ``bounds``.
@@ -101,8 +101,9 @@ def profile_rn(targets, packing, *, stf, init, inner=None, bounds=None, xtol=0.0
     from scipy.optimize import minimize_scalar
     from tqdm.auto import tqdm
 
-    lo, hi = tuple(map(float, bounds)) if bounds is not None else packing_rn_range(packing)
-    valid = packing_rn_range(packing)
+    packing = loss_lib.ensemble(packing)
+    lo, hi = tuple(map(float, bounds)) if bounds is not None else ensemble_rn_range(packing)
+    valid = ensemble_rn_range(packing)
     if not valid[0] <= lo < hi <= valid[1]:
         raise ValueError(f"bounds must satisfy {valid[0]:.4g} <= lo < hi <= {valid[1]:.4g} (rn_range of the packing), "
                          f"got ({lo}, {hi})")
@@ -132,8 +133,10 @@ def profile_rn(targets, packing, *, stf, init, inner=None, bounds=None, xtol=0.0
         if rn not in done:
             near = min(order, key=lambda x: abs(x - rn), default=None)
             start = {k: v for k, v in (init if near is None else done[near][1]).items() if k != "rn"}
-            fit = calibrate(inner, packing, stf=stf, init=dict(start, rn=rn), fixed=("rn",), steps=steps,
-                            progress=False, **options)
+            with warnings.catch_warnings():  # an inner fit's misfit is the profile's to judge
+                warnings.filterwarnings("ignore", "the fit did not converge", RuntimeWarning)
+                fit = calibrate(inner, packing, stf=stf, init=dict(start, rn=rn), fixed=("rn",), steps=steps,
+                                progress=False, **options)
             loss, runs = _rest_loss(rest, packing, fit.params, stf, options)
             fits[rn] = fit
             done[rn] = (fit.loss_history[-1] + loss, fit.params, fit.simulations + runs)
@@ -178,9 +181,11 @@ def _rest_loss(rest, packing, params, stf, options) -> tuple[float, int]:
     kept = {k: v for k, v in options.items() if k not in defaults}  # the simulation's own options
     hard = options.get("residuals", defaults["residuals"].default) == "hard"
     blends = tuple(dict.fromkeys(t.blend for t in rest))
-    space = Space(packing_rn_range(packing), blends)
-    r, _, n = loss_lib.residuals(rest, packing, space, space.to_z(params), stf=_per_blend("stf", stf, blends),
-                                 smooth=None if hard else options.get("smooth", defaults["smooth"].default), **kept)
+    space = Space(ensemble_rn_range(packing), blends)
+    prediction, _, spread, n = loss_lib.predict(
+        rest, packing, space, space.to_z(params), stf=_per_blend("stf", stf, blends),
+        smooth=None if hard else options.get("smooth", defaults["smooth"].default), **kept)
+    r = (prediction - np.array([t.value for t in rest])) / loss_lib.sigmas(rest, spread)
     return 0.5 * float(r @ r), n
 
 

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 import coatjax as cj
-from fitting import Space, Target, calibrate, film_figures, fit_film, profile_rn, read_targets, write_targets
+from fitting import QUANTITIES, Space, Target, calibrate, film_figures, fit_film, profile_rn, read_targets, write_targets
 from fitting.loss import simulate
 
 
@@ -221,11 +221,67 @@ def test_multi_blend_jacobian_puts_each_blend_in_its_columns(monkeypatch):
     space = Space((0.1, 2.0), ("a", "b"))
     z = space.to_z(dict(A={"a": 2.0, "b": 3.0}, B={"a": 5.0, "b": 7.0}, rn=1.2))
     stf = {"a": 0.3, "b": 0.6}
-    r, J, n = loss.residuals(targets, None, space, z, stf=stf)
+    packing = cj.pack(2, (24, 8), seed=0)
+    r, J, n = loss.residuals(targets, packing, space, z, stf=stf)
     assert n == 2
     # Chain rule through z, against central differences of the residuals.
     h = 1e-6
-    fd = np.stack([(loss.residuals(targets, None, space, z + h * e, stf=stf)[0]
-                    - loss.residuals(targets, None, space, z - h * e, stf=stf)[0]) / (2 * h) for e in np.eye(z.size)], 1)
+    fd = np.stack([(loss.residuals(targets, packing, space, z + h * e, stf=stf)[0]
+                    - loss.residuals(targets, packing, space, z - h * e, stf=stf)[0]) / (2 * h) for e in np.eye(z.size)], 1)
     np.testing.assert_allclose(J * space.jacobian(z)[None, :], fd, rtol=1e-7, atol=1e-9)
     assert J[0, 2] == 0 and J[1, 0] == 0 and J[0, 4] != 0 and J[2, 4] != 0
+
+
+def test_an_ensemble_fit_meets_the_ensemble_mean_with_its_spread_in_sigma(monkeypatch):
+    """Each packing of an ensemble answers the stand-in model times its own factor ``f_k``: the
+    targets are the ensemble mean at the truth, which a fit on the ensemble recovers exactly and
+    a fit on one realisation cannot. The ensemble's standard error at the start is added to the
+    sigmas, every sample-run is counted, and bad ensembles are refused."""
+    from fitting import loss
+
+    packings = [cj.pack(2, (24, 8), seed=s) for s in range(4)]
+    factor = dict(zip(map(id, packings), (0.9, 1.0, 1.05, 1.15)))
+    monkeypatch.setattr(loss, "simulate", lambda test, packing, params, *, stf, **o: tuple(
+        a * factor[id(packing)] if i < 2 else a for i, a in enumerate(_stand_in(test, packing, params, stf=stf))))
+    stf, truth, init = 0.4, dict(A=2.0, B=5.0, rn=1.2), dict(A=3.0, B=4.0, rn=1.0)
+    mean = np.mean(list(factor.values()))
+    value = mean * _stand_in("tension", None, truth, stf=stf)[0]
+    targets = [Target("tension", q, v, 0.01 * v) for q, v in zip(QUANTITIES, value)]
+    fit = calibrate(targets, packings, stf=stf, init=init, steps=30, progress=False)
+    assert fit.converged and fit.ensemble == 4
+    for k in ("A", "B", "rn"):
+        assert fit.params[k] == pytest.approx(truth[k], rel=2e-3)  # stopped within 1 % of the sigmas
+    start = np.array(list(factor.values()))[:, None] * _stand_in("tension", None, init, stf=stf)[0]
+    np.testing.assert_allclose(fit.spread, start.std(axis=0, ddof=1) / 2, rtol=1e-12)
+    assert fit.simulations % 4 == 0 and fit.simulations >= 8  # four sample-runs per evaluation
+    # One realisation (factor 1.15) is fitted to its own figures, not to the coating's mean.
+    one = calibrate(targets, packings[3], stf=stf, init=init, steps=30, progress=False)
+    assert one.ensemble == 1 and np.all(one.spread == 0)
+    assert abs(one.params["A"] * one.params["B"] * one.params["rn"] * 1.15 / (mean * 12.0) - 1) < 1e-3
+    assert abs(one.params["A"] / truth["A"] - 1) > 0.05
+    with pytest.raises(ValueError, match="packing must be a coatjax.Packing or a non-empty list"):
+        calibrate(targets, [], stf=stf, init=init, progress=False)
+    with pytest.raises(ValueError, match="share one dimension"):
+        calibrate(targets, [packings[0], cj.pack(3, (12, 4, 4), seed=0)], stf=stf, init=init, progress=False)
+
+
+def test_a_fit_says_when_it_did_not_converge(monkeypatch):
+    """Out of steps, or stuck far above the targets' noise (rn held away from the truth while the
+    failure strain pins it): ``converged`` is False, ``reason`` says why, and a RuntimeWarning
+    is raised; a fit that meets its targets says so."""
+    from fitting import loss
+
+    monkeypatch.setattr(loss, "simulate", _stand_in)
+    packing = cj.pack(2, (24, 8), seed=0)
+    stf, truth = 0.4, dict(A=2.0, B=5.0, rn=1.2)
+    value = _stand_in("tension", None, truth, stf=stf)[0]
+    targets = [Target("tension", q, v, 0.01 * v) for q, v in zip(QUANTITIES, value)]
+    with pytest.warns(RuntimeWarning, match="did not converge: stopped after 1 steps"):
+        short = calibrate(targets, packing, stf=stf, init=dict(A=4.0, B=2.5, rn=1.0), steps=1, progress=False)
+    assert not short.converged and "stopped after 1 steps" in short.reason
+    with pytest.warns(RuntimeWarning, match="largest residual is"):
+        held = calibrate(targets, packing, stf=stf, init=dict(A=4.0, B=2.5, rn=1.0), fixed=("rn",), steps=30,
+                         progress=False)
+    assert not held.converged and np.abs(held.residuals).max() > 3
+    good = calibrate(targets, packing, stf=stf, init=dict(A=4.0, B=2.5, rn=1.0), steps=30, progress=False)
+    assert good.converged and np.abs(good.residuals).max() < 3, good.reason

@@ -298,7 +298,7 @@ def host_terms(s, free):
 def _step_on_host(s, p, cg_iterations, free, alive, scene, max_move, force_tol, max_newton):
     """``_step``, whether the Newton loop goes on, and the next host solve's ``host_terms``, in
     one compiled call."""
-    s = _step(s, p, cg_iterations, free, alive, scene, max_move)
+    s = _step(s, p, cg_iterations, free, alive, scene, 0.1 * scene.r_mean if max_move is None else max_move)
     return s, _unconverged(s, free, force_tol, max_newton), host_terms(s, free)
 
 
@@ -308,7 +308,6 @@ def iterate_on_host(s, going, terms, free, alive, scene, *, force_tol, solver, m
     is unconverged there; ``terms``: its ``host_terms``), with each direction from ``solver`` (a
     ``direct.HostSolver``): the loop runs here, each step is one compiled call, each direction
     a solve on the host. Returns the final state (``_info`` gives ``minimise``'s result)."""
-    max_move = 0.1 * scene.r_mean if max_move is None else max_move
     i, j = scene_lib.pairs(scene)
     free_host = np.asarray(free)
     while bool(going):
