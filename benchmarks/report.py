@@ -672,6 +672,56 @@ def optional_sections(res: Results) -> str:
     return "\n".join(out)
 
 
+def answers(res: Results) -> str:
+    files = ["answers.json", "answers_main.json"]
+    command = "python benchmarks/answers.py --against docs/results/answers_main.json"
+    out = ["## Answers on fixed scenes", ""]
+    if not all(res.exists(f) for f in files):
+        return "\n".join(out + [missing(files, command)])
+    this, base = res.json(files[0]), res.json(files[1])
+    out += [source(res, files, command, "benchmarks/answers.py"), "",
+            f"Seed-0 packings at PVC {num(this['pvc'])}, binder {this['binder']}, default options: the figures of "
+            f"commit `{this['commit'][:10]}` against the baseline `answers_main.json` (commit "
+            f"`{base['commit'][:10]}`), as relative differences. The script's tolerances: modulus and max stress "
+            "2e-3, strain at failure 3 %.", ""]
+    rows = []
+    for name, r in this["results"].items():
+        b = base["results"].get(name)
+        if b is None:
+            rows.append([name, num(r["modulus"]), "-", num(r["max_stress"]), "-", pct(r["strain_at_failure"], 4), "-"])
+            continue
+        diff = lambda q: (r[q] - b[q]) / abs(b[q]) if b[q] else 0.0
+        rows.append([name, num(r["modulus"]), rel(diff("modulus")), num(r["max_stress"]), rel(diff("max_stress")),
+                     pct(r["strain_at_failure"], 4), rel(diff("strain_at_failure"))])
+    out.append(table(["scene", "modulus (MPa)", "diff", "max stress (MPa)", "diff", "strain at failure", "diff"],
+                     rows))
+    return "\n".join(out)
+
+
+def alternate(res: Results) -> str:
+    files = ["alternate.json"]
+    command = "python benchmarks/alternate.py --against OTHER_CHECKOUT --repeat 3"
+    out = ["## Speed against another checkout, alternated", ""]
+    if not res.exists(files[0]):
+        return "\n".join(out + [missing(files, command)])
+    d = res.json(files[0])
+    machine = d.get("machine", {})
+    out += [source(res, files, command, "benchmarks/alternate.py"), "",
+            f"This checkout (commit `{d['this']['commit'][:10]}`) against commit `{d['other']['commit'][:10]}`, each "
+            f"sample a fresh process, alternated over the rounds, on {machine.get('nproc', '?')} cores of "
+            f"{machine.get('cpu', '?')}: the median of {d['runs']} timed runs after compilation per process, and "
+            "the ratio this / other per round.", ""]
+    rows = []
+    for name, sc in d["scenes"].items():
+        ratios = ", ".join(num(r["ratio"], 3) for r in sc["rounds"])
+        rows.append([f"{sc['dim']}D {'x'.join(map(str, sc['size']))} {sc['test']}", num(sc["this_median_s"], 3) + " s",
+                     num(sc["other_median_s"], 3) + " s", ratios, num(sc["median_ratio"], 3),
+                     rel(sc["max_relative_difference"])])
+    out.append(table(["scene", "this", "other", "ratio per round", "median ratio", "largest figure difference"],
+                     rows))
+    return "\n".join(out)
+
+
 def others(res: Results) -> str:
     rest = sorted(p.name for p in res.folder.iterdir() if p.is_file() and p.name not in res.used)
     if not rest:
@@ -680,7 +730,7 @@ def others(res: Results) -> str:
                       ", ".join(f"`{n}`" for n in rest) + "."])
 
 
-SECTIONS = (speed_targets, bench, sweep_throughput, scaling, lammps_peer, specialisation, paper, twins,
+SECTIONS = (speed_targets, answers, alternate, bench, sweep_throughput, scaling, lammps_peer, specialisation, paper, twins,
             optional_sections)
 
 

@@ -10,12 +10,14 @@ separate batches.
 
 ``vectorize=True`` runs a batch vmapped, on the iterative linear solver (all XLA; the direct
 solver's host loop runs one run at a time, so ``linear_solver="direct"`` with a vmapped batch is
-refused). On a CPU a vmapped batch costs about what its rows cost one after another: what a row
-costs is its arithmetic, and every level of the loading loop (cut-back steps, cascades, Newton
-steps) runs as long as its slowest row (``benchmarks/sweep_throughput.py`` measures it). So
-``vectorize=False`` (the default) runs the rows one after another through the same compiled
-program (one compilation for the whole sweep, thanks to the shared capacity), and its rows
-equal ``cj.tension``/``cj.bending``'s exactly. Vmapped rows agree with them to the solver's
+refused). On a CPU that does not pay: what a row costs is its arithmetic, every level of the
+loading loop (cut-back steps, cascades, Newton steps) runs as long as its slowest row, and the
+iterative solver needs far more work per Newton step than the direct one
+(``benchmarks/sweep_throughput.py``: 64 tension runs of a 2D 60 x 12 packing take about ten times
+as long vmapped as in turn). So ``vectorize=None`` (the default) vmaps on an accelerator only
+and on the CPU runs the rows one after another through the same compiled program (one
+compilation for the whole sweep, thanks to the shared capacity), whose rows equal
+``cj.tension``/``cj.bending``'s exactly. Vmapped rows agree with them to the solver's
 tolerance (1.4e-3 at the default ``force_tol``, tested to 1e-6 at 1e-8).
 
 With ``executor=`` (a ``dask.distributed.Client`` or any ``concurrent.futures`` executor) the
@@ -145,7 +147,7 @@ def _rows(packing, params):
     return packings, rows
 
 
-def sweep(test, packing, *, A, B, stf, rn=1.0, rb=1.0, pvc=None, progress=True, vectorize=False, executor=None,
+def sweep(test, packing, *, A, B, stf, rn=1.0, rb=1.0, pvc=None, progress=True, vectorize=None, executor=None,
           chunks=None, **options) -> Table:
     """Run one virtual test over a batch of parameter sets.
 
@@ -156,8 +158,10 @@ def sweep(test, packing, *, A, B, stf, rn=1.0, rb=1.0, pvc=None, progress=True, 
       rn, rb: bond criterion and bridge radius (mean radii), scalars or sequences.
       pvc: PVC per row (``cj.with_pvc`` of the row's packing), or None to use the packing as is.
       progress: a progress bar over the batch (equilibria done, runs finished).
-      vectorize: run each batch vmapped (one computation) instead of row after row through the
-        same compiled program; see the module docstring for which is faster where.
+      vectorize: True runs each batch vmapped (one computation, on the iterative linear
+        solver), False row after row through the same compiled program; None (default) vmaps on
+        an accelerator and runs rows in turn on the CPU, where that is faster (see the module
+        docstring).
       executor: None to run here; else a ``dask.distributed.Client`` or a
         ``concurrent.futures`` executor, to which ``chunks`` chunks of rows (default: one per
         worker or 2) are submitted, each swept there.
@@ -178,13 +182,20 @@ def sweep(test, packing, *, A, B, stf, rn=1.0, rb=1.0, pvc=None, progress=True, 
     unknown = set(options) - set(allowed)
     if unknown:
         raise ValueError(f"unknown {test} options {sorted(unknown)}; allowed: {allowed}")
+    if vectorize is not None:
+        _validate.boolean("vectorize", vectorize)
     packings, rows = _rows(packing, dict(A=A, B=B, stf=stf, rn=rn, rb=rb, pvc=pvc))
-    if executor is not None:
+    if executor is not None:  # (each worker resolves vectorize=None for its own backend)
         return _distributed(test, packings, rows, options, executor, chunks, vectorize)
     return _sweep_rows(test, packings, rows, options, progress, vectorize)
 
 
-def _sweep_rows(test, packings, rows, options, progress=False, vectorize=False) -> Table:
+def _vectorized(vectorize) -> bool:
+    """``vectorize`` with None resolved: vmapped on an accelerator, rows in turn on the CPU."""
+    return jax.default_backend() != "cpu" if vectorize is None else bool(vectorize)
+
+
+def _sweep_rows(test, packings, rows, options, progress=False, vectorize=None) -> Table:
     from coatjax.packing import with_pvc
 
     t_start = time.perf_counter()
@@ -216,7 +227,7 @@ def _sweep_rows(test, packings, rows, options, progress=False, vectorize=False) 
         n_contact = max(jobs[k].scene.contact_i.shape[0] for k in members)
         scenes = [scene_lib.pad_contacts(jobs[k].scene, n_contact) for k in members]
         jobs_g = [dataclasses.replace(jobs[k], scene=s) for k, s in zip(members, scenes)]
-        for k, r in zip(members, _run_batch(jobs_g, solver_options, progress, t_start, vectorize)):
+        for k, r in zip(members, _run_batch(jobs_g, solver_options, progress, t_start, _vectorized(vectorize))):
             results[k] = r
     columns = {"packing": np.array([r["packing"] for r in rows])}
     columns.update({p: np.array([r[p] for r in rows]) for p in VARIED})
