@@ -129,6 +129,8 @@ def calibrate(targets, packing, *, stf, init, steps=20, optimizer=None, smooth=0
         raise ValueError("smooth must be a surrogate width in (0, 0.5], not None: the fit's Jacobian comes from the "
                          "smooth model (residuals='hard' takes its residuals from the hard model)")
     _validate.choice("residuals", residuals, ("smooth", "hard"))
+    if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or not 1 <= steps <= 10_000:
+        raise ValueError(f"steps must be a whole number of optimiser steps in [1, 10000], got {steps!r}")
     packing = loss_lib.ensemble(packing)
     blends = tuple(dict.fromkeys(t.blend for t in targets))
     space = Space(tuple(rn_range) if rn_range is not None else ensemble_rn_range(packing), blends)

@@ -285,3 +285,6 @@ def test_a_fit_says_when_it_did_not_converge(monkeypatch):
     assert not held.converged and np.abs(held.residuals).max() > 3
     good = calibrate(targets, packing, stf=stf, init=dict(A=4.0, B=2.5, rn=1.0), steps=30, progress=False)
     assert good.converged and np.abs(good.residuals).max() < 3, good.reason
+    for steps in (0, -1, 2.5, True):
+        with pytest.raises(ValueError, match="steps must be a whole number"):
+            calibrate(targets, packing, stf=stf, init=truth, steps=steps, progress=False)

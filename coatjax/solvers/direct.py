@@ -30,6 +30,7 @@ SuperLU's allocations per thread: a factor freed on another thread is never free
 """
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import functools
 from typing import Callable, NamedTuple
@@ -290,6 +291,19 @@ class HostSolver:
         self.factor = None
         self.stale = True
         self.factorisations = 0
+        self._one_blas_thread = None
+
+    # One BLAS thread: OpenBLAS's second thread only contends with XLA's threads for the two
+    # cores of a laptop-sized machine (3D 100 x 10 x 10 tension: 6.9 against 8.4 s with two).
+    # A run that holds the solver as a context sets that once; a bare solve sets it around itself.
+    def __enter__(self):
+        self._one_blas_thread = _blas.limit(limits=1, user_api="blas")
+        return self
+
+    def __exit__(self, *exc):
+        self._one_blas_thread.restore_original_limits()
+        self._one_blas_thread = None
+        self.factor = None
 
     def solve(self, hessian, free, b, rtol, max_iter):
         """``(p, iterations)`` with ``H_ff p = b`` to ``|r| <= rtol |b|`` (``hessian`` a
@@ -310,9 +324,7 @@ class HostSolver:
         # Padded slots (self-pairs, 15 % of the 3D 100 x 10 x 10 scene's) carry nothing: left out.
         real = np.asarray(terms, np.float64)[pattern.take]
         n, k, f_over_d = (np.ascontiguousarray(a) for a in (real[:, :dim], real[:, dim], real[:, dim + 1]))
-        # One BLAS thread: OpenBLAS's second thread only contends with XLA's threads for the two
-        # cores of a laptop-sized machine (3D 100 x 10 x 10 tension: 6.9 against 8.4 s with two).
-        with _blas.limit(limits=1, user_api="blas"):
+        with contextlib.nullcontext() if self._one_blas_thread else _blas.limit(limits=1, user_api="blas"):
             if self.stale or self.factor is None:
                 self.factor = None  # freed before its successor is made
                 self.factor = factorise(_assemble(pattern, n, np.abs(k), np.abs(f_over_d), free), pattern)

@@ -179,9 +179,11 @@ def pcg(hvp, b, precond, rtol, max_iter, *, xp=jnp, while_loop=jax.lax.while_loo
     preconditioner are NumPy and compiled host code).
     """
 
+    bound = rtol * xp.linalg.norm(b)
+
     def cond(s):
         k, _, r, _, _, stop = s
-        return (k < max_iter) & ~stop & (xp.linalg.norm(r) > rtol * xp.linalg.norm(b))
+        return (k < max_iter) & ~stop & (xp.linalg.norm(r) > bound)
 
     z0 = precond(b)
 
@@ -190,18 +192,19 @@ def pcg(hvp, b, precond, rtol, max_iter, *, xp=jnp, while_loop=jax.lax.while_loo
         hz = hvp(z_dir)
         curvature = xp.vdot(z_dir, hz)
         negative = curvature <= 0
-        alpha = rz / xp.where(negative, 1.0, curvature)
-        # On negative curvature keep what we have; if nothing yet, the preconditioned gradient.
-        p_new = xp.where(negative, xp.where(k == 0, z0, p), p + alpha * z_dir)
-        r_new = xp.where(negative, r, r - alpha * hz)
+        # On negative curvature the step is zero, so p and r stay what they are and the loop
+        # stops; only scalars are selected, which keeps the host loop as lean as a plain CG.
+        alpha = xp.where(negative, 0.0, rz / xp.where(negative, 1.0, curvature))
+        r_new = r - alpha * hz
         z = precond(r_new)
         rz_new = xp.vdot(r_new, z)
         d_new = z + (rz_new / xp.where(rz == 0, 1.0, rz)) * z_dir
-        return k + 1, p_new, r_new, d_new, rz_new, negative
+        return k + 1, p + alpha * z_dir, r_new, d_new, rz_new, negative
 
     init = (xp.zeros((), xp.int32), xp.zeros_like(b), b, z0, xp.vdot(b, z0), xp.zeros((), bool))
-    k, p, *_ = while_loop(cond, body, init)
-    return p, k
+    k, p, _, _, _, negative = while_loop(cond, body, init)
+    # Negative curvature at the first iteration leaves nothing: take the preconditioned gradient.
+    return xp.where(negative & (k == 1), z0, p), k
 
 
 def _start(disp, alive, scene):

@@ -447,8 +447,7 @@ def _equilibrate(x, alive, u, held, scene, force_tol, options, axis):
     return _settled(jax.lax.while_loop(_settling, body, _settle_start(x, alive, held)), scene, axis)
 
 
-@jax.jit
-def _host_start(x, alive, held, scene, force_tol):
+def _host_start_body(x, alive, held, scene, force_tol):
     """The host loop's start of an equilibrium: its tolerance, the active set's loop state, and
     the first minimisation's Newton state (``newton._start``) with whether it is unconverged."""
     force_tol = _force_floor(force_tol, x, scene)
@@ -472,10 +471,14 @@ def _host_settle(c, s, free, alive, u, scene, force_tol, axis):
     return c, settling, free, s, going, newton.host_terms(s, free), _settled(c, scene, axis)
 
 
-def _equilibrate_on_host(x, alive, u, held, scene, force_tol, options, axis, solver):
+_host_start = jax.jit(_host_start_body)
+
+
+def _equilibrate_on_host(x, alive, u, held, scene, force_tol, options, axis, solver, start=None):
     """``_equilibrate`` with the Newton directions from ``solver`` (a ``direct.HostSolver``): the
-    loops run here, their steps are compiled kernels."""
-    force_tol, c, free, s, going, terms = _host_start(x, alive, held, scene, force_tol)
+    loops run here, their steps are compiled kernels. ``start``: ``_host_start``'s tuple, if
+    made already (``_decide_on_host`` makes it with its decision: one compiled call fewer)."""
+    force_tol, c, free, s, going, terms = _host_start(x, alive, held, scene, force_tol) if start is None else start
     settling = True
     while settling:
         s = newton.iterate_on_host(s, going, terms, free, alive, scene, force_tol=force_tol, cg_rtol=options.cg_rtol,
@@ -644,9 +647,11 @@ def prepare(scene, options: QuasiStatic = QuasiStatic(), u_max=None):
 # The loop state is donated: its records are updated in place, not copied at every equilibrium.
 @partial(jax.jit, static_argnames=("options", "failure_drop"), donate_argnums=0)
 def _decide_on_host(c, lane, options, failure_drop, du, u_try, equilibrium):
-    """``_decide``, then the next equilibrium's ``_trial`` and whether the loop goes on."""
+    """``_decide``, then the next equilibrium's ``_trial``, whether the loop goes on, and the
+    next equilibrium's ``_host_start``."""
     c = _decide(c, lane, options, failure_drop, du, u_try, equilibrium)
-    return c, _trial(c, lane), _running(c, lane, options)
+    trial = _trial(c, lane)
+    return c, trial, _running(c, lane, options), _host_start_body(trial[2], c.alive, c.held, lane.scene, trial[3])
 
 
 _trial_jit = jax.jit(_trial)
@@ -657,16 +662,16 @@ def _load_on_host(state, lane, options, failure_drop, axis, progress, chunk):
     ``_equilibrate_on_host``, each decision is the compiled ``_decide``."""
     from coatjax.solvers import direct
 
-    solver = direct.HostSolver()  # this run's factor: made here, dropped with the run
-    trial, running, done = _trial_jit(state, lane), _running_jit(state, lane, options), 0
-    while bool(running):
-        du, u_try, x_start, force_tol = trial
-        equilibrium = _equilibrate_on_host(x_start, state.alive, u_try, state.held, lane.scene, force_tol, options,
-                                           axis, solver)
-        state, trial, running = _decide_on_host(state, lane, options, failure_drop, du, u_try, equilibrium)
-        done += 1
-        if progress is not None and done % chunk == 0:
-            progress(state)
+    with direct.HostSolver() as solver:  # this run's factor: made here, dropped with the run
+        trial, running, done, start = _trial_jit(state, lane), _running_jit(state, lane, options), 0, None
+        while bool(running):
+            du, u_try, x_start, force_tol = trial
+            equilibrium = _equilibrate_on_host(x_start, state.alive, u_try, state.held, lane.scene, force_tol, options,
+                                               axis, solver, start)
+            state, trial, running, start = _decide_on_host(state, lane, options, failure_drop, du, u_try, equilibrium)
+            done += 1
+            if progress is not None and done % chunk == 0:
+                progress(state)
     if progress is not None:
         progress(state)
     return state
