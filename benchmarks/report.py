@@ -593,6 +593,72 @@ def twins(res: Results) -> str:
     return "\n".join(out)
 
 
+def ensembles(res: Results) -> str:
+    out = ["## Calibration on ensembles of packings", ""]
+    files, command = ["rn_smoothness.json"], "python benchmarks/rn_smoothness.py --out docs/results --figure docs"
+    out += ["### The loss along rn", ""]
+    if res.exists(files[0]):
+        d = res.json(files[0])
+        out += [source(res, files, command, "benchmarks/rn_smoothness.py"), "",
+                f"Tension of {d['binder']} with A, B and stf held, at rn from {num(d['rn'][0], 3)} to "
+                f"{num(d['rn'][-1], 3)} in steps of {num(d['rn'][1] - d['rn'][0], 2)}. The targets are the modulus "
+                f"and peak of the hard model at rn = {num(d['truth'], 3)}, mean over the held-out seeds "
+                f"{d['truth_seeds'][0]} to {d['truth_seeds'][1] - 1}, sigma {pct(d['sigma'], 2)}; an ensemble of n "
+                f"is seeds 0 to n - 1 (of {d['seeds']}), its standard error added to the sigmas as `calibrate` adds "
+                "it. *Roughness*: the rms of the loss's second differences on the grid over their rms at a fit "
+                f"step's scale ({num(d['coarse'], 2)} radii): about 1 where the loss is as smooth at the grid as at "
+                "a fit step. *Bias*: the largest relative difference over the grid of the smooth model's ensemble "
+                "mean (modulus, peak) from the hard model's on the same packings.", ""]
+        rows = []
+        for size, entry in d["sizes"].items():
+            sets = [("hard", entry["hard"])] + [(f"smooth w={float(w):g}", c) for w, c in entry["smooth"].items()]
+            for model, curves in sets:
+                width = model.split("=")[1] if "=" in model else None
+                bias = entry["bias"].get(width) if width else None
+                for n, s in curves.items():
+                    rows.append([f"{size} ({entry['particles']} particles)", model, n, s["local_minima"],
+                                 num(s["best_rn"], 3), num(s["roughness"], 3),
+                                 f"{pct(bias[0], 2)}, {pct(bias[1], 2)}" if bias else "-"])
+        out.append(table(["sample", "model", "packings", "local minima", "lowest at rn", "roughness",
+                          "bias (modulus, peak)"], rows))
+        out += ["", f"{num(d['seconds'] / 60, 2)} min in all."]
+        out += figure("rn_smoothness.png", "the `rn_smoothness.png` of the same command (the loss curves)")
+    else:
+        out.append(missing(files, command))
+    files, command = ["twin_ensemble.json"], "python benchmarks/twin_ensemble.py --out docs/results"
+    out += ["", "### A, B and rn together on an ensemble", ""]
+    if res.exists(files[0]):
+        d = res.json(files[0])
+        t, i = d["truth"], d["init"]
+        out += [source(res, files, command, "benchmarks/twin_ensemble.py"), "",
+                f"2D {d['size']} packings, {d['binder']}; targets: the hard model's tension and bending modulus and "
+                f"peak at A = {num(t['A'], 4)} MPa, B = {num(t['B'], 4)}, rn = {num(t['rn'], 4)}, mean over the "
+                f"held-out seeds {d['truth_seeds'][0]} to {d['truth_seeds'][1] - 1} (sigma {pct(d['sigma'], 2)}). "
+                f"Every method starts from A = {num(i['A'], 4)} MPa, B = {num(i['B'], 4)}, rn = {num(i['rn'], 4)} and "
+                f"runs on the seeds {d['fit_seeds'][0]} to {d['fit_seeds'][1] - 1}: *gradient* is `calibrate(..., "
+                f"residuals=\"hard\", smooth={num(d['smooth'], 2)})` with all three free; *profile* is `profile_rn` "
+                "with A and B fitted to the tension modulus and peak at each rn; *nelder-mead* is scipy's Nelder-Mead "
+                "on the same loss (hard-model means, the start's standard errors added to the sigmas). A sample-run "
+                "is one packing run through one test.", ""]
+        rows = []
+        for name, m in d["methods"].items():
+            p, e, u = m["params"], m["errors"], m.get("uncertainty", {})
+            rows.append([name, num(p["A"], 4), num(p["B"], 4), num(p["rn"], 4),
+                         f"{pct(e['A'], 2, True)}, {pct(e['B'], 2, True)}, {pct(e['rn'], 2, True)}",
+                         ", ".join(num(u[k], 2) for k in ("A", "B", "rn")) if u else "-", num(m["loss"], 3),
+                         m["sample_runs"], num(m["seconds"] / 60, 2) + " min"])
+        out.append(table(["method", "A (MPa)", "B", "rn", "error A, B, rn", "sigma A, B, rn", "loss", "sample-runs",
+                          "time"], rows))
+        if "gradient" in d["methods"]:
+            g = d["methods"]["gradient"]
+            out += ["", f"The gradient fit: converged {g['converged']} ({g['reason']}); the ensemble's standard "
+                    "errors at the start, relative to each target: " +
+                    ", ".join(pct(sp / tg["value"], 2) for sp, tg in zip(g["spread"], d["targets"])) + "."]
+    else:
+        out.append(missing(files, command))
+    return "\n".join(out)
+
+
 def optional_sections(res: Results) -> str:
     """Results of the smaller benchmarks, where their files are in the folder."""
     out = ["## Smaller benchmarks", ""]
@@ -731,7 +797,7 @@ def others(res: Results) -> str:
 
 
 SECTIONS = (speed_targets, answers, alternate, bench, sweep_throughput, scaling, lammps_peer, specialisation, paper, twins,
-            optional_sections)
+            ensembles, optional_sections)
 
 
 def render(folder: Path) -> str:

@@ -3,10 +3,13 @@
 For each sample size, packings of seeds 0 to ``--seeds - 1`` are loaded in tension at every rn of
 a fine grid (``--lo`` to ``--hi`` step ``--step``) with A, B and stf of ``--binder`` held, by the
 hard model and (on the first size, the first ``--smooth-seeds`` packings) by the smooth surrogate
-of width ``--smooth``. The targets are the modulus and peak of the largest ensemble of the hard
-model at ``--truth`` (sigma ``--sigma`` relative each); the loss along rn of an ensemble of ``n``
-packings is ``sum r^2 / 2`` with ``r = (mean_n - target) / sqrt(sigma^2 + sem_n^2)``, as
-``fitting.calibrate`` forms it (``sem_n``: the ensemble's standard error at that rn).
+of each width ``--smooth``. The targets are the hard model's mean modulus and peak at ``--truth``
+over held-out packings (seeds ``--truth-seeds``, none of them in an ensemble), sigma ``--sigma``
+relative each: what an ensemble can meet is the coating's mean, not its own. The loss along rn
+of an ensemble of ``n`` packings is ``sum r^2 / 2`` with ``r = (mean_n - target) / sqrt(sigma^2 +
+sem_n^2)``, as ``fitting.calibrate`` forms it (``sem_n``: the ensemble's standard error at that
+rn). The smooth model's bias: the largest relative difference, over the grid, of its ensemble
+mean from the hard model's on the same packings.
 
 Printed and written (``rn_smoothness.json``) per size, model and ensemble size: the number of
 local minima of the loss on the grid, the rn of its lowest point, and the roughness, the rms of
@@ -17,6 +20,7 @@ loss curves. Usage: ``python benchmarks/rn_smoothness.py --out docs/results --fi
 """
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -64,6 +68,11 @@ def summary(rns, loss, coarse):
                 roughness=roughness(rns, loss, coarse), loss=loss.tolist())
 
 
+def curve_sets(entry):
+    """``(label, {ensemble size: summary})`` of the hard model and of each smooth width."""
+    return [("hard", entry["hard"])] + [(f"smooth w={float(w):g}", c) for w, c in entry["smooth"].items()]
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", nargs="+", default=["40x10", "80x16"], help="2D or 3D box sizes, e.g. 40x10")
@@ -76,7 +85,8 @@ def main(argv=None):
     ap.add_argument("--truth", type=float, default=1.0)
     ap.add_argument("--sigma", type=float, default=0.02)
     ap.add_argument("--coarse", type=float, default=0.05, help="a fit step's scale in rn (mean radii)")
-    ap.add_argument("--smooth", type=float, default=0.05)
+    ap.add_argument("--truth-seeds", type=int, nargs=2, default=[100, 116], help="range of the targets' seeds")
+    ap.add_argument("--smooth", type=float, nargs="+", default=[0.05, 0.1], help="surrogate widths")
     ap.add_argument("--smooth-seeds", type=int, default=4)
     ap.add_argument("--out", type=Path, default=Path("docs/results"))
     ap.add_argument("--figure", type=Path, default=Path("docs"))
@@ -86,27 +96,34 @@ def main(argv=None):
     if args.truth not in rns:
         raise SystemExit(f"--truth {args.truth} must lie on the rn grid")
     t_all = time.perf_counter()
-    result = dict(binder=args.binder, rn=rns.tolist(), truth=args.truth, sigma=args.sigma, coarse=args.coarse,
-                  smooth=args.smooth, seeds=args.seeds, sizes={})
+    result = dict(command="python benchmarks/rn_smoothness.py " + " ".join(sys.argv[1:] if argv is None else argv),
+                  binder=args.binder, rn=rns.tolist(), truth=args.truth, truth_seeds=args.truth_seeds,
+                  sigma=args.sigma, coarse=args.coarse, smooth=args.smooth, seeds=args.seeds, sizes={})
     for index, size_text in enumerate(args.sizes):
         size = tuple(float(s) for s in size_text.split("x"))
         t0 = time.perf_counter()
         packings = [cj.pack(len(size), size, seed=s) for s in range(args.seeds)]
+        held_out = [cj.pack(len(size), size, seed=s) for s in range(*args.truth_seeds)]
+        target = figures(held_out, binder, [args.truth]).mean(axis=0)[0]
         hard = figures(packings, binder, rns)
-        target = hard.mean(axis=0)[list(rns).index(args.truth)]
-        entry = dict(particles=int(packings[0].n), target=target.tolist(), hard={}, smooth={})
+        entry = dict(particles=int(packings[0].n), target=target.tolist(), hard={}, smooth={}, bias={})
         for n in args.ensembles:
             entry["hard"][n] = summary(rns, loss_curve(hard[:n], target, args.sigma), args.coarse)
-        if index == 0 and args.smooth_seeds:
-            soft = figures(packings[:args.smooth_seeds], binder, rns, smooth=args.smooth)
-            for n in [n for n in args.ensembles if n <= args.smooth_seeds]:
-                entry["smooth"][n] = summary(rns, loss_curve(soft[:n], target, args.sigma), args.coarse)
+        for width in args.smooth if index == 0 and args.smooth_seeds else ():
+            soft = figures(packings[:args.smooth_seeds], binder, rns, smooth=width)
+            entry["smooth"][width] = {n: summary(rns, loss_curve(soft[:n], target, args.sigma), args.coarse)
+                                      for n in args.ensembles if n <= args.smooth_seeds}
+            same = hard[:args.smooth_seeds].mean(axis=0)
+            entry["bias"][width] = np.abs(soft.mean(axis=0) / same - 1).max(axis=0).tolist()
         entry["seconds"] = time.perf_counter() - t0
         result["sizes"][size_text] = entry
-        for model in ("hard", "smooth"):
-            for n, s in entry[model].items():
-                print(f"{size_text} {model:6s} ensemble {n:2d}: {s['local_minima']} local minima, lowest at rn "
+        for model, curves in curve_sets(entry):
+            for n, s in curves.items():
+                print(f"{size_text} {model:12s} ensemble {n:2d}: {s['local_minima']} local minima, lowest at rn "
                       f"{s['best_rn']:.3f}, roughness {s['roughness']:.3g}")
+        for width, (modulus, peak) in entry["bias"].items():
+            print(f"{size_text} smooth w={width:g} against hard, same packings: modulus within {100 * modulus:.2g} %, "
+                  f"peak within {100 * peak:.2g} %")
     result["seconds"] = time.perf_counter() - t_all
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "rn_smoothness.json").write_text(json.dumps(result, indent=1))
@@ -125,13 +142,13 @@ def plot(result, path):
     fig, axes = plt.subplots(1, len(sizes), figsize=(5.5 * len(sizes), 4), squeeze=False)
     for ax, size in zip(axes[0], sizes):
         entry = result["sizes"][size]
-        for model, style in (("hard", "-"), ("smooth", "--")):
-            for n, s in entry[model].items():
-                ax.semilogy(result["rn"], np.maximum(s["loss"], 1e-6), style, marker=".", ms=3,
-                            label=f"{model}, {n} packing{'s' if int(n) > 1 else ''}")
+        for model, curves in curve_sets(entry):
+            for n, s in curves.items():
+                ax.semilogy(result["rn"], np.maximum(s["loss"], 1e-6), "-" if model == "hard" else "--", marker=".",
+                            ms=3, label=f"{model}, {n} packing{'s' if int(n) > 1 else ''}")
         ax.axvline(result["truth"], color="0.6", lw=0.8)
-        ax.set_title(f"2D {size} tension, {result['binder']} ({entry['particles']} particles)" if size.count("x") == 1
-                     else f"3D {size} tension, {result['binder']}")
+        ax.set_title(f"{size.count('x') + 1}D {size} tension, {result['binder']} ({entry['particles']} particles), "
+                     f"targets: seeds {result['truth_seeds'][0]}-{result['truth_seeds'][1] - 1}", fontsize=9)
         ax.set_xlabel("rn (mean radii)")
         ax.set_ylabel("loss sum r^2/2 (modulus, peak; sigma "
                       f"{100 * result['sigma']:g} %)")

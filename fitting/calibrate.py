@@ -90,7 +90,8 @@ FIT_WITHIN = 3.0
 
 
 def calibrate(targets, packing, *, stf, init, steps=20, optimizer=None, smooth=0.05, residuals="smooth",
-              rn_range=None, fixed=(), progress=True, save=None, resume=False, tol=1e-6, **options) -> Fit:
+              rn_range=None, fixed=(), progress=True, save=None, resume=False, tol=1e-6, executor=None,
+              **options) -> Fit:
     """Fit ``A``, ``B`` and ``rn`` so that the smooth model (with ``residuals="hard"``, the hard
     model) reproduces ``targets``.
 
@@ -118,6 +119,9 @@ def calibrate(targets, packing, *, stf, init, steps=20, optimizer=None, smooth=0
       tol: stop when an accepted step lowers the loss by less than this fraction, once every
         residual is below 1 % of its sigma (further agreement means nothing against the data), or
         when no damping finds a lower loss (the model's floor).
+      executor: None runs an ensemble's packings here, one after another; a
+        ``dask.distributed.Client`` or a ``concurrent.futures`` executor runs each packing's
+        simulation as one task (the same answers; worth it when each member takes seconds).
       options: passed to ``cj.tension``/``cj.bending`` (``rb``, ``max_strain``, ...).
     """
     if not targets:
@@ -140,7 +144,8 @@ def calibrate(targets, packing, *, stf, init, steps=20, optimizer=None, smooth=0
 
     def evaluate(z, width):
         """``(r, J, n)`` at ``z``; the first evaluation fixes the ensemble's spread."""
-        prediction, J, spread, n = loss_lib.predict(targets, packing, space, z, stf=stf, smooth=width, **options)
+        prediction, J, spread, n = loss_lib.predict(targets, packing, space, z, stf=stf, smooth=width,
+                                                    executor=executor, **options)
         if state["spread"] is None:
             state["spread"] = spread.tolist()
         scale = loss_lib.sigmas(targets, state["spread"])

@@ -51,12 +51,20 @@ def ensemble(packing) -> tuple:
     return members
 
 
-def ensemble_figures(test, packings, params, *, stf, smooth=0.05, **options):
+def ensemble_figures(test, packings, params, *, stf, smooth=0.05, executor=None, **options):
     """``(figures, jacobian, spread, failed)`` of one virtual test over an ensemble of packings:
     the mean of each figure (3,), the mean of their Jacobians (3, 3; None for the hard model),
     the standard error of each mean (3,), ``std / sqrt(n)`` with ``n - 1`` degrees of freedom
-    (0 for one packing), and whether every sample failed."""
-    runs = [simulate(test, p, params, stf=stf, smooth=smooth, **options) for p in packings]
+    (0 for one packing), and whether every sample failed.
+
+    ``executor``: None runs the members here, one after another (on a CPU a vmapped batch of
+    different packings is slower than the loop: ``sweep_throughput.json``); a
+    ``dask.distributed.Client`` or a ``concurrent.futures`` executor runs one member per task."""
+    if executor is None:
+        runs = [simulate(test, p, params, stf=stf, smooth=smooth, **options) for p in packings]
+    else:
+        futures = [executor.submit(simulate, test, p, params, stf=stf, smooth=smooth, **options) for p in packings]
+        runs = [f.result() for f in futures]
     values = np.array([v for v, _, _ in runs])
     n = len(runs)
     spread = values.std(axis=0, ddof=1) / np.sqrt(n) if n > 1 else np.zeros(values.shape[1])
@@ -68,7 +76,8 @@ def predict(targets, packing, space, z, *, stf, smooth=0.05, **options):
     """``(prediction, jacobian, spread, n)`` of every target at ``z``: the ensemble mean of its
     figure (T,), the Jacobian of that mean to the parameters (T, len(z); None with
     ``smooth=None``), its standard error over the ensemble (T,), and the sample-runs made (one
-    per packing, blend and test). ``packing``: one or a list (``ensemble``)."""
+    per packing, blend and test). ``packing``: one or a list (``ensemble``); ``options`` go to
+    ``ensemble_figures`` (``executor=``) and on to the test."""
     packings = ensemble(packing)
     prediction, spread = np.zeros(len(targets)), np.zeros(len(targets))
     J = np.zeros((len(targets), len(z)))

@@ -76,7 +76,7 @@ class Profile:
 
 
 def profile_rn(targets, packing, *, stf, init, inner=None, bounds=None, xtol=0.01, maxiter=12, steps=10,
-               progress=True, save=None, resume=False, **options) -> Profile:
+               progress=True, save=None, resume=False, executor=None, **options) -> Profile:
     """Fit ``A``, ``B`` and ``rn``: Brent's bounded search over ``rn`` of the loss minimised over
     ``A``, ``B`` by ``calibrate`` at that rn.
 
@@ -96,6 +96,7 @@ def profile_rn(targets, packing, *, stf, init, inner=None, bounds=None, xtol=0.0
       save: a JSON file to write the profile to after every evaluation; with ``resume`` the rn
         already evaluated there are not run again (the search is deterministic, so it retraces
         its path through them and goes on from where it stopped).
+      executor: where the ensemble's simulations run, as for ``calibrate``.
       options: passed to ``calibrate`` (``residuals="hard"``, ``smooth``, ``solver_options``, ...).
     """
     from scipy.optimize import minimize_scalar
@@ -136,8 +137,8 @@ def profile_rn(targets, packing, *, stf, init, inner=None, bounds=None, xtol=0.0
             with warnings.catch_warnings():  # an inner fit's misfit is the profile's to judge
                 warnings.filterwarnings("ignore", "the fit did not converge", RuntimeWarning)
                 fit = calibrate(inner, packing, stf=stf, init=dict(start, rn=rn), fixed=("rn",), steps=steps,
-                                progress=False, **options)
-            loss, runs = _rest_loss(rest, packing, fit.params, stf, options)
+                                progress=False, executor=executor, **options)
+            loss, runs = _rest_loss(rest, packing, fit.params, stf, options, executor)
             fits[rn] = fit
             done[rn] = (fit.loss_history[-1] + loss, fit.params, fit.simulations + runs)
         order.append(rn)
@@ -154,7 +155,7 @@ def profile_rn(targets, packing, *, stf, init, inner=None, bounds=None, xtol=0.0
     best = order[int(np.argmin(loss))]
     # The inner fit at the best rn carries the uncertainty of A, B; after a resume it may have to be rerun.
     fit = fits.get(best) or calibrate(inner, packing, stf=stf, init=done[best][1], fixed=("rn",), steps=steps,
-                                      progress=False, **options)
+                                      progress=False, executor=executor, **options)
     sigma = _curvature_sigma(order, loss)
     if not sigma < abs(best):
         warnings.warn(f"the profile loss is flat or not convex around rn = {best:.4g} (its three lowest points give "
@@ -172,7 +173,7 @@ def profile_rn(targets, packing, *, stf, init, inner=None, bounds=None, xtol=0.0
 _CALIBRATE = inspect.signature(calibrate).parameters  # which options are calibrate's, not the simulation's
 
 
-def _rest_loss(rest, packing, params, stf, options) -> tuple[float, int]:
+def _rest_loss(rest, packing, params, stf, options, executor=None) -> tuple[float, int]:
     """``(sum r^2 / 2, simulations)`` of the targets ``rest`` at ``params``, by the model the fit's
     ``residuals=`` names (the hard one for ``"hard"``, else the surrogate of width ``smooth``)."""
     if not rest:
@@ -184,7 +185,7 @@ def _rest_loss(rest, packing, params, stf, options) -> tuple[float, int]:
     space = Space(ensemble_rn_range(packing), blends)
     prediction, _, spread, n = loss_lib.predict(
         rest, packing, space, space.to_z(params), stf=_per_blend("stf", stf, blends),
-        smooth=None if hard else options.get("smooth", defaults["smooth"].default), **kept)
+        smooth=None if hard else options.get("smooth", defaults["smooth"].default), executor=executor, **kept)
     r = (prediction - np.array([t.value for t in rest])) / loss_lib.sigmas(rest, spread)
     return 0.5 * float(r @ r), n
 

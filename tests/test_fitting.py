@@ -265,6 +265,46 @@ def test_an_ensemble_fit_meets_the_ensemble_mean_with_its_spread_in_sigma(monkey
         calibrate(targets, [packings[0], cj.pack(3, (12, 4, 4), seed=0)], stf=stf, init=init, progress=False)
 
 
+class _CountingExecutor:
+    """A ``concurrent.futures`` thread pool that counts the tasks it is given."""
+
+    def __init__(self):
+        from concurrent.futures import ThreadPoolExecutor
+
+        self.pool, self.tasks = ThreadPoolExecutor(2), 0
+
+    def submit(self, fn, *args, **kwargs):
+        self.tasks += 1
+        return self.pool.submit(fn, *args, **kwargs)
+
+
+def test_an_ensemble_runs_on_an_executor_with_the_same_answers(monkeypatch):
+    """``executor=`` sends one task per packing and changes no figure: the hard model on two real
+    packings in threads equals the members run in turn, and calibrate and profile_rn hand their
+    every ensemble evaluation to it."""
+    from fitting import loss
+
+    packings = [cj.pack(2, (24, 8), seed=s) for s in range(2)]
+    params = dict(A=15.5, B=29.0, rn=1.0)
+    here = loss.ensemble_figures("tension", packings, params, stf=0.41, smooth=None, max_strain=0.004)
+    pool = _CountingExecutor()
+    there = loss.ensemble_figures("tension", packings, params, stf=0.41, smooth=None, max_strain=0.004,
+                                  executor=pool)
+    assert pool.tasks == 2 and here[3] == there[3]
+    for a, b in zip(here[::2], there[::2]):
+        np.testing.assert_array_equal(a, b)
+    monkeypatch.setattr(loss, "simulate", _stand_in)
+    stf, truth = 0.4, dict(A=2.0, B=5.0, rn=1.2)
+    targets = [Target("tension", q, v, 0.01 * v) for q, v in zip(QUANTITIES, _stand_in("tension", None, truth, stf=stf)[0])]
+    pool = _CountingExecutor()
+    fit = calibrate(targets, packings, stf=stf, init=dict(A=3.0, B=4.0, rn=1.0), steps=5, progress=False, executor=pool)
+    assert pool.tasks == fit.simulations > 0
+    pool = _CountingExecutor()
+    prof = profile_rn(targets, packings, stf=stf, init=dict(A=3.0, B=4.0), inner=targets[:2], bounds=(0.9, 1.4),
+                      maxiter=3, steps=3, progress=False, executor=pool)
+    assert pool.tasks == prof.fit.simulations > 0
+
+
 def test_a_fit_says_when_it_did_not_converge(monkeypatch):
     """Out of steps, or stuck far above the targets' noise (rn held away from the truth while the
     failure strain pins it): ``converged`` is False, ``reason`` says why, and a RuntimeWarning

@@ -1,0 +1,126 @@
+"""A held-out twin on ensembles: fit A, B and rn jointly by gradient to a coating's mean figures.
+
+The truth is the hard model's ensemble mean over packings of seeds ``--truth-seeds`` (tension
+and bending modulus and peak of ``--binder`` at ``--rn``, sigma ``--sigma`` relative); the fit
+runs on other seeds (``--fit-seeds``), so what it can recover is the ensemble mean, not a
+realisation. ``fitting.calibrate`` starts ``--start-factor`` off in A and B (A times it, B divided
+by it) and ``--rn-offset`` off in rn, with ``residuals="hard"`` (hard residuals, smooth Jacobian
+of width ``--smooth``). Prints the errors, the sample-runs (every packing run counts) and the
+wall time, and writes ``twin_ensemble.json`` to ``--out``. The same targets are also fitted, from the same
+start and on the same packings, by ``fitting.profile_rn`` (A and B fitted to the tension modulus
+and peak at each rn Brent's search tries in ``--bounds``) and by scipy's Nelder-Mead on the same
+loss (``--methods`` picks which), so that the three can be compared in sample-runs and time.
+
+Usage: ``python benchmarks/twin_ensemble.py --out docs/results``.
+"""
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+import coatjax as cj
+from fitting import Target, calibrate, profile_rn
+from fitting.loss import QUANTITIES, ensemble_figures
+
+
+def nelder_mead(targets, packings, init, *, stf, maxfev, spread):
+    """scipy's Nelder-Mead on the loss ``calibrate`` minimises with ``residuals="hard"``
+    (hard-model ensemble means, sigmas widened by ``spread``, the ensemble's standard errors at
+    the start), over ``(log A, log B, rn)``. Returns ``(params, sample-runs, loss)``."""
+    from scipy.optimize import minimize
+
+    sigma = np.sqrt(np.array([t.sigma for t in targets]) ** 2 + spread**2)
+    runs = [0]
+
+    def loss(z):
+        params = dict(A=float(np.exp(z[0])), B=float(np.exp(z[1])), rn=float(z[2]))
+        predicted = {}
+        for test in dict.fromkeys(t.test for t in targets):
+            predicted[test] = ensemble_figures(test, packings, params, stf=stf, smooth=None)[0]
+            runs[0] += len(packings)
+        r = [(predicted[t.test][QUANTITIES.index(t.quantity)] - t.value) / s for t, s in zip(targets, sigma)]
+        return 0.5 * float(np.sum(np.square(r)))
+
+    z0 = np.array([np.log(init["A"]), np.log(init["B"]), init["rn"]])
+    # The simplex's first steps: a factor 1.25 in A and B, 0.05 radii in rn (scipy's default 5 %
+    # steps would start it at a scale where the hard model's loss is flat or jumps).
+    simplex = np.vstack([z0, z0 + [np.log(1.25), 0, 0], z0 + [0, np.log(1.25), 0], z0 + [0, 0, 0.05]])
+    res = minimize(loss, z0, method="Nelder-Mead",
+                   options=dict(maxfev=maxfev, xatol=1e-3, fatol=1e-3, initial_simplex=simplex))
+    return dict(A=float(np.exp(res.x[0])), B=float(np.exp(res.x[1])), rn=float(res.x[2])), runs[0], float(res.fun)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--size", default="40x10")
+    ap.add_argument("--binder", default="zhu-58")
+    ap.add_argument("--rn", type=float, default=1.1)
+    ap.add_argument("--truth-seeds", type=int, nargs=2, default=[100, 116], help="range of the truth's seeds")
+    ap.add_argument("--fit-seeds", type=int, nargs=2, default=[0, 4], help="range of the fit's seeds")
+    ap.add_argument("--sigma", type=float, default=0.02)
+    ap.add_argument("--start-factor", type=float, default=2.0)
+    ap.add_argument("--rn-offset", type=float, default=-0.2)
+    ap.add_argument("--smooth", type=float, default=0.1)
+    ap.add_argument("--steps", type=int, default=25)
+    ap.add_argument("--methods", nargs="+", default=["gradient", "profile", "nelder-mead"],
+                    choices=["gradient", "profile", "nelder-mead"])
+    ap.add_argument("--bounds", type=float, nargs=2, default=[0.8, 1.4], help="profile_rn's bracket of rn")
+    ap.add_argument("--maxfev", type=int, default=200, help="Nelder-Mead's evaluations at most")
+    ap.add_argument("--out", type=Path, default=Path("docs/results"))
+    args = ap.parse_args(argv)
+    size = tuple(float(s) for s in args.size.split("x"))
+    binder = cj.parse_binder(args.binder)
+    truth = dict(A=float(binder.A), B=float(binder.B), rn=args.rn)
+    t0 = time.perf_counter()
+    held_out = [cj.pack(len(size), size, seed=s) for s in range(*args.truth_seeds)]
+    fitted_on = [cj.pack(len(size), size, seed=s) for s in range(*args.fit_seeds)]
+    t_pack = time.perf_counter() - t0
+    targets = []
+    for test in ("tension", "bending"):
+        value, _, spread, _ = ensemble_figures(test, held_out, truth, stf=binder.stf, smooth=None)
+        targets += [Target(test, q, float(v), args.sigma * abs(float(v)), source=f"hard model, seeds {args.truth_seeds}")
+                    for q, v in zip(("modulus", "max_stress"), value[:2])]
+    init = dict(A=truth["A"] * args.start_factor, B=truth["B"] / args.start_factor, rn=truth["rn"] + args.rn_offset)
+    out = dict(command="python benchmarks/twin_ensemble.py " + " ".join(sys.argv[1:] if argv is None else argv),
+               size=args.size, binder=args.binder, truth=truth, init=init, truth_seeds=args.truth_seeds,
+               fit_seeds=args.fit_seeds, sigma=args.sigma, smooth=args.smooth, targets=[t.__dict__ for t in targets],
+               pack_seconds=t_pack, methods={})
+    print(f"truth {truth}, start {init}")
+    for method in args.methods:
+        t1 = time.perf_counter()
+        if method == "gradient":
+            fit = calibrate(targets, fitted_on, stf=binder.stf, init=init, smooth=args.smooth, residuals="hard",
+                            steps=args.steps, progress=False)
+            params, runs, loss = fit.params, fit.simulations, fit.loss_history[-1]
+            extra = dict(uncertainty=fit.uncertainty, identifiable=fit.identifiable, converged=fit.converged,
+                         reason=fit.reason, loss_history=fit.loss_history, residuals=np.asarray(fit.residuals).tolist(),
+                         spread=np.asarray(fit.spread).tolist())
+        elif method == "profile":
+            prof = profile_rn(targets, fitted_on, stf=binder.stf, init=dict(A=init["A"], B=init["B"]),
+                              inner=targets[:2], bounds=tuple(args.bounds), xtol=0.02, residuals="hard",
+                              smooth=args.smooth, progress=False)
+            params, runs, loss = prof.fit.params, prof.fit.simulations, prof.fit.loss_history[-1]
+            extra = dict(uncertainty=prof.fit.uncertainty, rn_tried=prof.rn, profile_loss=prof.loss)
+        else:
+            # The ensemble's standard errors at the start widen the sigmas, as calibrate does it.
+            spread = np.concatenate([ensemble_figures(test, fitted_on, init, stf=binder.stf, smooth=None)[2][:2]
+                                     for test in ("tension", "bending")])
+            params, runs, loss = nelder_mead(targets, fitted_on, init, stf=binder.stf, maxfev=args.maxfev,
+                                             spread=spread)
+            runs += 2 * len(fitted_on)
+            extra = dict(maxfev=args.maxfev)
+        seconds = time.perf_counter() - t1
+        errors = {k: params[k] / truth[k] - 1 for k in truth}
+        out["methods"][method] = dict(params=params, errors=errors, sample_runs=runs, seconds=seconds, loss=loss,
+                                      **extra)
+        print(f"{method}: " + ", ".join(f"{k} {params[k]:.4g} ({100 * e:+.2f} %)" for k, e in errors.items())
+              + f"; loss {loss:.3g}; {runs} sample-runs in {seconds:.0f} s")
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "twin_ensemble.json").write_text(json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    main()
