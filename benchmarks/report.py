@@ -771,6 +771,12 @@ def alternate(res: Results) -> str:
     if not res.exists(files[0]):
         return "\n".join(out + [missing(files, command)])
     d = res.json(files[0])
+    if "command" in d:  # as run, without this machine's paths
+        words = d["command"].split()
+        words = ["python"] + words[1:]
+        if "--against" in words:
+            words[words.index("--against") + 1] = "OTHER_CHECKOUT"
+        command = " ".join(words)
     machine = d.get("machine", {})
     out += [source(res, files, command, "benchmarks/alternate.py"), "",
             f"This checkout (commit `{d['this']['commit'][:10]}`) against commit `{d['other']['commit'][:10]}`, each "
