@@ -1,4 +1,4 @@
-"""Issue 4's speed targets: 3D tension of 100 x 10 x 10 radii and 2D bending of 300 x 30 to failure,
+"""The speed targets: 3D tension of 100 x 10 x 10 radii and 2D bending of 300 x 30 to failure,
 and the numpy damped-dynamics peer's scene (3D 82 x 10 x 10, 1 253 spheres, the stiffest binder).
 
 For each scene (rn = rb = 1, seed 0) and each variant of the quasi-static solver (``direct``: CG
