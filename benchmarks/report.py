@@ -631,7 +631,7 @@ def ensembles(res: Results) -> str:
         d = res.json(files[0])
         t, i = d["truth"], d["init"]
         out += [source(res, files, command, "benchmarks/twin_ensemble.py"), "",
-                f"2D {d['size']} packings, {d['binder']}; targets: the hard model's tension and bending modulus and "
+                f"{d['size'].count('x') + 1}D {d['size']} packings, {d['binder']}; targets: the hard model's tension and bending modulus and "
                 f"peak at A = {num(t['A'], 4)} MPa, B = {num(t['B'], 4)}, rn = {num(t['rn'], 4)}, mean over the "
                 f"held-out seeds {d['truth_seeds'][0]} to {d['truth_seeds'][1] - 1} (sigma {pct(d['sigma'], 2)}). "
                 f"Every method starts from A = {num(i['A'], 4)} MPa, B = {num(i['B'], 4)}, rn = {num(i['rn'], 4)} and "

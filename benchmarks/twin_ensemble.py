@@ -22,27 +22,31 @@ from pathlib import Path
 import numpy as np
 
 import coatjax as cj
-from fitting import Target, calibrate, profile_rn
-from fitting.loss import QUANTITIES, ensemble_figures
+from fitting import Space, Target, calibrate, profile_rn
+from fitting import loss as loss_lib
+from fitting.calibrate import ensemble_rn_range
+from fitting.loss import ensemble_figures
 
 
-def nelder_mead(targets, packings, init, *, stf, maxfev, spread):
+def nelder_mead(targets, packings, init, *, stf, maxfev):
     """scipy's Nelder-Mead on the loss ``calibrate`` minimises with ``residuals="hard"``
-    (hard-model ensemble means, sigmas widened by ``spread``, the ensemble's standard errors at
-    the start), over ``(log A, log B, rn)``. Returns ``(params, sample-runs, loss)``."""
+    (``fitting.loss.residuals`` of the hard model's ensemble means, the sigmas widened by the
+    ensemble's standard errors at the start), over ``(log A, log B, rn)``. Returns ``(params,
+    sample-runs, loss)``; the start's spread is counted in the sample-runs."""
     from scipy.optimize import minimize
 
-    sigma = np.sqrt(np.array([t.sigma for t in targets]) ** 2 + spread**2)
-    runs = [0]
+    space, stf = Space(ensemble_rn_range(packings)), {"": stf}
+    _, _, spread, runs = loss_lib.predict(targets, packings, space, space.to_z(init), stf=stf, smooth=None)
+    runs = [runs]
 
     def loss(z):
         params = dict(A=float(np.exp(z[0])), B=float(np.exp(z[1])), rn=float(z[2]))
-        predicted = {}
-        for test in dict.fromkeys(t.test for t in targets):
-            predicted[test] = ensemble_figures(test, packings, params, stf=stf, smooth=None)[0]
-            runs[0] += len(packings)
-        r = [(predicted[t.test][QUANTITIES.index(t.quantity)] - t.value) / s for t, s in zip(targets, sigma)]
-        return 0.5 * float(np.sum(np.square(r)))
+        if not space.rn_range[0] < params["rn"] < space.rn_range[1]:
+            return np.inf
+        r, _, n = loss_lib.residuals(targets, packings, space, space.to_z(params), stf=stf, smooth=None,
+                                     spread=spread)
+        runs[0] += n
+        return 0.5 * float(r @ r)
 
     z0 = np.array([np.log(init["A"]), np.log(init["B"]), init["rn"]])
     # The simplex's first steps: a factor 1.25 in A and B, 0.05 radii in rn (scipy's default 5 %
@@ -105,12 +109,7 @@ def main(argv=None):
             params, runs, loss = prof.fit.params, prof.fit.simulations, prof.fit.loss_history[-1]
             extra = dict(uncertainty=prof.fit.uncertainty, rn_tried=prof.rn, profile_loss=prof.loss)
         else:
-            # The ensemble's standard errors at the start widen the sigmas, as calibrate does it.
-            spread = np.concatenate([ensemble_figures(test, fitted_on, init, stf=binder.stf, smooth=None)[2][:2]
-                                     for test in ("tension", "bending")])
-            params, runs, loss = nelder_mead(targets, fitted_on, init, stf=binder.stf, maxfev=args.maxfev,
-                                             spread=spread)
-            runs += 2 * len(fitted_on)
+            params, runs, loss = nelder_mead(targets, fitted_on, init, stf=binder.stf, maxfev=args.maxfev)
             extra = dict(maxfev=args.maxfev)
         seconds = time.perf_counter() - t1
         errors = {k: params[k] / truth[k] - 1 for k in truth}
