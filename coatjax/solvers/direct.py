@@ -305,6 +305,11 @@ class HostSolver:
         self._one_blas_thread = None
         self.factor = None
 
+    def renew(self):
+        """Factor afresh at the next solve: for a system whose free components changed, where
+        the last factor would precondition worse than a new one costs (``initial_tangent``)."""
+        self.stale = True
+
     def solve(self, hessian, free, b, rtol, max_iter):
         """``(p, iterations)`` with ``H_ff p = b`` to ``|r| <= rtol |b|`` (``hessian`` a
         ``newton.PairHessian``, ``free`` and ``b`` (N, dim); NumPy or JAX arrays)."""

@@ -13,6 +13,7 @@ would have to pull it down to hold it, and held again if it rises above its star
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import time
 import warnings
@@ -199,43 +200,46 @@ def _iterative_tangent(free, scene, probe, alive):
     return _tangent_of(v, free, scene, probe, alive)
 
 
-def _initial_tangent(free, scene, probe, alive, on_host=False):
+def _initial_tangent(free, scene, probe, alive, solver=None):
     """``(d load/du, d eps/du, dx/du, d grad/du)`` at the unloaded state, bonds weighted ``alive``.
 
     ``probe`` is a vanishing displacement (~1e-10 radii) along the expected loading path: where
     the compressive and tensile stiffness of a bond differ (the literal law), it puts each bond
-    on the branch that loading takes it to; elsewhere it changes nothing. ``on_host``: the
-    response solved by a one-off ``direct.HostSolver``.
+    on the branch that loading takes it to; elsewhere it changes nothing. ``solver``: a
+    ``direct.HostSolver`` to solve the response on the host (with a factor of its own, since
+    ``free`` changes between calls), else the iterative solver.
     """
-    if not on_host:
+    if solver is None:
         return _iterative_tangent(free, scene, probe, alive)
-    from coatjax.solvers import direct
-
-    v, _ = newton.linear_response(probe, free, alive, scene, scene.drive, solver=direct.HostSolver())
+    solver.renew()
+    v, _ = newton.linear_response(probe, free, alive, scene, scene.drive, solver=solver)
     return _tangent_of(v, free, scene, probe, alive)
 
 
-def initial_tangent(scene, free, held, alive=None, options: QuasiStatic = QuasiStatic()):
+def initial_tangent(scene, free, held, alive=None, options: QuasiStatic = QuasiStatic(), solver=None):
     """The exact tangent of the equilibrium path at zero load, with two active sets resolved:
     supports that the response would pull on let go, and (literal law) each bond takes the
     stiffness of the side, tension or compression, that loading moves it to. ``alive``: bond
-    weights (default all real bonds intact). ``options.linear_solver`` picks the linear solver."""
+    weights (default all real bonds intact). ``options.linear_solver`` picks the linear solver;
+    ``solver``: the run's ``direct.HostSolver`` where it is the direct one (else one is made
+    here), so that its pattern of the pairs is made once for every solve of the run."""
     free = free.copy()
-    on_host = resolved(options, scene).linear_solver == "direct"
+    options = resolved(options, scene)
+    solver = (solver or _host_solver(options)) if options.linear_solver == "direct" else None
     f = lambda a: jnp.asarray(a, scene.x0.dtype)  # the scene's precision (float32 scenes stay so)
     alive = scene.bond_mask if alive is None else f(alive)
     probe = np.zeros(scene.x0.shape)
     if scene.structure.compression == "literal":
         # Start from the path of a bond law equally stiff both ways.
         smooth = dataclasses.replace(scene, structure=dataclasses.replace(scene.structure, compression="bridge"))
-        _, deps, path, _ = (np.asarray(a) for a in _initial_tangent(f(free), smooth, f(probe), alive, on_host))
+        _, deps, path, _ = (np.asarray(a) for a in _initial_tangent(f(free), smooth, f(probe), alive, solver))
         probe = 1e-10 * float(scene.r_mean) * path / np.abs(path).max()
         signs = np.sign(deps)
     else:
         signs = None
     previous = np.inf
     for _ in range(50):
-        tangent, deps, path, dg = (np.asarray(a) for a in _initial_tangent(f(free), scene, f(probe), alive, on_host))
+        tangent, deps, path, dg = (np.asarray(a) for a in _initial_tangent(f(free), scene, f(probe), alive, solver))
         release = held & (dg[:, 1] > 1e-9 * max(abs(float(tangent)), 1e-300))
         held = held & ~release
         free[release, 1] = 1.0
@@ -474,11 +478,10 @@ def _host_settle(c, s, free, alive, u, scene, force_tol, axis):
 _host_start = jax.jit(_host_start_body)
 
 
-def _equilibrate_on_host(x, alive, u, held, scene, force_tol, options, axis, solver, start=None):
+def _equilibrate_on_host(x, alive, u, held, scene, force_tol, options, axis, solver):
     """``_equilibrate`` with the Newton directions from ``solver`` (a ``direct.HostSolver``): the
-    loops run here, their steps are compiled kernels. ``start``: ``_host_start``'s tuple, if
-    made already (``_decide_on_host`` makes it with its decision: one compiled call fewer)."""
-    force_tol, c, free, s, going, terms = _host_start(x, alive, held, scene, force_tol) if start is None else start
+    loops run here, their steps are compiled kernels."""
+    force_tol, c, free, s, going, terms = _host_start(x, alive, held, scene, force_tol)
     settling = True
     while settling:
         s = newton.iterate_on_host(s, going, terms, free, alive, scene, force_tol=force_tol, cg_rtol=options.cg_rtol,
@@ -622,8 +625,9 @@ def _start_jit(lane, options):
     return _start(lane, options)
 
 
-def prepare(scene, options: QuasiStatic = QuasiStatic(), u_max=None):
-    """The initial tangent and first step of a run: ``(lane, tangent, seconds)``.
+def prepare(scene, options: QuasiStatic = QuasiStatic(), u_max=None, solver=None):
+    """The initial tangent and first step of a run: ``(lane, tangent, seconds)``; ``solver``:
+    the run's ``direct.HostSolver``, if it has one (``initial_tangent``).
 
     Loading starts on the exact initial tangent (``initial_tangent``); the first step keeps
     every bond within both step limits there (``d force/d eps = B`` at ``eps = 0``).
@@ -632,7 +636,7 @@ def prepare(scene, options: QuasiStatic = QuasiStatic(), u_max=None):
     scene = scene_lib.astype(scene, options.dtype)
     constraints = Constraints(scene, options, {})
     tangent, deps_du, path, held = initial_tangent(scene, constraints.free_mask(), constraints.held,
-                                                   options=options)
+                                                   options=options, solver=solver)
     rate = load_rate(deps_du)
     stf = float(scene.stf)
     u_first_break = stf / rate
@@ -645,33 +649,61 @@ def prepare(scene, options: QuasiStatic = QuasiStatic(), u_max=None):
 
 
 # The loop state is donated: its records are updated in place, not copied at every equilibrium.
-@partial(jax.jit, static_argnames=("options", "failure_drop"), donate_argnums=0)
-def _decide_on_host(c, lane, options, failure_drop, du, u_try, equilibrium):
-    """``_decide``, then the next equilibrium's ``_trial``, whether the loop goes on, and the
-    next equilibrium's ``_host_start``."""
-    c = _decide(c, lane, options, failure_drop, du, u_try, equilibrium)
-    trial = _trial(c, lane)
-    return c, trial, _running(c, lane, options), _host_start_body(trial[2], c.alive, c.held, lane.scene, trial[3])
+@partial(jax.jit, static_argnames=("options", "failure_drop", "axis"), donate_argnums=0)
+def _settle_or_decide(c, lane, options, failure_drop, axis, trial, start, s):
+    """The host loop's one compiled call after a minimisation (Newton state ``s``, begun from
+    ``start``, ``_host_start``'s tuple, for the equilibrium ``trial``): the supports' active set
+    (``_settle``); where it changed, the start of the same equilibrium's next minimisation;
+    else ``_decide`` with the settled figures, then the next equilibrium's ``_trial`` and start.
+    Returns ``(decided, c, trial, running, start)``. Deciding in the call that settles saves a
+    round trip to the host per equilibrium."""
+    scene = lane.scene
+    du, u_try = trial[0], trial[1]
+    force_tol, settle, free = start[:3]
+    x, info = newton._info(s, free, force_tol)
+    settle = _settle(settle, _measured(x, c.alive, scene, info), u_try, scene, force_tol)
+
+    def again():
+        free_next = _free(settle[4], scene)
+        s_next = newton._start(settle[1], c.alive, scene)
+        going = newton._unconverged(s_next, free_next, force_tol, 60)
+        return c, trial, jnp.asarray(True), (force_tol, settle, free_next, s_next, going,
+                                             newton.host_terms(s_next, free_next))
+
+    def decide():
+        loop = _decide(c, lane, options, failure_drop, du, u_try, _settled(settle, scene, axis))
+        following = _trial(loop, lane)
+        return (loop, following, _running(loop, lane, options),
+                _host_start_body(following[2], loop.alive, loop.held, scene, following[3]))
+
+    settling = _settling(settle)
+    return ~settling, *jax.lax.cond(settling, again, decide)
 
 
 _trial_jit = jax.jit(_trial)
 
 
-def _load_on_host(state, lane, options, failure_drop, axis, progress, chunk):
-    """The loading loop of one lane with the direct solver: each equilibrium is sought by
-    ``_equilibrate_on_host``, each decision is the compiled ``_decide``."""
+def _load_on_host(state, lane, options, failure_drop, axis, progress, chunk, solver=None):
+    """The loading loop of one lane with the direct solver: each minimisation is
+    ``newton.iterate_on_host``'s, each settling of the supports and decision one compiled call
+    (``_settle_or_decide``)."""
     from coatjax.solvers import direct
 
-    with direct.HostSolver() as solver:  # this run's factor: made here, dropped with the run
-        trial, running, done, start = _trial_jit(state, lane), _running_jit(state, lane, options), 0, None
+    # The run's solver (its pattern made by the initial tangent), else one made here.
+    with contextlib.nullcontext(solver) if solver is not None else direct.HostSolver() as solver:
+        solver.renew()  # the tangent's factor is of other free components
+        trial, running, done = _trial_jit(state, lane), _running_jit(state, lane, options), 0
+        start = _host_start(trial[2], state.alive, state.held, lane.scene, trial[3])
         while bool(running):
-            du, u_try, x_start, force_tol = trial
-            equilibrium = _equilibrate_on_host(x_start, state.alive, u_try, state.held, lane.scene, force_tol, options,
-                                               axis, solver, start)
-            state, trial, running, start = _decide_on_host(state, lane, options, failure_drop, du, u_try, equilibrium)
-            done += 1
-            if progress is not None and done % chunk == 0:
-                progress(state)
+            force_tol, _, free, s, going, terms = start
+            s = newton.iterate_on_host(s, going, terms, free, state.alive, lane.scene, force_tol=force_tol,
+                                       cg_rtol=options.cg_rtol, solver=solver)
+            decided, state, trial, running, start = _settle_or_decide(state, lane, options, failure_drop, axis, trial,
+                                                                      start, s)
+            if bool(decided):
+                done += 1
+                if progress is not None and done % chunk == 0:
+                    progress(state)
     if progress is not None:
         progress(state)
     return state
@@ -680,17 +712,18 @@ def _load_on_host(state, lane, options, failure_drop, axis, progress, chunk):
 _running_jit = jax.jit(_running, static_argnames="options")
 
 
-def load(lane: Lane, options: QuasiStatic, failure_drop, axis, *, progress=None, chunk=64) -> _Loop:
+def load(lane: Lane, options: QuasiStatic, failure_drop, axis, *, progress=None, chunk=64, solver=None) -> _Loop:
     """Run the loading loop of one lane, or of a batch of lanes stacked along a leading axis
     (vmapped: one computation), in chunks of ``chunk`` equilibria between progress updates.
     ``progress(state)`` is called after every chunk. With the direct linear solver (one lane,
-    ``resolved``) the loop runs on the host (``_load_on_host``), else it is one XLA program."""
+    ``resolved``) the loop runs on the host (``_load_on_host``) with ``solver``, the run's
+    ``direct.HostSolver`` (made here if None), else it is one XLA program."""
     batched = lane.du.ndim == 1
     options = resolved(options, lane.scene, batched)
     start = jax.vmap(_start_jit, in_axes=(0, None)) if batched else _start_jit
     state = start(lane, options)
     if options.linear_solver == "direct":
-        return _load_on_host(state, lane, options, float(failure_drop), int(axis), progress, chunk)
+        return _load_on_host(state, lane, options, float(failure_drop), int(axis), progress, chunk, solver)
     advance = jax.vmap(_advance, in_axes=(0, 0, None, None, None, None)) if batched else _advance
     running = jax.jit(jax.vmap(_running, in_axes=(0, 0, None)), static_argnames="options") if batched else _running_jit
     limit = 0
@@ -746,7 +779,6 @@ class Breakage:
 
     def load(self, scene, options: QuasiStatic, *, u_max, failure_drop, bar, label) -> LoadPath:
         t_start = time.perf_counter()
-        lane, tangent, t_tangent = prepare(scene, options, u_max)
         seen = [0]
 
         def update(state):
@@ -756,7 +788,11 @@ class Breakage:
             last = np.asarray(state.records)[max(int(state.n_records) - 1, 0)]
             bar.set_postfix(u=f"{last[0]:.3g}", load=f"{last[1]:.3g}", broken=int(last[3]))
 
-        state = load(lane, options, failure_drop, load_axis(scene), progress=update if bar is not None else None)
+        # One host solver for the run (where it has one): a pattern of its pairs, made once.
+        with _host_solver(resolved(options, scene)) or contextlib.nullcontext() as solver:
+            lane, tangent, t_tangent = prepare(scene, options, u_max, solver)
+            state = load(lane, options, failure_drop, load_axis(scene), progress=update if bar is not None else None,
+                         solver=solver)
         return path_of(state, lane, tangent, options, u_max_chosen=u_max is not None, t_start=t_start,
                        t_tangent=t_tangent)
 
