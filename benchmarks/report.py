@@ -765,12 +765,20 @@ def answers(res: Results) -> str:
 
 
 def alternate(res: Results) -> str:
-    files = ["alternate.json"]
+    """Every ``alternate*.json``: one run of benchmarks/alternate.py each (a rerun of one scene in
+    its own file keeps both measurements in view)."""
     command = "python benchmarks/alternate.py --against OTHER_CHECKOUT --repeat 3"
     out = ["## Speed against another checkout, alternated", ""]
-    if not res.exists(files[0]):
-        return "\n".join(out + [missing(files, command)])
-    d = res.json(files[0])
+    files = sorted(p.name for p in res.folder.glob("alternate*.json"))
+    if not files:
+        return "\n".join(out + [missing(["alternate.json"], command)])
+    for name in files:
+        out += _alternate_run(res, name, command) + [""]
+    return "\n".join(out[:-1])
+
+
+def _alternate_run(res: Results, name, command) -> list[str]:
+    d = res.json(name)
     if "command" in d:  # as run, without this machine's paths
         words = d["command"].split()
         words = ["python"] + words[1:]
@@ -778,20 +786,20 @@ def alternate(res: Results) -> str:
             words[words.index("--against") + 1] = "OTHER_CHECKOUT"
         command = " ".join(words)
     machine = d.get("machine", {})
-    out += [source(res, files, command, "benchmarks/alternate.py"), "",
-            f"This checkout (commit `{d['this']['commit'][:10]}`) against commit `{d['other']['commit'][:10]}`, each "
-            f"sample a fresh process, alternated over the rounds, on {machine.get('nproc', '?')} cores of "
-            f"{machine.get('cpu', '?')}: the median of {d['runs']} timed runs after compilation per process, and "
-            "the ratio this / other per round.", ""]
+    out = [source(res, [name], command, "benchmarks/alternate.py"), "",
+           f"This checkout (commit `{d['this']['commit'][:10]}`) against commit `{d['other']['commit'][:10]}`, each "
+           f"sample a fresh process, alternated over the rounds, on {machine.get('nproc', '?')} cores of "
+           f"{machine.get('cpu', '?')}: the median of {d['runs']} timed runs after compilation per process, and "
+           "the ratio this / other per round.", ""]
     rows = []
-    for name, sc in d["scenes"].items():
-        ratios = ", ".join(num(r["ratio"], 3) for r in sc["rounds"])
-        rows.append([f"{sc['dim']}D {'x'.join(map(str, sc['size']))} {sc['test']}", num(sc["this_median_s"], 3) + " s",
-                     num(sc["other_median_s"], 3) + " s", ratios, num(sc["median_ratio"], 3),
-                     rel(sc["max_relative_difference"])])
+    for scene in d["scenes"].values():
+        ratios = ", ".join(num(r["ratio"], 3) for r in scene["rounds"])
+        rows.append([f"{scene['dim']}D {'x'.join(map(str, scene['size']))} {scene['test']}",
+                     num(scene["this_median_s"], 3) + " s", num(scene["other_median_s"], 3) + " s", ratios,
+                     num(scene["median_ratio"], 3), rel(scene["max_relative_difference"])])
     out.append(table(["scene", "this", "other", "ratio per round", "median ratio", "largest figure difference"],
                      rows))
-    return "\n".join(out)
+    return out
 
 
 def others(res: Results) -> str:

@@ -133,21 +133,32 @@ def test_host_solver_solves_and_renews_its_factor(small_2d):
 
 
 def test_a_run_on_the_direct_solver_keeps_no_host_state(small_2d, monkeypatch):
-    """The loop on the host makes one ``HostSolver`` per run and lets it go with the run; no
-    module of the engine holds factors between runs."""
-    made = []
-    host_solver = direct.HostSolver
+    """A run on the host loop solves with one ``HostSolver``, which makes the pattern of the run's
+    pairs once for all its solves (the initial tangent's, several here as the supports let go, and
+    the loading loop's); every solver goes with the run: no module of the engine holds factors
+    between runs."""
+    made, patterns, tangent_solves = [], [], []
+    host_solver, pattern = direct.HostSolver, direct._Pattern
 
     class Tracked(host_solver):
         def __init__(self):
             super().__init__()
             made.append(weakref.ref(self))
 
+    class Counted(pattern):
+        def __init__(self, *args):
+            super().__init__(*args)
+            patterns.append(1)
+
+    tangent = quasistatic._initial_tangent
     monkeypatch.setattr(direct, "HostSolver", Tracked)
+    monkeypatch.setattr(direct, "_Pattern", Counted)
+    monkeypatch.setattr(quasistatic, "_initial_tangent", lambda *a: tangent_solves.append(1) or tangent(*a))
     binder = cj.binder_from_table("zhu", 58)
-    result = cj.tension(small_2d, binder, solver_options=quasistatic.QuasiStatic(linear_solver="direct"))
+    result = cj.bending(small_2d, binder, solver_options=quasistatic.QuasiStatic(linear_solver="direct"))
     gc.collect()
-    assert result.failed and len(made) >= 2  # the initial tangent's one-off solver and the run's own
+    assert result.failed and len(tangent_solves) > 1
+    assert made and len(patterns) == 1
     assert all(ref() is None for ref in made)
 
 
