@@ -1,0 +1,102 @@
+"""How often the truth lies inside ``calibrate``'s 95 % intervals: repeated noisy twins on ensembles.
+
+The truth is the smooth model's ensemble mean (width ``--smooth``) of the tension and bending
+modulus and peak of ``--binder`` at rn ``--rn``, over packings of seeds ``--truth-seeds``. Each of
+``--replicates`` twins draws its targets as ``truth * (1 + sigma * N(0, 1))`` (sigma ``--sigma``
+relative, a fresh draw per twin) and fits A, B and rn with ``residuals="smooth"`` on packings of
+other seeds (``--fit-seeds``), so that the fit's ensemble mean differs from the truth's by its own
+sampling error, which ``calibrate`` adds to the sigmas (``Fit.spread``). Each fit starts from the
+truth, so what is checked is the interval at the optimum, not the way there. A parameter is
+covered when ``|fitted - truth| <= 1.96 * uncertainty``; the count of twins that cover it, the
+binomial 95 % range of that count for intervals that are right (so a count outside it says the
+intervals are too narrow or too wide), the median relative half-width and the fits that did not
+converge are printed and written to ``interval_coverage.json`` in ``--out``.
+
+Usage: ``python benchmarks/interval_coverage.py --out docs/results``.
+"""
+import argparse
+import json
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+from scipy import stats
+
+import coatjax as cj
+from fitting import Target, calibrate
+from fitting.loss import ensemble_figures
+from fitting.targets import QUANTITIES as FIGURES
+
+TARGETS = [("tension", "modulus"), ("tension", "max_stress"), ("bending", "modulus"), ("bending", "max_stress")]
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--size", default="40x8")
+    ap.add_argument("--binder", default="zhu-58")
+    ap.add_argument("--rn", type=float, default=1.1)
+    ap.add_argument("--truth-seeds", type=int, nargs=2, default=[100, 108], help="range of the truth's seeds")
+    ap.add_argument("--fit-seeds", type=int, nargs=2, default=[0, 4], help="range of the fit's seeds")
+    ap.add_argument("--sigma", type=float, default=0.05)
+    ap.add_argument("--smooth", type=float, default=0.1)
+    ap.add_argument("--replicates", type=int, default=20)
+    ap.add_argument("--steps", type=int, default=12)
+    ap.add_argument("--seed", type=int, default=0, help="seed of the noise draws")
+    ap.add_argument("--out", type=Path, default=Path("docs/results"))
+    args = ap.parse_args(argv)
+    size = tuple(float(s) for s in args.size.split("x"))
+    binder = cj.parse_binder(args.binder)
+    truth = dict(A=float(binder.A), B=float(binder.B), rn=args.rn)
+    dim = len(size)
+    t0 = time.perf_counter()
+    truth_packings = [cj.pack(dim, size, seed=s) for s in range(*args.truth_seeds)]
+    fit_packings = [cj.pack(dim, size, seed=s) for s in range(*args.fit_seeds)]
+    pack_seconds = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    mean = {test: ensemble_figures(test, truth_packings, truth, stf=binder.stf, smooth=args.smooth)[0]
+            for test in ("tension", "bending")}
+    truth_seconds = time.perf_counter() - t0
+    truth_values = np.array([mean[test][FIGURES.index(q)] for test, q in TARGETS])
+    rng = np.random.default_rng(args.seed)
+    twins = []
+    for k in range(args.replicates):
+        values = truth_values * (1 + args.sigma * rng.standard_normal(truth_values.size))
+        targets = [Target(test, q, float(v), args.sigma * float(t), source=f"twin {k}")
+                   for (test, q), v, t in zip(TARGETS, values, truth_values)]
+        t1 = time.perf_counter()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            fit = calibrate(targets, fit_packings, stf=binder.stf, init=truth, steps=args.steps, smooth=args.smooth,
+                            residuals="smooth", progress=False)
+        seconds = time.perf_counter() - t1
+        covered = {n: bool(abs(fit.params[n] - truth[n]) <= 1.96 * fit.uncertainty[n]) for n in truth}
+        twins.append(dict(params=fit.params, uncertainty=fit.uncertainty, covered=covered, converged=fit.converged,
+                          reason=fit.reason, sample_runs=fit.simulations, seconds=seconds))
+        print(f"twin {k + 1}/{args.replicates}: " + ", ".join(
+            f"{n} {fit.params[n]:.4g} +- {1.96 * fit.uncertainty[n]:.3g} ({'in' if covered[n] else 'OUT'})" for n in truth)
+              + f"; {fit.simulations} sample-runs, {seconds:.0f} s{'' if fit.converged else ', not converged'}",
+              flush=True)
+    n = len(twins)
+    # The counts a right 95 % interval gives in 95 % of such studies (binomial, n twins).
+    expected = [int(stats.binom.ppf(0.025, n, 0.95)), int(stats.binom.ppf(0.975, n, 0.95))]
+    summary = {name: dict(covered=sum(t["covered"][name] for t in twins), of=n, expected_range=expected,
+                          median_half_width=float(np.median([1.96 * t["uncertainty"][name] / truth[name] for t in twins])))
+               for name in truth}
+    for name, s in summary.items():
+        print(f"{name}: truth inside the 95 % interval in {s['covered']} of {n} twins (right intervals: "
+              f"{expected[0]} to {expected[1]}); median half-width {100 * s['median_half_width']:.1f} % of the truth")
+    record = dict(command=" ".join(["python", *sys.argv]), size=args.size, binder=args.binder, truth=truth,
+                  truth_seeds=args.truth_seeds, fit_seeds=args.fit_seeds, sigma=args.sigma, smooth=args.smooth,
+                  steps=args.steps, noise_seed=args.seed, targets=[test + " " + q for test, q in TARGETS],
+                  truth_values=truth_values.tolist(), pack_seconds=pack_seconds, truth_seconds=truth_seconds,
+                  unconverged=sum(not t["converged"] for t in twins), summary=summary, twins=twins)
+    args.out.mkdir(parents=True, exist_ok=True)
+    path = args.out / "interval_coverage.json"
+    path.write_text(json.dumps(record, indent=1))
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()
