@@ -461,8 +461,7 @@ def _host_start_body(x, alive, held, scene, force_tol):
     return force_tol, c, free, s, newton._unconverged(s, free, force_tol, 60), newton.host_terms(s, free)
 
 
-@partial(jax.jit, static_argnames="axis")
-def _host_settle(c, s, free, alive, u, scene, force_tol, axis):
+def _host_settle_body(c, s, free, alive, u, scene, force_tol, axis):
     """After a minimisation on the host: ``_settle``; whether the active set still changes; the
     next minimisation's free mask, Newton state and whether it is unconverged (made only if the
     set changed); and ``_settled``'s figures."""
@@ -475,6 +474,7 @@ def _host_settle(c, s, free, alive, u, scene, force_tol, axis):
     return c, settling, free, s, going, newton.host_terms(s, free), _settled(c, scene, axis)
 
 
+_host_settle = jax.jit(_host_settle_body, static_argnames="axis")
 _host_start = jax.jit(_host_start_body)
 
 
@@ -653,30 +653,25 @@ def prepare(scene, options: QuasiStatic = QuasiStatic(), u_max=None, solver=None
 def _settle_or_decide(c, lane, options, failure_drop, axis, trial, start, s):
     """The host loop's one compiled call after a minimisation (Newton state ``s``, begun from
     ``start``, ``_host_start``'s tuple, for the equilibrium ``trial``): the supports' active set
-    (``_settle``); where it changed, the start of the same equilibrium's next minimisation;
+    (``_host_settle_body``); where it changed, the start of the same equilibrium's next minimisation;
     else ``_decide`` with the settled figures, then the next equilibrium's ``_trial`` and start.
     Returns ``(decided, c, trial, running, start)``. Deciding in the call that settles saves a
     round trip to the host per equilibrium."""
     scene = lane.scene
     du, u_try = trial[0], trial[1]
     force_tol, settle, free = start[:3]
-    x, info = newton._info(s, free, force_tol)
-    settle = _settle(settle, _measured(x, c.alive, scene, info), u_try, scene, force_tol)
+    settle, settling, free, s, going, terms, settled = _host_settle_body(settle, s, free, c.alive, u_try, scene,
+                                                                         force_tol, axis)
 
     def again():
-        free_next = _free(settle[4], scene)
-        s_next = newton._start(settle[1], c.alive, scene)
-        going = newton._unconverged(s_next, free_next, force_tol, 60)
-        return c, trial, jnp.asarray(True), (force_tol, settle, free_next, s_next, going,
-                                             newton.host_terms(s_next, free_next))
+        return c, trial, jnp.asarray(True), (force_tol, settle, free, s, going, terms)
 
     def decide():
-        loop = _decide(c, lane, options, failure_drop, du, u_try, _settled(settle, scene, axis))
+        loop = _decide(c, lane, options, failure_drop, du, u_try, settled)
         following = _trial(loop, lane)
         return (loop, following, _running(loop, lane, options),
                 _host_start_body(following[2], loop.alive, loop.held, scene, following[3]))
 
-    settling = _settling(settle)
     return ~settling, *jax.lax.cond(settling, again, decide)
 
 
