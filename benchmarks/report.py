@@ -625,38 +625,49 @@ def ensembles(res: Results) -> str:
         out += figure("rn_smoothness.png", "the `rn_smoothness.png` of the same command (the loss curves)")
     else:
         out.append(missing(files, command))
-    files, command = ["twin_ensemble.json"], "python benchmarks/twin_ensemble.py --out docs/results"
     out += ["", "### A, B and rn together on an ensemble", ""]
-    if res.exists(files[0]):
-        d = res.json(files[0])
-        t, i = d["truth"], d["init"]
-        out += [source(res, files, command, "benchmarks/twin_ensemble.py"), "",
-                f"{d['size'].count('x') + 1}D {d['size']} packings, {d['binder']}; targets: the hard model's tension and bending modulus and "
-                f"peak at A = {num(t['A'], 4)} MPa, B = {num(t['B'], 4)}, rn = {num(t['rn'], 4)}, mean over the "
-                f"held-out seeds {d['truth_seeds'][0]} to {d['truth_seeds'][1] - 1} (sigma {pct(d['sigma'], 2)}). "
-                f"Every method starts from A = {num(i['A'], 4)} MPa, B = {num(i['B'], 4)}, rn = {num(i['rn'], 4)} and "
-                f"runs on the seeds {d['fit_seeds'][0]} to {d['fit_seeds'][1] - 1}: *gradient* is `calibrate(..., "
-                f"residuals=\"hard\", smooth={num(d['smooth'], 2)})` with all three free; *profile* is `profile_rn` "
-                "with A and B fitted to the tension modulus and peak at each rn; *nelder-mead* is scipy's Nelder-Mead "
-                "on the same loss (hard-model means, the start's standard errors added to the sigmas). A sample-run "
-                "is one packing run through one test.", ""]
-        rows = []
-        for name, m in d["methods"].items():
-            p, e, u = m["params"], m["errors"], m.get("uncertainty", {})
-            rows.append([name, num(p["A"], 4), num(p["B"], 4), num(p["rn"], 4),
-                         f"{pct(e['A'], 2, True)}, {pct(e['B'], 2, True)}, {pct(e['rn'], 2, True)}",
-                         ", ".join(num(u[k], 2) for k in ("A", "B", "rn")) if u else "-", num(m["loss"], 3),
-                         m["sample_runs"], num(m["seconds"] / 60, 2) + " min"])
-        out.append(table(["method", "A (MPa)", "B", "rn", "error A, B, rn", "sigma A, B, rn", "loss", "sample-runs",
-                          "time"], rows))
-        if "gradient" in d["methods"]:
-            g = d["methods"]["gradient"]
-            out += ["", f"The gradient fit: converged {g['converged']} ({g['reason']}); the ensemble's standard "
-                    "errors at the start, relative to each target: " +
-                    ", ".join(pct(sp / tg["value"], 2) for sp, tg in zip(g["spread"], d["targets"])) + "."]
-    else:
-        out.append(missing(files, command))
+    names = res.glob("twin_ensemble*.json")
+    for k, name in enumerate(names):
+        out += ([""] if k else []) + _twin_ensemble(res, name)
+    if not names:
+        out.append(missing(["twin_ensemble.json"], "python benchmarks/twin_ensemble.py --out docs/results"))
     return "\n".join(out)
+
+
+def _twin_ensemble(res: Results, name) -> list[str]:
+    """One ``twin_ensemble*.json`` (benchmarks/twin_ensemble.py): the methods side by side."""
+    d = res.json(name)
+    t, i = d["truth"], d["init"]
+    quantities = d.get("quantities", ["modulus", "max_stress"])
+    figures = {"modulus": "modulus", "max_stress": "peak", "strain_at_failure": "failure strain"}
+    particles = d.get("particles")
+    size = f"{d['size'].count('x') + 1}D {d['size']}" + (f" ({min(particles)} to {max(particles)} particles)"
+                                                        if particles else "")
+    out = [source(res, [name], d.get("command", "python benchmarks/twin_ensemble.py"), "benchmarks/twin_ensemble.py"),
+           "", f"{size} packings, {d['binder']}; targets: the hard model's tension and bending "
+           f"{' and '.join(figures[q] for q in quantities)} at A = {num(t['A'], 4)} MPa, B = {num(t['B'], 4)}, "
+           f"rn = {num(t['rn'], 4)}, mean over the held-out seeds {d['truth_seeds'][0]} to {d['truth_seeds'][1] - 1} "
+           f"(sigma {pct(d['sigma'], 2)}). Every method starts from A = {num(i['A'], 4)} MPa, B = {num(i['B'], 4)}, "
+           f"rn = {num(i['rn'], 4)} and runs on the seeds {d['fit_seeds'][0]} to {d['fit_seeds'][1] - 1}: *gradient* "
+           f"is `calibrate(..., residuals=\"hard\", smooth={num(d['smooth'], 2)})` with all three free; *profile* is "
+           "`profile_rn` with A and B fitted to the tension modulus and peak at each rn; *nelder-mead* is scipy's "
+           "Nelder-Mead on the same loss (hard-model means, the start's standard errors added to the sigmas). A "
+           "sample-run is one packing run through one test.", ""]
+    rows = []
+    for method, m in d["methods"].items():
+        p, e, u = m["params"], m["errors"], m.get("uncertainty", {})
+        rows.append([method, num(p["A"], 4), num(p["B"], 4), num(p["rn"], 4),
+                     f"{pct(e['A'], 2, True)}, {pct(e['B'], 2, True)}, {pct(e['rn'], 2, True)}",
+                     ", ".join(num(u[k], 2) for k in ("A", "B", "rn")) if u else "-", num(m["loss"], 3),
+                     m["sample_runs"], num(m["seconds"] / 60, 2) + " min"])
+    out.append(table(["method", "A (MPa)", "B", "rn", "error A, B, rn", "sigma A, B, rn", "loss", "sample-runs",
+                      "time"], rows))
+    if "gradient" in d["methods"]:
+        g = d["methods"]["gradient"]
+        out += ["", f"The gradient fit: converged {g['converged']} ({g['reason']}); the ensemble's standard "
+                "errors at the start, relative to each target: " +
+                ", ".join(pct(sp / tg["value"], 2) for sp, tg in zip(g["spread"], d["targets"])) + "."]
+    return out
 
 
 def optional_sections(res: Results) -> str:

@@ -1,17 +1,19 @@
 """A held-out twin on ensembles: fit A, B and rn jointly by gradient to a coating's mean figures.
 
 The truth is the hard model's ensemble mean over packings of seeds ``--truth-seeds`` (tension
-and bending modulus and peak of ``--binder`` at ``--rn``, sigma ``--sigma`` relative); the fit
+and bending ``--quantities`` of ``--binder`` at ``--rn``, by default modulus and peak, sigma
+``--sigma`` relative); the fit
 runs on other seeds (``--fit-seeds``), so what it can recover is the ensemble mean, not a
 realisation. ``fitting.calibrate`` starts ``--start-factor`` off in A and B (A times it, B divided
 by it) and ``--rn-offset`` off in rn, with ``residuals="hard"`` (hard residuals, smooth Jacobian
 of width ``--smooth``). Prints the errors, the sample-runs (every packing run counts) and the
-wall time, and writes ``twin_ensemble.json`` to ``--out``. The same targets are also fitted, from the same
+wall time, and writes ``NAME.json`` to ``--out`` (``--name``, default ``twin_ensemble``). The same targets are also fitted, from the same
 start and on the same packings, by ``fitting.profile_rn`` (A and B fitted to the tension modulus
 and peak at each rn Brent's search tries in ``--bounds``) and by scipy's Nelder-Mead on the same
 loss (``--methods`` picks which), so that the three can be compared in sample-runs and time.
 
-Usage: ``python benchmarks/twin_ensemble.py --out docs/results``.
+Usage: ``python benchmarks/twin_ensemble.py --out docs/results``; in 3D, for example
+``python benchmarks/twin_ensemble.py --size 40x6x6 --truth-seeds 100 108 --name twin_ensemble_3d``.
 """
 import argparse
 import json
@@ -26,6 +28,7 @@ from fitting import Space, Target, calibrate, profile_rn
 from fitting import loss as loss_lib
 from fitting.calibrate import ensemble_rn_range
 from fitting.loss import ensemble_figures
+from fitting.targets import QUANTITIES
 
 
 def nelder_mead(targets, packings, init, *, stf, maxfev):
@@ -65,6 +68,8 @@ def main(argv=None):
     ap.add_argument("--truth-seeds", type=int, nargs=2, default=[100, 116], help="range of the truth's seeds")
     ap.add_argument("--fit-seeds", type=int, nargs=2, default=[0, 4], help="range of the fit's seeds")
     ap.add_argument("--sigma", type=float, default=0.02)
+    ap.add_argument("--quantities", nargs="+", default=["modulus", "max_stress"],
+                    choices=["modulus", "max_stress", "strain_at_failure"], help="figures of each test fitted")
     ap.add_argument("--start-factor", type=float, default=2.0)
     ap.add_argument("--rn-offset", type=float, default=-0.2)
     ap.add_argument("--smooth", type=float, default=0.1)
@@ -74,6 +79,7 @@ def main(argv=None):
     ap.add_argument("--bounds", type=float, nargs=2, default=[0.8, 1.4], help="profile_rn's bracket of rn")
     ap.add_argument("--maxfev", type=int, default=200, help="Nelder-Mead's evaluations at most")
     ap.add_argument("--out", type=Path, default=Path("docs/results"))
+    ap.add_argument("--name", default="twin_ensemble", help="the result file's name, without .json")
     args = ap.parse_args(argv)
     size = tuple(float(s) for s in args.size.split("x"))
     binder = cj.parse_binder(args.binder)
@@ -85,12 +91,13 @@ def main(argv=None):
     targets = []
     for test in ("tension", "bending"):
         value, _, spread, _ = ensemble_figures(test, held_out, truth, stf=binder.stf, smooth=None)
-        targets += [Target(test, q, float(v), args.sigma * abs(float(v)), source=f"hard model, seeds {args.truth_seeds}")
-                    for q, v in zip(("modulus", "max_stress"), value[:2])]
+        targets += [Target(test, q, float(value[QUANTITIES.index(q)]), args.sigma * abs(float(value[QUANTITIES.index(q)])),
+                           source=f"hard model, seeds {args.truth_seeds}") for q in args.quantities]
     init = dict(A=truth["A"] * args.start_factor, B=truth["B"] / args.start_factor, rn=truth["rn"] + args.rn_offset)
     out = dict(command="python benchmarks/twin_ensemble.py " + " ".join(sys.argv[1:] if argv is None else argv),
                size=args.size, binder=args.binder, truth=truth, init=init, truth_seeds=args.truth_seeds,
-               fit_seeds=args.fit_seeds, sigma=args.sigma, smooth=args.smooth, targets=[t.__dict__ for t in targets],
+               fit_seeds=args.fit_seeds, sigma=args.sigma, quantities=args.quantities,
+               particles=[int(p.positions.shape[0]) for p in fitted_on], smooth=args.smooth, targets=[t.__dict__ for t in targets],
                pack_seconds=t_pack, methods={})
     print(f"truth {truth}, start {init}")
     for method in args.methods:
@@ -104,7 +111,7 @@ def main(argv=None):
                          spread=np.asarray(fit.spread).tolist())
         elif method == "profile":
             prof = profile_rn(targets, fitted_on, stf=binder.stf, init=dict(A=init["A"], B=init["B"]),
-                              inner=targets[:2], bounds=tuple(args.bounds), xtol=0.02, residuals="hard",
+                              inner=[t for t in targets if t.test == "tension" and t.quantity in ("modulus", "max_stress")], bounds=tuple(args.bounds), xtol=0.02, residuals="hard",
                               smooth=args.smooth, progress=False)
             params, runs, loss = prof.fit.params, prof.fit.simulations, prof.fit.loss_history[-1]
             extra = dict(uncertainty=prof.fit.uncertainty, rn_tried=prof.rn, profile_loss=prof.loss)
@@ -118,7 +125,7 @@ def main(argv=None):
         print(f"{method}: " + ", ".join(f"{k} {params[k]:.4g} ({100 * e:+.2f} %)" for k, e in errors.items())
               + f"; loss {loss:.3g}; {runs} sample-runs in {seconds:.0f} s")
         args.out.mkdir(parents=True, exist_ok=True)
-        (args.out / "twin_ensemble.json").write_text(json.dumps(out, indent=1))
+        (args.out / f"{args.name}.json").write_text(json.dumps(out, indent=1))
 
 
 if __name__ == "__main__":

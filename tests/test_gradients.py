@@ -142,6 +142,26 @@ def test_load_path_sensitivities_match_finite_differences(paths, name):
         assert abs(base.dtangent[p] - tangent_fd) <= 1e-4 * abs(tangent_fd)
 
 
+def test_sensitivities_on_the_direct_solver_match_the_iterative_ones(tiny, binder, paths, monkeypatch):
+    """The same load path's sensitivities with the tangents solved on the host (one factor of
+    each equilibrium's Hessian, ``_sensitivities_on_host``) as with the two-level CG."""
+    base, _ = paths
+    calls = []
+    on_host = sensitivity._sensitivities_on_host
+    monkeypatch.setattr(sensitivity, "_sensitivities_on_host", lambda *a, **k: calls.append(1) or on_host(*a, **k))
+    theta = (binder.A, binder.B, binder.stf, 1.0, 1.0)
+    direct = quasistatic.run(_smooth_scene(tiny, binder, 1.0), dataclasses.replace(TIGHT, linear_solver="direct"),
+                             u_max=1.001 * float(base.u[-1]),
+                             failure=sensitivity.Softening(theta, contact_factor=1e3, derivatives=True))
+    assert len(calls) >= len(base.load) - 1  # every recorded point's tangents were solved on the host
+    np.testing.assert_allclose(direct.u, base.u, rtol=1e-9)
+    np.testing.assert_allclose(direct.load, base.load, atol=1e-7 * np.abs(base.load).max())
+    for key in ("dload", "du"):
+        ref = getattr(base, key)
+        np.testing.assert_allclose(getattr(direct, key), ref, atol=1e-6 * np.abs(ref).max())
+    np.testing.assert_allclose(direct.dtangent, base.dtangent, rtol=1e-9)
+
+
 def _rank_within_kind(event):
     """For each point, its index among the points of its own kind (grid or event)."""
     event = np.asarray(event, bool)

@@ -313,9 +313,19 @@ class HostSolver:
     def solve(self, hessian, free, b, rtol, max_iter):
         """``(p, iterations)`` with ``H_ff p = b`` to ``|r| <= rtol |b|`` (``hessian`` a
         ``newton.PairHessian``, ``free`` and ``b`` (N, dim); NumPy or JAX arrays)."""
-        terms = np.concatenate([np.asarray(hessian.n), np.asarray(hessian.k)[:, None],
-                                np.asarray(hessian.f_over_d)[:, None]], axis=1)
-        return self.solve_terms(hessian.i, hessian.j, terms, free, b, rtol, max_iter)
+        return self.solve_terms(hessian.i, hessian.j, hessian.terms(), free, b, rtol, max_iter)
+
+    def solve_many(self, i, j, terms, free, rhs, rtol, max_iter):
+        """``solve_terms`` for several right-hand sides ``rhs`` (Q, N, dim) of one Hessian, all
+        preconditioned by one fresh factor of it (the tangents of an equilibrium: a factor of
+        this very matrix takes CG to a tight ``rtol`` in a few iterations, where an older one
+        would need many). The factor is kept for the solves that follow. Returns (Q, N, dim)."""
+        self.renew()
+        out = np.empty_like(np.asarray(rhs, np.float64))
+        for q, b in enumerate(rhs):
+            out[q], _ = self.solve_terms(i, j, terms, free, b, rtol, max_iter)
+            self.stale = False  # this Hessian's own factor, whatever CG needed with it
+        return out
 
     def solve_terms(self, i, j, terms, free, b, rtol, max_iter):
         """``solve`` with the Hessian's pair terms as one (P, dim + 2) array ``[n, k, f/d]`` of

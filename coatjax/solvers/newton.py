@@ -58,6 +58,11 @@ class PairHessian(NamedTuple):
         hw = ((self.k - self.f_over_d) * along)[:, None] * self.n + self.f_over_d[:, None] * w
         return jnp.zeros_like(v).at[self.j].add(hw).at[self.i].add(-hw)
 
+    def terms(self):
+        """The pair terms as one (P, dim + 2) array ``[n, k, f/d]``: what a host solve takes
+        (``direct.HostSolver.solve_terms``), one copy off the device, not three."""
+        return jnp.concatenate([self.n, self.k[:, None], self.f_over_d[:, None]], axis=1)
+
     def blocks(self, positive=False):
         """(P, dim, dim) pair blocks; ``positive`` takes both terms in absolute value (a positive
         semi-definite stand-in for preconditioners: a softening bridge has ``k < 0``)."""
@@ -293,8 +298,7 @@ def host_terms(s, free):
     """What a host solve needs of the Newton state ``s``: the Hessian's pair terms as one
     (P, dim + 2) array ``[n, k, f/d]`` and the right-hand side ``-g`` on the free components."""
     _, _, (_, g, hessian), _, _ = s
-    terms = jnp.concatenate([hessian.n, hessian.k[:, None], hessian.f_over_d[:, None]], axis=1)
-    return terms, -g * free
+    return hessian.terms(), -g * free
 
 
 @partial(jax.jit, static_argnames="max_newton")

@@ -50,7 +50,8 @@ class QuasiStatic:
         loop then runs in Python around compiled steps), ``"iterative"`` (CG with the two-level
         preconditioner; the whole loop is one XLA program, so it vmaps and runs on an
         accelerator) or ``"auto"`` (the default): direct for a single run of at least
-        ``DIRECT_FROM`` position components on the CPU, iterative otherwise (``resolved``).
+        ``DIRECT_FROM`` position components on the CPU (``DIRECT_FROM_SMOOTH`` for the smooth
+        model), iterative otherwise (``resolved``).
       dtype: ``"float64"`` (default) or ``"float32"``: the precision the scene is solved in
         (the hard model only; results come back as float64). Float32 works because the state is
         displacements (``scene``); each equilibrium's force tolerance is raised to
@@ -140,6 +141,14 @@ class LoadPath:
 # against 0.21-0.23 s; 2D 100 x 12 (664) 0.52-0.56 against 1.03-1.09 s; 3D 30 x 8 x 8 (879) 1.17
 # against 1.71-1.76 s; 2D 150 x 20 (1 662) 0.64-0.78 against 1.89-1.95 s.
 DIRECT_FROM = 500
+# The smooth model solves every equilibrium to force_tol 1e-6 and each tangent to 1e-10, where CG
+# needs several times the iterations and one factor of the equilibrium's own Hessian serves all of
+# a load step's tangents, so the direct solver wins from smaller samples. Its forward derivatives
+# (``jax.jacfwd`` of tension's three figures to A, B, rn; Zhu 58 %, rn 1.1, w 0.1, seed 0; after
+# compilation, alternated in one process, seconds direct against iterative): 2D 40 x 10 (222
+# components) 2.70-2.74 against 2.63-2.75; 3D 20 x 5 x 5 (228) 28.2-28.8 against 33.6-34.5; 2D
+# 60 x 12 (398) 2.78-2.96 against 3.99-4.28; 3D 30 x 6 x 6 (495) 22.4 against 92.2.
+DIRECT_FROM_SMOOTH = 225
 
 # Smallest step a cut-back may make, as a fraction of the first step (``_decide``).
 MIN_STEP = 1e-3
@@ -154,8 +163,8 @@ LOOSE_TOL = 1e-2
 def resolved(options: QuasiStatic, scene, batched=False) -> QuasiStatic:
     """``options`` with ``linear_solver="auto"`` replaced by the choice it makes for ``scene``:
     the direct solver (a host loop, ``direct.HostSolver``) for one run of at least
-    ``DIRECT_FROM`` position components on the CPU, the iterative one (all XLA) otherwise: for
-    smaller runs, for vmapped batches (a host loop runs one run at a time) and on an accelerator
+    ``DIRECT_FROM`` position components on the CPU (``DIRECT_FROM_SMOOTH`` for a scene of the
+    smooth model), the iterative one (all XLA) otherwise: for smaller runs, for vmapped batches (a host loop runs one run at a time) and on an accelerator
     (where the host solves would copy every Newton step off the device and back).
     """
     if batched and options.linear_solver == "direct":
@@ -163,7 +172,8 @@ def resolved(options: QuasiStatic, scene, batched=False) -> QuasiStatic:
                          "linear_solver='iterative' or 'auto' (or run the rows one after another)")
     if options.linear_solver != "auto":
         return options
-    large = scene.x0.shape[-2] * scene.x0.shape[-1] >= DIRECT_FROM
+    smallest = DIRECT_FROM_SMOOTH if scene.structure.smooth else DIRECT_FROM
+    large = scene.x0.shape[-2] * scene.x0.shape[-1] >= smallest
     use_direct = large and not batched and jax.default_backend() == "cpu"
     return dataclasses.replace(options, linear_solver="direct" if use_direct else "iterative")
 

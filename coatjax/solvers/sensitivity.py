@@ -100,14 +100,15 @@ def _tangent_and_gradient(base, theta, free, path, contact_factor):
     return jax.value_and_grad(tangent)(theta)
 
 
-@partial(jax.jit, static_argnames=("contact_factor", "max_cg"))
-def _sensitivities(x, kappa_prev, dtheta, dkappa_prev, du, theta, free, base, contact_factor, rtol, max_cg=20000):
-    """Tangents of the equilibrium ``x`` at one load step, one row per direction.
+def _tangent_system(x, kappa_prev, dtheta, dkappa_prev, du, theta, free, base, contact_factor):
+    """The linear systems of the tangents at one equilibrium ``x``, one per direction.
 
     A direction is ``(dtheta, dkappa_prev, du)``: a change of the parameters, of the bond history
-    the step started from, and of the load displacement. Returns ``(dkappa, dload, residual)``:
-    the change of the history after the step (Q, M), of the load (Q,), and the relative residual
-    of each tangent solve (Q,).
+    the step started from, and of the load displacement. Returns ``(hessian, rhs, finish)``: the
+    ``newton.PairHessian`` at ``x``, the right-hand sides ``-dg`` on the free components (Q, N,
+    dim), and ``finish(v)`` taking the free solutions (Q, N, dim) to ``(dkappa, dload,
+    residual)``: the change of the history after the step (Q, M), of the load (Q,), and the
+    relative residual of each solve (Q,).
     """
     drive = base.drive
 
@@ -117,21 +118,55 @@ def _sensitivities(x, kappa_prev, dtheta, dkappa_prev, du, theta, free, base, co
 
     sc = dataclasses.replace(scene_at(base, theta, contact_factor), kappa=kappa_prev)
     hessian = newton.pair_hessian(x, bond_weights(base, theta), sc)
-    hvp, precond = newton._masked_system(hessian, free, sc)
+    dg = jax.vmap(lambda e_p, dk_p, du_p: jax.jvp(gradient, (x, theta, kappa_prev), (du_p * drive, e_p, dk_p))[1])(
+        dtheta, dkappa_prev, du)
+    hvp, _ = newton._masked_system(hessian, free, sc)
 
-    def one(e_p, dk_p, du_p):
-        dx_prescribed = du_p * drive
-        _, dg = jax.jvp(gradient, (x, theta, kappa_prev), (dx_prescribed, e_p, dk_p))
-        v, _ = newton.pcg(hvp, -dg * free, precond, rtol, max_cg)
-        # CG may stop early (iteration cap, negative curvature): measure what it left.
-        residual = jnp.linalg.norm(hvp(v * free) + dg * free) / jnp.maximum(jnp.linalg.norm(dg * free), 1e-300)
-        dx = dx_prescribed + v * free
+    def one(v, dg_p, e_p, dk_p, du_p):
+        # The solve may stop early (iteration cap, negative curvature): measure what it left.
+        residual = jnp.linalg.norm(hvp(v * free) + dg_p * free) / jnp.maximum(jnp.linalg.norm(dg_p * free), 1e-300)
+        dx = du_p * drive + v * free
         eps, deps = jax.jvp(lambda y: scene_lib.strains(y, sc), (x,), (dx,))
         dk = jnp.where(eps > kappa_prev, deps, dk_p)
         load = lambda y, th, kap: jnp.vdot(gradient(y, th, kap), drive)
         return dk, jax.jvp(load, (x, theta, kappa_prev), (dx, e_p, dk_p))[1], residual
 
-    return jax.vmap(one)(dtheta, dkappa_prev, du)
+    finish = lambda v: jax.vmap(one)(v, dg, dtheta, dkappa_prev, du)
+    return hessian, -dg * free, finish, (hvp, sc)
+
+
+@partial(jax.jit, static_argnames=("contact_factor", "max_cg"))
+def _sensitivities(x, kappa_prev, dtheta, dkappa_prev, du, theta, free, base, contact_factor, rtol, max_cg=20000):
+    """``(dkappa, dload, residual)`` of the tangents at ``x`` (``_tangent_system``), each solved
+    by the two-level CG: one XLA program (the iterative linear solver)."""
+    hessian, rhs, finish, (hvp, sc) = _tangent_system(x, kappa_prev, dtheta, dkappa_prev, du, theta, free, base,
+                                                      contact_factor)
+    _, precond = newton._masked_system(hessian, free, sc)
+    return finish(jax.vmap(lambda b: newton.pcg(hvp, b, precond, rtol, max_cg)[0])(rhs))
+
+
+@partial(jax.jit, static_argnames=("contact_factor",))
+def _tangent_rhs(x, kappa_prev, dtheta, dkappa_prev, du, theta, free, base, contact_factor):
+    hessian, rhs, _, _ = _tangent_system(x, kappa_prev, dtheta, dkappa_prev, du, theta, free, base, contact_factor)
+    return hessian.terms(), rhs
+
+
+@partial(jax.jit, static_argnames=("contact_factor",))
+def _tangent_finish(v, x, kappa_prev, dtheta, dkappa_prev, du, theta, free, base, contact_factor):
+    return _tangent_system(x, kappa_prev, dtheta, dkappa_prev, du, theta, free, base, contact_factor)[2](v)
+
+
+def _sensitivities_on_host(x, kappa_prev, dtheta, dkappa_prev, du, theta, free, base, contact_factor, rtol, solver,
+                           max_cg=20000):
+    """``_sensitivities`` with the tangents solved on the host by ``solver`` (a
+    ``direct.HostSolver``): one fresh factor of this equilibrium's Hessian preconditions every
+    direction's CG, which then needs a few iterations, where the two-level CG needs hundreds at
+    ``rtol`` 1e-10. The factor stays for the next load step's Newton solves."""
+    args = (x, kappa_prev, dtheta, dkappa_prev, du, theta, free, base)
+    terms, rhs = _tangent_rhs(*args, contact_factor)
+    i, j = scene_lib.pairs(base)
+    v = solver.solve_many(i, j, np.asarray(terms), np.asarray(free), np.asarray(rhs), rtol, max_cg)
+    return _tangent_finish(jnp.asarray(v), *args, contact_factor)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -216,8 +251,10 @@ class Softening:
                     rows = np.vstack([eye, np.zeros(n_params)])
                     dk_rows = jnp.vstack([state["dkappa"], jnp.zeros((1, n_bonds))])
                     du_rows = np.append(np.zeros(n_params), 1.0)
-                dk, dl, residual = _sensitivities(jnp.asarray(x_new), state["kappa"], jnp.asarray(rows), dk_rows,
-                                                  jnp.asarray(du_rows), theta, free, base, contact_factor, 1e-10)
+                args = (jnp.asarray(x_new), state["kappa"], jnp.asarray(rows), dk_rows, jnp.asarray(du_rows), theta, free,
+                        base, contact_factor, 1e-10)
+                dk, dl, residual = (_sensitivities(*args) if constraints.host is None
+                                    else _sensitivities_on_host(*args, constraints.host))
                 dk, dl = np.asarray(dk), np.asarray(dl)
                 counters["inexact_tangents"] += int(np.sum(np.asarray(residual) > 1e-6))
                 if event:
