@@ -631,7 +631,33 @@ def ensembles(res: Results) -> str:
         out += ([""] if k else []) + _twin_ensemble(res, name)
     if not names:
         out.append(missing(["twin_ensemble.json"], "python benchmarks/twin_ensemble.py --out docs/results"))
+    out += ["", "### A fit that knows when it failed", ""] + _twin_flags(res)
     return "\n".join(out)
+
+
+def _twin_flags(res: Results) -> list[str]:
+    """``twin_flags.json`` (benchmarks/twin_flags.py): each fit's verdict and what it reported."""
+    name, command = "twin_flags.json", "python benchmarks/twin_flags.py --out docs/results"
+    if not res.exists(name):
+        return [missing([name], command)]
+    d = res.json(name)
+    t, i = d["truth"], d["init"]
+    out = [source(res, [name], d.get("command", command), "benchmarks/twin_flags.py"), "",
+           f"2D {d['size']}, seed {d['seed']} ({d['particles']} particles); targets: the hard model's tension modulus, "
+           f"peak and failure strain at A = {num(t['A'], 4)} MPa, B = {num(t['B'], 4)}, rn = {num(t['rn'], 4)}, stf "
+           f"{num(d['stf'], 3)} (sigma {pct(d['sigma'], 2)}); `calibrate` with all three free from A = "
+           f"{num(i['A'], 4)} MPa, B = {num(i['B'], 4)}, rn = {num(i['rn'], 4)}. *recovered*: every parameter within "
+           f"{pct(d['within'], 2)}; *reported*: not recovered, and `converged` is False or a parameter is flagged not "
+           "identifiable; *silent*: neither.", ""]
+    rows = []
+    for residuals, f in d["fits"].items():
+        e = f["errors"]
+        rows.append([f"`{residuals}`", f"{pct(e['A'], 2, True)}, {pct(e['B'], 2, True)}, {pct(e['rn'], 2, True)}",
+                     str(f["converged"]), ", ".join(k for k, v in f["identifiable"].items() if not v) or "none",
+                     f["reason"], f["simulations"], num(f["seconds"] / 60, 2) + " min", f"**{f['verdict']}**"])
+    out.append(table(["residuals", "error A, B, rn", "converged", "not identifiable", "reason", "simulations", "time",
+                      "verdict"], rows))
+    return out
 
 
 def _twin_ensemble(res: Results, name) -> list[str]:
@@ -641,8 +667,9 @@ def _twin_ensemble(res: Results, name) -> list[str]:
     quantities = d.get("quantities", ["modulus", "max_stress"])
     figures = {"modulus": "modulus", "max_stress": "peak", "strain_at_failure": "failure strain"}
     particles = d.get("particles")
-    size = f"{d['size'].count('x') + 1}D {d['size']}" + (f" ({min(particles)} to {max(particles)} particles)"
-                                                        if particles else "")
+    counts = "" if not particles else (f" ({particles[0]} particles each)" if min(particles) == max(particles)
+                                       else f" ({min(particles)} to {max(particles)} particles)")
+    size = f"{d['size'].count('x') + 1}D {d['size']}{counts}"
     out = [source(res, [name], d.get("command", "python benchmarks/twin_ensemble.py"), "benchmarks/twin_ensemble.py"),
            "", f"{size} packings, {d['binder']}; targets: the hard model's tension and bending "
            f"{' and '.join(figures[q] for q in quantities)} at A = {num(t['A'], 4)} MPa, B = {num(t['B'], 4)}, "

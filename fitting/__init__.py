@@ -6,9 +6,10 @@ one-dimensional search with A, B fitted at each rn; ``fit_film`` fits eq. (1) to
 """
 from fitting.calibrate import Fit, calibrate
 from fitting.film import film_figures, fit_film
+from fitting.loss import Schedule
 from fitting.profile import Profile, profile_rn
 from fitting.parameters import NAMES, Space, rn_range
 from fitting.targets import QUANTITIES, TESTS, Target, read_targets, write_targets
 
-__all__ = ["Fit", "calibrate", "film_figures", "fit_film", "NAMES", "Profile", "profile_rn", "Space", "rn_range", "QUANTITIES", "TESTS",
+__all__ = ["Fit", "calibrate", "film_figures", "fit_film", "NAMES", "Profile", "profile_rn", "Schedule", "Space", "rn_range", "QUANTITIES", "TESTS",
            "Target", "read_targets", "write_targets"]

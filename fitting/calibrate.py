@@ -67,6 +67,9 @@ class Fit:
       ensemble: the number of packings each prediction averages.
       spread: (T,) the ensemble's standard error of each target's prediction, added to its
         sigma in the residuals (zeros for one packing), in the targets' units.
+      schedule: with an executor, per kind of evaluation (``"tension, smooth 0.1"``,
+        ``"bending, hard model"``, ...), where its members ran (``"here"`` or ``"executor"``) and the measured
+        seconds of one evaluation in each place (``loss.Schedule``).
     """
 
     params: dict
@@ -82,6 +85,7 @@ class Fit:
     reason: str = ""
     ensemble: int = 1
     spread: np.ndarray | None = None
+    schedule: dict = dataclasses.field(default_factory=dict)
 
 
 # A fit has met its targets when every residual is within this many sigmas (the measurement's
@@ -119,9 +123,11 @@ def calibrate(targets, packing, *, stf, init, steps=20, optimizer=None, smooth=0
       tol: stop when an accepted step lowers the loss by less than this fraction, once every
         residual is below 1 % of its sigma (further agreement means nothing against the data), or
         when no damping finds a lower loss (the model's floor).
-      executor: None runs an ensemble's packings here, one after another; a
-        ``dask.distributed.Client`` or a ``concurrent.futures`` executor runs each packing's
-        simulation as one task (the same answers; worth it when each member takes seconds).
+      executor: None runs an ensemble's packings here, one after another; with a
+        ``dask.distributed.Client`` or a ``concurrent.futures`` executor they run here or as one
+        task each, whichever the first evaluations measure to be faster (``loss.Schedule``; the
+        same answers either way; ``Fit.schedule`` says what was chosen). A ``loss.Schedule``
+        may be passed instead (``Schedule(client, choose=False)`` always sends them there).
       options: passed to ``cj.tension``/``cj.bending`` (``rb``, ``max_strain``, ...).
     """
     if not targets:
@@ -136,6 +142,7 @@ def calibrate(targets, packing, *, stf, init, steps=20, optimizer=None, smooth=0
     if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or not 1 <= steps <= 10_000:
         raise ValueError(f"steps must be a whole number of optimiser steps in [1, 10000], got {steps!r}")
     packing = loss_lib.ensemble(packing)
+    executor = loss_lib.schedule(executor)
     blends = tuple(dict.fromkeys(t.blend for t in targets))
     space = Space(tuple(rn_range) if rn_range is not None else ensemble_rn_range(packing), blends)
     free = np.array([n not in fixed for n in space.names()], dtype=float)
@@ -248,7 +255,7 @@ def calibrate(targets, packing, *, stf, init, steps=20, optimizer=None, smooth=0
     # The uncertainty is the surrogate's Gauss-Newton covariance at the optimum, not a secant's.
     fit = _summarise(space, z, r, Jz if fresh else jacobian(), state, free)
     return dataclasses.replace(fit, converged=converged, reason=reason, ensemble=len(packing),
-                               spread=np.asarray(state["spread"], dtype=float))
+                               spread=np.asarray(state["spread"], dtype=float), schedule=executor.summary())
 
 
 def ensemble_rn_range(packings) -> tuple[float, float]:

@@ -8,6 +8,8 @@ then takes the Jacobian from a smooth run: ``residuals="hard"``).
 """
 from __future__ import annotations
 
+import functools
+import time
 import warnings
 
 import jax
@@ -51,25 +53,86 @@ def ensemble(packing) -> tuple:
     return members
 
 
+class Schedule:
+    """Where an ensemble's members run: here, one after another, or one task each on an
+    executor (a ``dask.distributed.Client`` or a ``concurrent.futures`` executor), whichever is
+    faster, measured.
+
+    Without an executor every member runs here. With one, the first evaluation of each kind (a
+    test at a surrogate width, or the hard model) runs here and the second on the executor, each
+    timed; from then on that kind runs wherever its evaluation took less wall time. The answers
+    are the same either way (each member is one deterministic run), so the choice only moves
+    time. ``choose=False`` sends everything to the executor. On a CPU a vmapped batch of
+    different packings is no option: the smooth model's runs are host loops, which ``vmap`` runs
+    one after another, and a vmapped hard sweep of 64 different rows has 0.097 times the loop's
+    throughput (``sweep_throughput.json``).
+
+    One object serves one fit (``calibrate`` and ``profile_rn`` make it): ``seconds`` holds the
+    timed evaluations, ``choice`` where each kind now runs.
+    """
+
+    def __init__(self, executor=None, choose=True):
+        if executor is not None and not callable(getattr(executor, "submit", None)):
+            raise ValueError("executor must be None, a dask.distributed.Client or a concurrent.futures executor (an "
+                             f"object with submit), got {type(executor).__name__}")
+        self.executor, self.choose = executor, bool(choose)
+        self.seconds: dict = {}
+        self.choice: dict = {}
+
+    def map(self, kind, fn, members):
+        """``[fn(m) for m in members]``, here or on the executor as ``kind`` is scheduled."""
+        if self.executor is None:
+            return [fn(m) for m in members]
+        place = self.choice.get(kind)
+        if place is None:  # still measuring: here first, then there, then the faster
+            timed = self.seconds.setdefault(kind, {})
+            place = "executor" if "here" in timed or not self.choose else "here"
+        t0 = time.perf_counter()
+        if place == "here":
+            out = [fn(m) for m in members]
+        else:
+            out = [f.result() for f in [self.executor.submit(fn, m) for m in members]]
+        if kind not in self.choice:
+            self.seconds[kind][place] = time.perf_counter() - t0
+            timed = self.seconds[kind]
+            if not self.choose:
+                self.choice[kind] = "executor"
+            elif len(timed) == 2:
+                self.choice[kind] = min(timed, key=timed.get)
+        return out
+
+    def summary(self) -> dict:
+        """Per kind, where it ran and the measured seconds of one evaluation in each place."""
+        return {kind: dict(ran=self.choice.get(kind, "here"), seconds=dict(self.seconds.get(kind, {})))
+                for kind in self.seconds}
+
+
+def schedule(executor) -> Schedule:
+    """``executor`` as a ``Schedule`` (one already is one; None runs everything here)."""
+    return executor if isinstance(executor, Schedule) else Schedule(executor)
+
+
 def ensemble_figures(test, packings, params, *, stf, smooth=0.05, executor=None, **options):
     """``(figures, jacobian, spread, failed)`` of one virtual test over an ensemble of packings:
     the mean of each figure (3,), the mean of their Jacobians (3, 3; None for the hard model),
     the standard error of each mean (3,), ``std / sqrt(n)`` with ``n - 1`` degrees of freedom
     (0 for one packing), and whether every sample failed.
 
-    ``executor``: None runs the members here, one after another (on a CPU a vmapped batch of
-    different packings is slower than the loop: ``sweep_throughput.json``); a
-    ``dask.distributed.Client`` or a ``concurrent.futures`` executor runs one member per task."""
-    if executor is None:
-        runs = [simulate(test, p, params, stf=stf, smooth=smooth, **options) for p in packings]
-    else:
-        futures = [executor.submit(simulate, test, p, params, stf=stf, smooth=smooth, **options) for p in packings]
-        runs = [f.result() for f in futures]
+    ``executor``: None runs the members here, one after another; a ``Schedule``, or an executor
+    (``dask.distributed.Client``, ``concurrent.futures``) that one is made of, runs them here or
+    as one task each, whichever it measures to be faster."""
+    run = functools.partial(_member, test, params=params, stf=stf, smooth=smooth, **options)
+    kind = f"{test}, " + ("hard model" if smooth is None else f"smooth {smooth:g}")
+    runs = schedule(executor).map(kind, run, packings)
     values = np.array([v for v, _, _ in runs])
     n = len(runs)
     spread = values.std(axis=0, ddof=1) / np.sqrt(n) if n > 1 else np.zeros(values.shape[1])
     jac = None if smooth is None else np.mean([j for _, j, _ in runs], axis=0)
     return values.mean(axis=0), jac, spread, all(f for _, _, f in runs)
+
+
+def _member(test, packing, *, params, stf, smooth, **options):
+    return simulate(test, packing, params, stf=stf, smooth=smooth, **options)
 
 
 def predict(targets, packing, space, z, *, stf, smooth=0.05, **options):

@@ -96,13 +96,15 @@ def profile_rn(targets, packing, *, stf, init, inner=None, bounds=None, xtol=0.0
       save: a JSON file to write the profile to after every evaluation; with ``resume`` the rn
         already evaluated there are not run again (the search is deterministic, so it retraces
         its path through them and goes on from where it stopped).
-      executor: where the ensemble's simulations run, as for ``calibrate``.
+      executor: where the ensemble's simulations run, as for ``calibrate`` (one ``loss.Schedule``
+        for the whole search).
       options: passed to ``calibrate`` (``residuals="hard"``, ``smooth``, ``solver_options``, ...).
     """
     from scipy.optimize import minimize_scalar
     from tqdm.auto import tqdm
 
     packing = loss_lib.ensemble(packing)
+    executor = loss_lib.schedule(executor)  # one for the whole search: its measurements carry over
     lo, hi = tuple(map(float, bounds)) if bounds is not None else ensemble_rn_range(packing)
     valid = ensemble_rn_range(packing)
     if not valid[0] <= lo < hi <= valid[1]:

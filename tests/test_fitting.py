@@ -1,5 +1,6 @@
 """The fitting package: targets, parameter space, the film fit and a twin calibration."""
 import json
+import time
 
 import numpy as np
 import pytest
@@ -268,28 +269,29 @@ def test_an_ensemble_fit_meets_the_ensemble_mean_with_its_spread_in_sigma(monkey
 class _CountingExecutor:
     """A ``concurrent.futures`` thread pool that counts the tasks it is given."""
 
-    def __init__(self):
+    def __init__(self, delay=0.0):
         from concurrent.futures import ThreadPoolExecutor
 
-        self.pool, self.tasks = ThreadPoolExecutor(2), 0
+        self.pool, self.tasks, self.delay = ThreadPoolExecutor(2), 0, delay
 
     def submit(self, fn, *args, **kwargs):
         self.tasks += 1
+        time.sleep(self.delay)  # a slow scheduler's round trip
         return self.pool.submit(fn, *args, **kwargs)
 
 
 def test_an_ensemble_runs_on_an_executor_with_the_same_answers(monkeypatch):
-    """``executor=`` sends one task per packing and changes no figure: the hard model on two real
-    packings in threads equals the members run in turn, and calibrate and profile_rn hand their
-    every ensemble evaluation to it."""
-    from fitting import loss
+    """An executor gets one task per packing and changes no figure: the hard model on two real
+    packings in threads equals the members run here, and with ``choose=False`` calibrate and
+    profile_rn hand their every ensemble evaluation to it."""
+    from fitting import Schedule, loss
 
     packings = [cj.pack(2, (24, 8), seed=s) for s in range(2)]
     params = dict(A=15.5, B=29.0, rn=1.0)
     here = loss.ensemble_figures("tension", packings, params, stf=0.41, smooth=None, max_strain=0.004)
     pool = _CountingExecutor()
     there = loss.ensemble_figures("tension", packings, params, stf=0.41, smooth=None, max_strain=0.004,
-                                  executor=pool)
+                                  executor=Schedule(pool, choose=False))
     assert pool.tasks == 2 and here[3] == there[3]
     for a, b in zip(here[::2], there[::2]):
         np.testing.assert_array_equal(a, b)
@@ -297,12 +299,47 @@ def test_an_ensemble_runs_on_an_executor_with_the_same_answers(monkeypatch):
     stf, truth = 0.4, dict(A=2.0, B=5.0, rn=1.2)
     targets = [Target("tension", q, v, 0.01 * v) for q, v in zip(QUANTITIES, _stand_in("tension", None, truth, stf=stf)[0])]
     pool = _CountingExecutor()
-    fit = calibrate(targets, packings, stf=stf, init=dict(A=3.0, B=4.0, rn=1.0), steps=5, progress=False, executor=pool)
+    fit = calibrate(targets, packings, stf=stf, init=dict(A=3.0, B=4.0, rn=1.0), steps=5, progress=False,
+                    executor=Schedule(pool, choose=False))
     assert pool.tasks == fit.simulations > 0
+    assert list(fit.schedule) == ["tension, smooth 0.05"] and fit.schedule["tension, smooth 0.05"]["ran"] == "executor"
     pool = _CountingExecutor()
     prof = profile_rn(targets, packings, stf=stf, init=dict(A=3.0, B=4.0), inner=targets[:2], bounds=(0.9, 1.4),
-                      maxiter=3, steps=3, progress=False, executor=pool)
+                      maxiter=3, steps=3, progress=False, executor=Schedule(pool, choose=False))
     assert pool.tasks == prof.fit.simulations > 0
+    with pytest.raises(ValueError, match="executor must be None, a dask.distributed.Client"):
+        calibrate(targets, packings, stf=stf, init=dict(A=3.0, B=4.0, rn=1.0), progress=False, executor=4)
+
+
+@pytest.mark.parametrize("faster", ["here", "executor"])
+def test_an_executor_takes_the_members_only_where_it_is_faster(monkeypatch, faster):
+    """The first evaluation runs here, the second on the executor, the rest wherever that was
+    faster: a stand-in member that takes 0.1 s here and nothing on a worker thread (the executor
+    wins), or an executor whose every task waits 0.1 s first (here wins)."""
+    import threading
+
+    from fitting import loss
+
+    main = threading.main_thread()
+
+    def member(*args, **kwargs):
+        if faster == "executor" and threading.current_thread() is main:
+            time.sleep(0.1)
+        return _stand_in(*args, **kwargs)
+
+    monkeypatch.setattr(loss, "simulate", member)
+    pool = _CountingExecutor(delay=0.1 if faster == "here" else 0.0)
+    stf, truth = 0.4, dict(A=2.0, B=5.0, rn=1.2)
+    targets = [Target("tension", q, v, 0.01 * v) for q, v in zip(QUANTITIES, _stand_in("tension", None, truth, stf=stf)[0])]
+    packings = [cj.pack(2, (24, 8), seed=s) for s in range(2)]
+    fit = calibrate(targets, packings, stf=stf, init=dict(A=3.0, B=4.0, rn=1.0), steps=5, progress=False,
+                    executor=pool)
+    (kind, entry), = fit.schedule.items()
+    assert kind == "tension, smooth 0.05" and entry["ran"] == faster and set(entry["seconds"]) == {"here", "executor"}
+    evaluations = fit.simulations // len(packings)
+    assert evaluations > 2
+    # One evaluation's members went to the executor to be timed; the rest only if it was faster.
+    assert pool.tasks == len(packings) * (evaluations - 1 if faster == "executor" else 1)
 
 
 def test_a_fit_says_when_it_did_not_converge(monkeypatch):
