@@ -180,11 +180,17 @@ def test_auto_picks_direct_only_for_large_single_runs_on_the_cpu(small_2d, monke
     auto = lambda scene, batched=False: quasistatic.resolved(quasistatic.QuasiStatic(), scene, batched).linear_solver
     scene = _scene(small_2d, False, "bridge")
     assert scene.x0.size < quasistatic.DIRECT_FROM and auto(scene) == "iterative"
-    large = types.SimpleNamespace(x0=np.zeros((quasistatic.DIRECT_FROM // 2, 2)))
-    batch = types.SimpleNamespace(x0=np.zeros((3, quasistatic.DIRECT_FROM, 2)))
+    hard, smooth = types.SimpleNamespace(smooth=False), types.SimpleNamespace(smooth=True)
+    large = types.SimpleNamespace(x0=np.zeros((quasistatic.DIRECT_FROM // 2, 2)), structure=hard)
+    batch = types.SimpleNamespace(x0=np.zeros((3, quasistatic.DIRECT_FROM, 2)), structure=hard)
+    # The smooth model's tight tolerances make the direct solver pay from smaller samples.
+    assert quasistatic.DIRECT_FROM_SMOOTH < quasistatic.DIRECT_FROM
+    mid = np.zeros((-(-quasistatic.DIRECT_FROM_SMOOTH // 2), 2))  # just over the smooth threshold
+    mid_hard, mid_smooth = (types.SimpleNamespace(x0=mid, structure=s) for s in (hard, smooth))
     for backend, solver in (("cpu", "direct"), ("gpu", "iterative"), ("tpu", "iterative")):
         monkeypatch.setattr(quasistatic.jax, "default_backend", lambda: backend)
         assert auto(large) == solver, backend
+        assert auto(mid_smooth) == solver and auto(mid_hard) == "iterative", backend
         assert auto(batch, batched=True) == "iterative", backend  # a host loop runs one run at a time
     explicit = quasistatic.QuasiStatic(linear_solver="iterative")
     assert quasistatic.resolved(explicit, batch, batched=True) is explicit
