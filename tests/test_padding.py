@@ -192,8 +192,8 @@ def _compiles(run):
 
 SOLVER_JITS = (quasistatic._equilibrium, quasistatic._iterative_tangent, quasistatic._tangent_of,
                quasistatic._host_start, quasistatic._host_settle, quasistatic._settle_or_decide, newton._step_on_host,
-               sensitivity._tangent_and_gradient, sensitivity._sensitivities, sensitivity._tangent_rhs,
-               sensitivity._tangent_finish)
+               sensitivity._tangent_and_gradient, sensitivity._sensitivities, sensitivity._host_tangent_rhs,
+               sensitivity._host_tangent_finish)
 
 
 @pytest.mark.parametrize("smooth", [None, 0.1])

@@ -164,8 +164,9 @@ def resolved(options: QuasiStatic, scene, batched=False) -> QuasiStatic:
     """``options`` with ``linear_solver="auto"`` replaced by the choice it makes for ``scene``:
     the direct solver (a host loop, ``direct.HostSolver``) for one run of at least
     ``DIRECT_FROM`` position components on the CPU (``DIRECT_FROM_SMOOTH`` for a scene of the
-    smooth model), the iterative one (all XLA) otherwise: for smaller runs, for vmapped batches (a host loop runs one run at a time) and on an accelerator
-    (where the host solves would copy every Newton step off the device and back).
+    smooth model), the iterative one (all XLA) otherwise: for smaller runs, for vmapped batches
+    (a host loop runs one run at a time) and on an accelerator (where the host solves would copy
+    every Newton step off the device and back).
     """
     if batched and options.linear_solver == "direct":
         raise ValueError("linear_solver='direct' solves on the host, one run at a time; a vmapped batch needs "

@@ -100,26 +100,39 @@ def _tangent_and_gradient(base, theta, free, path, contact_factor):
     return jax.value_and_grad(tangent)(theta)
 
 
-def _tangent_system(x, kappa_prev, dtheta, dkappa_prev, du, theta, free, base, contact_factor):
-    """The linear systems of the tangents at one equilibrium ``x``, one per direction.
-
-    A direction is ``(dtheta, dkappa_prev, du)``: a change of the parameters, of the bond history
-    the step started from, and of the load displacement. Returns ``(hessian, rhs, finish)``: the
-    ``newton.PairHessian`` at ``x``, the right-hand sides ``-dg`` on the free components (Q, N,
-    dim), and ``finish(v)`` taking the free solutions (Q, N, dim) to ``(dkappa, dload,
-    residual)``: the change of the history after the step (Q, M), of the load (Q,), and the
-    relative residual of each solve (Q,).
-    """
-    drive = base.drive
+def _gradient(base, contact_factor):
+    """``(y, theta, kappa) -> dE/dx``: the energy's gradient as a function of the displacements,
+    the parameters and the bond history."""
 
     def gradient(y, th, kap):
         sc = dataclasses.replace(scene_at(base, th, contact_factor), kappa=kap)
         return jax.grad(scene_lib.energy)(y, bond_weights(base, th), sc)
 
+    return gradient
+
+
+def _tangent_rhs(x, kappa_prev, dtheta, dkappa_prev, du, theta, base, contact_factor):
+    """The linear systems of the tangents at one equilibrium ``x``, one per direction.
+
+    A direction is ``(dtheta, dkappa_prev, du)``: a change of the parameters, of the bond history
+    the step started from, and of the load displacement. Returns ``(hessian, dg)``: the
+    ``newton.PairHessian`` at ``x`` and each direction's change of the gradient at fixed free
+    displacements (Q, N, dim); the tangent's free part solves ``H_ff v = -dg_f``.
+    """
     sc = dataclasses.replace(scene_at(base, theta, contact_factor), kappa=kappa_prev)
     hessian = newton.pair_hessian(x, bond_weights(base, theta), sc)
-    dg = jax.vmap(lambda e_p, dk_p, du_p: jax.jvp(gradient, (x, theta, kappa_prev), (du_p * drive, e_p, dk_p))[1])(
+    gradient = _gradient(base, contact_factor)
+    dg = jax.vmap(lambda e_p, dk_p, du_p: jax.jvp(gradient, (x, theta, kappa_prev), (du_p * base.drive, e_p, dk_p))[1])(
         dtheta, dkappa_prev, du)
+    return hessian, dg
+
+
+def _tangent_finish(v, hessian, dg, x, kappa_prev, dtheta, dkappa_prev, du, theta, free, base, contact_factor):
+    """``(dkappa, dload, residual)`` from the free solutions ``v`` (Q, N, dim) of
+    ``_tangent_rhs``'s systems: the change of the history after the step (Q, M), of the load
+    (Q,), and the relative residual each solve left (Q,)."""
+    drive, gradient = base.drive, _gradient(base, contact_factor)
+    sc = dataclasses.replace(scene_at(base, theta, contact_factor), kappa=kappa_prev)
     hvp, _ = newton._masked_system(hessian, free, sc)
 
     def one(v, dg_p, e_p, dk_p, du_p):
@@ -131,29 +144,28 @@ def _tangent_system(x, kappa_prev, dtheta, dkappa_prev, du, theta, free, base, c
         load = lambda y, th, kap: jnp.vdot(gradient(y, th, kap), drive)
         return dk, jax.jvp(load, (x, theta, kappa_prev), (dx, e_p, dk_p))[1], residual
 
-    finish = lambda v: jax.vmap(one)(v, dg, dtheta, dkappa_prev, du)
-    return hessian, -dg * free, finish, (hvp, sc)
+    return jax.vmap(one)(v, dg, dtheta, dkappa_prev, du)
 
 
 @partial(jax.jit, static_argnames=("contact_factor", "max_cg"))
 def _sensitivities(x, kappa_prev, dtheta, dkappa_prev, du, theta, free, base, contact_factor, rtol, max_cg=20000):
-    """``(dkappa, dload, residual)`` of the tangents at ``x`` (``_tangent_system``), each solved
-    by the two-level CG: one XLA program (the iterative linear solver)."""
-    hessian, rhs, finish, (hvp, sc) = _tangent_system(x, kappa_prev, dtheta, dkappa_prev, du, theta, free, base,
-                                                      contact_factor)
-    _, precond = newton._masked_system(hessian, free, sc)
-    return finish(jax.vmap(lambda b: newton.pcg(hvp, b, precond, rtol, max_cg)[0])(rhs))
+    """``_tangent_finish`` of ``_tangent_rhs``'s systems, each solved by the two-level CG: one
+    XLA program (the iterative linear solver)."""
+    hessian, dg = _tangent_rhs(x, kappa_prev, dtheta, dkappa_prev, du, theta, base, contact_factor)
+    sc = dataclasses.replace(scene_at(base, theta, contact_factor), kappa=kappa_prev)
+    hvp, precond = newton._masked_system(hessian, free, sc)
+    v = jax.vmap(lambda g: newton.pcg(hvp, -g * free, precond, rtol, max_cg)[0])(dg)
+    return _tangent_finish(v, hessian, dg, x, kappa_prev, dtheta, dkappa_prev, du, theta, free, base, contact_factor)
 
 
 @partial(jax.jit, static_argnames=("contact_factor",))
-def _tangent_rhs(x, kappa_prev, dtheta, dkappa_prev, du, theta, free, base, contact_factor):
-    hessian, rhs, _, _ = _tangent_system(x, kappa_prev, dtheta, dkappa_prev, du, theta, free, base, contact_factor)
-    return hessian.terms(), rhs
+def _host_tangent_rhs(x, kappa_prev, dtheta, dkappa_prev, du, theta, free, base, contact_factor):
+    """``_tangent_rhs``, with what the host solve takes: the pair terms and ``-dg_f``."""
+    hessian, dg = _tangent_rhs(x, kappa_prev, dtheta, dkappa_prev, du, theta, base, contact_factor)
+    return hessian, dg, hessian.terms(), -dg * free
 
 
-@partial(jax.jit, static_argnames=("contact_factor",))
-def _tangent_finish(v, x, kappa_prev, dtheta, dkappa_prev, du, theta, free, base, contact_factor):
-    return _tangent_system(x, kappa_prev, dtheta, dkappa_prev, du, theta, free, base, contact_factor)[2](v)
+_host_tangent_finish = jax.jit(_tangent_finish, static_argnames=("contact_factor",))
 
 
 def _sensitivities_on_host(x, kappa_prev, dtheta, dkappa_prev, du, theta, free, base, contact_factor, rtol, solver,
@@ -161,12 +173,14 @@ def _sensitivities_on_host(x, kappa_prev, dtheta, dkappa_prev, du, theta, free, 
     """``_sensitivities`` with the tangents solved on the host by ``solver`` (a
     ``direct.HostSolver``): one fresh factor of this equilibrium's Hessian preconditions every
     direction's CG, which then needs a few iterations, where the two-level CG needs hundreds at
-    ``rtol`` 1e-10. The factor stays for the next load step's Newton solves."""
-    args = (x, kappa_prev, dtheta, dkappa_prev, du, theta, free, base)
-    terms, rhs = _tangent_rhs(*args, contact_factor)
+    ``rtol`` 1e-10. The factor stays for the next load step's Newton solves. The Hessian and
+    ``dg`` stay on the device between the two compiled calls."""
+    hessian, dg, terms, rhs = _host_tangent_rhs(x, kappa_prev, dtheta, dkappa_prev, du, theta, free, base,
+                                                contact_factor)
     i, j = scene_lib.pairs(base)
     v = solver.solve_many(i, j, np.asarray(terms), np.asarray(free), np.asarray(rhs), rtol, max_cg)
-    return _tangent_finish(jnp.asarray(v), *args, contact_factor)
+    return _host_tangent_finish(jnp.asarray(v), hessian, dg, x, kappa_prev, dtheta, dkappa_prev, du, theta, free, base,
+                                contact_factor)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
