@@ -12,10 +12,15 @@ import jax
 import numpy as np
 
 
-def _concrete(value):
-    """The value as a NumPy array, or None if it is traced."""
+def _concrete(name, value):
+    """The value as a NumPy array, or None if it is traced.
+
+    Text and Python containers are refused here, by name: NumPy would turn ``"5"`` into 5.0 and
+    ``[1, 2]`` into an array that fails far from the call."""
     if isinstance(value, jax.core.Tracer):
         return None
+    if isinstance(value, (str, bytes, list, tuple, dict, set)):
+        raise ValueError(f"{name} must be a number, got {type(value).__name__} {value!r}")
     try:
         return np.asarray(value, dtype=float)
     except (TypeError, ValueError):  # placeholders that JAX puts in a PyTree while transforming it
@@ -24,7 +29,7 @@ def _concrete(value):
 
 def positive(name: str, value, *, upper: float = math.inf, inclusive_upper: bool = True):
     """Check ``0 < value <= upper`` (finite) for a scalar or array."""
-    v = _concrete(value)
+    v = _concrete(name, value)
     if v is None:
         return value
     bad = ~np.isfinite(v) | (v <= 0) | ((v > upper) if inclusive_upper else (v >= upper))
@@ -36,12 +41,23 @@ def positive(name: str, value, *, upper: float = math.inf, inclusive_upper: bool
 
 def in_range(name: str, value, low: float, high: float):
     """Check ``low <= value <= high`` (finite) for a scalar or array."""
-    v = _concrete(value)
+    v = _concrete(name, value)
     if v is None:
         return value
     if np.any(~np.isfinite(v) | (v < low) | (v > high)):
         raise ValueError(f"{name} must be a finite number in [{low:g}, {high:g}], got {value!r}")
     return value
+
+
+def number(name: str, value) -> float:
+    """``value`` as a float, or a ValueError naming the parameter (for text read from files and
+    dataclass fields that must be plain numbers)."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating, np.ndarray, str)):
+        raise ValueError(f"{name} must be a number, got {type(value).__name__} {value!r}")
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number, got {value!r}") from None
 
 
 def choice(name: str, value, allowed):

@@ -59,6 +59,8 @@ def bending(packing, binder, rn=None, rb=None, *, support=SUPPORT, zone=ZONE, mo
       ``TestResult``: flexural ``strain`` (eq. 3) and ``stress`` (eq. 2, MPa), ``modulus`` (the exact
       initial slope, ``L^3 (dP/dD) / (4 b d^3)``), ``max_stress``, ``strain_at_failure``.
     """
+    _validate.positive("support", support)
+    _validate.positive("zone", zone)
     model, control = configure(model, control, rn=rn, rb=rb, **options)
     return run_test("bending", lambda x, r, box: bending_setup(x, r, box, support, zone), packing, binder, model,
                     control, extra_options=dict(support=float(support), zone=float(zone)), progress=progress)

@@ -239,6 +239,8 @@ def run_one(test, binder_spec, *, dim, size, pvc, seed, out, rn=1.0, rb=1.0, C=N
     print(f"  max stress         {result.max_stress:.6g} MPa", file=stream)
     print(f"  strain at failure  {result.strain_at_failure:.6g}{failed}", file=stream)
     print(f"  run time           {result.run_time:.1f} s (test) + {t_pack:.1f} s (packing)", file=stream)
+    for problem in result.problems:
+        print(f"  NOT VALID: {problem}", file=stream)
     print(f"  wrote {out / 'curve.csv'}, {out / 'summary.json'}, {out / 'curve.png'}", file=stream)
     return result
 
@@ -350,6 +352,7 @@ def sweep_config(path) -> dict:
 
 def _cmd_sweep(args):
     import coatjax as cj
+    from coatjax import io
     from coatjax.io import write_json
 
     t0 = time.perf_counter()
@@ -377,7 +380,8 @@ def _cmd_sweep(args):
     for ax, q in zip(axes, ("modulus", "max_stress", "strain_at_failure")):
         table.plot(x, q, ax=ax, by=by)
     fig.tight_layout()
-    fig.savefig(out / "sweep.png", dpi=110)
+    with io.atomic(out / "sweep.png") as tmp:
+        fig.savefig(tmp, dpi=110)
     plt.close(fig)
     write_json(dict(config=str(args.config), test=cfg["test"], runs=len(table), seconds=time.perf_counter() - t0,
                     sweep_seconds=table.seconds), out / "sweep.json")

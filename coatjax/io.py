@@ -1,13 +1,61 @@
 """Writing and reading run records: the stress-strain curve (CSV) and the summary (JSON)."""
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
+import os
+import tempfile
 from pathlib import Path
 
 import numpy as np
 
 CURVE_COLUMNS = ("strain", "stress_MPa")
+
+
+@contextlib.contextmanager
+def atomic(path):
+    """Write a file whole or not at all: yields a temporary path beside ``path`` (same suffix, so
+    that writers which infer the format from it still can) and renames it onto ``path`` when the
+    block ends without an error. A crash mid-write leaves the previous ``path`` untouched and no
+    partial file under its name; a rename within one folder is atomic on POSIX and Windows."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}", dir=path.parent)
+    os.close(fd)
+    try:
+        yield Path(tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def read_saved_json(path, setup, what: str):
+    """The JSON object a long run saved to ``path`` to be resumed, or None where there is nothing
+    usable to resume (a RuntimeWarning names the file and why: unreadable or not an object); a
+    file whose ``"setup"`` differs from ``setup`` is another problem's, a ValueError."""
+    import warnings
+
+    try:
+        saved = json.loads(Path(path).read_text())
+    except (OSError, UnicodeDecodeError, ValueError) as err:
+        warnings.warn(f"{path}: unreadable {what} ({type(err).__name__}: {err}); starting afresh", RuntimeWarning,
+                      stacklevel=3)
+        return None
+    if not isinstance(saved, dict) or "setup" not in saved:
+        warnings.warn(f"{path}: not a saved {what} (no setup); starting afresh", RuntimeWarning, stacklevel=3)
+        return None
+    if saved["setup"] != setup:
+        raise ValueError(f"{path} holds a {what} of other targets or settings; pass resume=False or another file")
+    return saved
+
+
+def write_text(path, text: str) -> Path:
+    """``Path(path).write_text(text)``, atomically (:func:`atomic`)."""
+    with atomic(path) as tmp:
+        tmp.write_text(text)
+    return Path(path)
 
 
 def write_curve_csv(result, path) -> Path:
@@ -21,7 +69,7 @@ def write_curve_csv(result, path) -> Path:
     stress = np.asarray(result.stress, dtype=float).ravel()
     if strain.shape != stress.shape:
         raise ValueError(f"strain and stress must have the same length, got {strain.size} and {stress.size}")
-    with open(path, "w", newline="") as fh:
+    with atomic(path) as tmp, open(tmp, "w", newline="") as fh:
         writer = csv.writer(fh)
         writer.writerow(CURVE_COLUMNS)
         for e, s in zip(strain, stress):
@@ -61,7 +109,7 @@ def write_summary_json(result, path, packing=None, extra: dict | None = None) ->
         record["packing"] = packing_report(packing, rn=rn)
     if extra:
         record.update(extra)
-    with open(path, "w") as fh:
+    with atomic(path) as tmp, open(tmp, "w") as fh:
         json.dump(record, fh, indent=2, default=_jsonable, allow_nan=True)
         fh.write("\n")
     return path
@@ -71,7 +119,7 @@ def write_json(data, path) -> Path:
     """Write any JSON-able dict (NumPy scalars and arrays allowed) to ``path``."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "w") as fh:
+    with atomic(path) as tmp, open(tmp, "w") as fh:
         json.dump(data, fh, indent=2, default=_jsonable)
         fh.write("\n")
     return path

@@ -150,7 +150,8 @@ class Job:
                 jacobian = dict(zip(summary.FIGURES, (dict(zip(sensitivity.PARAMS, map(float, row)))
                                                       for row in (dmodulus, *dfigures))))
         balance = _balance_error(path)
-        _check_overlaps(scene, path, self.contact, fail_strain / setup.strain_per_u if failed else np.inf)
+        missed = _check_overlaps(scene, path, self.contact, fail_strain / setup.strain_per_u if failed else np.inf)
+        problems = _problems(path.stats, balance, missed)
         alive = path.alive
         real = np.asarray(scene.bond_mask) > 0  # the bonds, not the padded slots (``scene.build_scene``)
         n_bonds = int(real.sum())
@@ -163,7 +164,7 @@ class Job:
         return TestResult(
             test=self.name, strain=strain_curve, stress=stress_curve,
             modulus=modulus, max_stress=peak, strain_at_failure=fail_strain, failed=failed,
-            options=self.used, run_time=time.perf_counter() - t_start, info=info,
+            options=self.used, run_time=time.perf_counter() - t_start, info=info, problems=problems,
             positions=path.x, reference_positions=x, radii=self.radii,
             bonds=np.stack([np.asarray(scene.bond_i), np.asarray(scene.bond_j)], axis=1)[real],
             alive=np.asarray(alive)[real],
@@ -186,6 +187,10 @@ def prepare(name, make_setup, packing, binder, model: BondModel, control: LoadCo
     area = np.pi * (rb * r_mean) ** 2
     contact_factor = CONTACT_FACTOR if model.C is None else None
     C = CONTACT_FACTOR * float(binder.A) * float(binder.B) * area if model.C is None else float(model.C)
+    if model.C is None and not C <= 1e15:
+        raise ValueError(f"the binder's modulus A*B = {float(binder.A) * float(binder.B):g} MPa makes the contact "
+                         f"stiffness derived from it ({C:g}) exceed 1e15: A*B must be at most "
+                         f"{1e15 / (CONTACT_FACTOR * area):g} MPa here, or set C")
     _validate.positive("C", C, upper=1e15)
 
     setup = make_setup(x, radii, box)
@@ -234,8 +239,32 @@ def _balance_error(path) -> float:
     return float(np.max(np.abs(path.load[loaded] + path.counter[loaded]) / np.abs(path.load[loaded])))
 
 
-def _check_overlaps(scene, path, contact, u_failed):
-    """Warn if surfaces overlapped before failure where nothing was there to repel them."""
+# Largest relative mismatch of the two grips' forces up to the peak that a result may carry: the
+# solver's own force tolerance keeps it near 1e-6 in tension and below 1e-3 in bending.
+BALANCE_TOL = 0.01
+
+
+def _problems(stats, balance, missed) -> tuple:
+    """Why a result cannot be trusted, in words (``TestResult.problems``); empty when it can."""
+    problems = []
+    # The quasi-static hard model counts the equilibria before failure apart; the other paths
+    # count them all.
+    unconverged = stats.get("unconverged_before_failure", stats.get("unconverged"))
+    if unconverged:
+        problems.append(f"{unconverged} of {stats['minimisations']} equilibria before failure stopped above the "
+                        "force tolerance")
+    if not balance <= BALANCE_TOL:
+        problems.append(f"the grips do not balance: force-balance error {balance:.3g} up to the peak "
+                        f"(at most {BALANCE_TOL:g})")
+    if missed:
+        problems.append("surfaces overlapped that the contact set-up did not search (particles moved further "
+                        "than the contact skin)")
+    return tuple(problems)
+
+
+def _check_overlaps(scene, path, contact, u_failed) -> bool:
+    """Warn if surfaces overlapped before failure where nothing was there to repel them; True
+    where contacts were missed by the set-up's search."""
     if contact:
         # At failure, not at the end: past failure, fragments fly apart and what overlaps no longer
         # changes a result.
@@ -251,8 +280,10 @@ def _check_overlaps(scene, path, contact, u_failed):
         if any(pair not in known for pair in zip(i.tolist(), j.tolist())):
             warnings.warn("surfaces overlap that were not contact candidates at set-up: particles moved "
                           "further than the contact skin", RuntimeWarning, stacklevel=3)
-        return
+            return True
+        return False
     first = path.stats.get("first_overlap_u")
     if scene.structure.compression == "bridge" and first is not None and first <= u_failed:
         warnings.warn(f"bonded surfaces overlapped at u={first:.3g}, before the sample failed, in a scene "
                       "without contact repulsion: pass contact=True", RuntimeWarning, stacklevel=3)
+    return False

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from coatjax import summary
+from coatjax import io, summary
 
 PVC = 0.63
 SIZES = {2: (300.0, 30.0), 3: (100.0, 10.0, 10.0)}
@@ -114,7 +114,7 @@ def reproduce(out, seeds=(0, 1, 2), quick=False, progress=True, binders=None, di
     runs = plan(seeds, quick, binders, dims)
     rows = []
     if resume and (out / "results.csv").exists():
-        done = {_run_key(r): r for r in read_csv(out / "results.csv") if not r["error"]}
+        done = {_run_key(r): r for r in resumable_rows(out / "results.csv")}
         rows = [done[k] for k in (_run_key(dict(dim=d, seed=s, source=so, latex=la, test=t, rn=rn))
                                   for d, s, _, so, la, _, t, rn in runs) if k in done]
         kept = {_run_key(r) for r in rows}
@@ -200,6 +200,49 @@ def reproduce(out, seeds=(0, 1, 2), quick=False, progress=True, binders=None, di
     return rows
 
 
+def resumable_rows(path) -> list:
+    """The rows of a ``results.csv`` that ``reproduce(resume=True)`` may keep: complete (every
+    column of ``RESULT_COLUMNS``), ran without error, with numeric keys and figures. Every other
+    row is named (file, row number) in a RuntimeWarning and run again; a file that cannot be read
+    at all is reported the same way and the whole study runs."""
+    try:
+        rows = read_csv(path)
+    except (OSError, UnicodeDecodeError, csv.Error) as err:
+        warnings.warn(f"{path}: unreadable ({err}); running every row again", RuntimeWarning, stacklevel=3)
+        return []
+    if not rows:
+        warnings.warn(f"{path}: no complete rows; running every row again", RuntimeWarning, stacklevel=3)
+    kept, bad = [], []
+    for number, row in enumerate(rows, start=2):  # row 1 is the header
+        problem = _row_problem(row)
+        if problem is None:
+            kept.append(row)
+        elif problem != "error":
+            bad.append(f"row {number} ({problem})")
+    if bad:
+        warnings.warn(f"{path}: {', '.join(bad)} not kept; run again", RuntimeWarning, stacklevel=3)
+    return kept
+
+
+def _row_problem(row):
+    """Why a results row cannot be kept by a resume, or None where it can."""
+    missing = [c for c in RESULT_COLUMNS if row.get(c) is None]
+    if missing:
+        return f"missing {', '.join(missing)}"
+    if row["error"]:
+        return "error"
+    try:
+        _run_key(row)
+    except (TypeError, ValueError):
+        return "unreadable dim, seed, latex or rn"
+    for name in ("modulus", "max_stress", "strain_at_failure", "run_time"):
+        if not isinstance(row[name], float) or not math.isfinite(row[name]):
+            return f"{name} {row[name]!r} is not a finite number"
+    if not isinstance(row["failed"], bool):
+        return f"failed {row['failed']!r} is not True or False"
+    return None
+
+
 def _run_key(row) -> tuple:
     return (int(row["dim"]), int(row["seed"]), row["source"], float(row["latex"]), row["test"], float(row["rn"]))
 
@@ -257,7 +300,7 @@ def summarize(rows) -> list:
 
 def _write_csv(rows, path, columns):
     path = Path(path)
-    with open(path, "w", newline="") as fh:
+    with io.atomic(path) as tmp, open(tmp, "w", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=list(columns), extrasaction="ignore")
         writer.writeheader()
         for r in rows:

@@ -19,6 +19,8 @@ from matplotlib.collections import EllipseCollection, LineCollection
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
+from coatjax import io
+
 # Labels (``Artist.get_label()``) of the sample's collections, so that callers and tests can find them.
 PARTICLES_LABEL = "particles"
 INTACT_LABEL = "intact bonds"
@@ -221,7 +223,8 @@ def save_result_figure(result, path, dpi: int = 120, magnification: float | None
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig = result_figure(result, magnification=magnification)
-    fig.savefig(path, dpi=dpi)
+    with io.atomic(path) as tmp:
+        fig.savefig(tmp, dpi=dpi)
     return path
 
 
@@ -360,5 +363,6 @@ def plot_paper(rows, path, binders=None) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig = paper_figure(rows, binders=binders)
-    fig.savefig(path, dpi=110)
+    with io.atomic(path) as tmp:
+        fig.savefig(tmp, dpi=110)
     return path

@@ -16,11 +16,15 @@ class TestResult:
       strain, stress: the curve (fraction, MPa); in bending eq. (3) and eq. (2).
       modulus: exact initial slope d stress / d strain (MPa).
       max_stress: peak stress (MPa). strain_at_failure: see ``summary.strain_at_failure``.
-      failed: whether the sample failed within the run.
+      failed: whether the sample failed within the run; where it did not, ``strain_at_failure``
+        is the strain the run ended at, a lower bound.
       options: every option used (JSON-able). run_time: wall seconds, compilation included.
       info: scene and solver diagnostics (particles, bonds, broken bonds, force balance, ...).
       positions, bonds, alive: final positions, (M, 2) bonded pairs and their final state, for plots.
       reference_positions, radii: the packing as loaded.
+      problems: why the figures cannot be trusted, in words (equilibria above the force
+        tolerance, grips that do not balance, contacts the set-up missed); empty when they can.
+      valid: whether ``problems`` is empty.
     """
 
     __test__ = False  # not a pytest test class, despite the name
@@ -40,10 +44,16 @@ class TestResult:
     radii: np.ndarray = dataclasses.field(repr=False)
     bonds: np.ndarray = dataclasses.field(repr=False)
     alive: np.ndarray = dataclasses.field(repr=False)
+    problems: tuple = ()
+
+    @property
+    def valid(self) -> bool:
+        return not self.problems
 
     def summary(self) -> dict:
         return dict(test=self.test, modulus=self.modulus, max_stress=self.max_stress,
-                    strain_at_failure=self.strain_at_failure, failed=self.failed)
+                    strain_at_failure=self.strain_at_failure, failed=self.failed, valid=self.valid,
+                    problems=list(self.problems))
 
     def to_dict(self) -> dict:
         """JSON-able: summary figures, the curve, the options used and the run time."""

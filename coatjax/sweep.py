@@ -35,7 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from coatjax import _validate
+from coatjax import _validate, io
 from coatjax import scene as scene_lib
 from coatjax.binder import Binder
 from coatjax.loading import prepare
@@ -53,7 +53,9 @@ class Table:
 
     Columns: the inputs (``packing``: index into the sweep's packings, ``A``, ``B``, ``stf``,
     ``rn``, ``rb``, ``pvc``: NaN where not set), then ``modulus`` (MPa), ``max_stress`` (MPa),
-    ``strain_at_failure`` (fraction), ``failed`` and ``bonds``. ``results`` holds each row's full
+    ``strain_at_failure`` (fraction; where ``failed`` is False, the strain the run ended at, a lower
+    bound), ``failed``, ``valid`` and ``problems`` (``TestResult.problems``, joined by "; ") and
+    ``bonds``. ``results`` holds each row's full
     ``TestResult`` (curves included); ``seconds`` the sweep's wall time.
     """
 
@@ -76,7 +78,7 @@ class Table:
     def to_csv(self, path) -> Path:
         """Write one row per run (``names`` as the header)."""
         path = Path(path)
-        with open(path, "w", newline="") as fh:
+        with io.atomic(path) as tmp, open(tmp, "w", newline="") as fh:
             writer = csv.writer(fh)
             writer.writerow(self.names)
             for k in range(len(self)):
@@ -233,6 +235,8 @@ def _sweep_rows(test, packings, rows, options, progress=False, vectorize=None) -
     columns.update({p: np.array([r[p] for r in rows]) for p in VARIED})
     columns.update({q: np.array([getattr(res, q) for res in results]) for q in FIGURES})
     columns["failed"] = np.array([bool(res.failed) for res in results])
+    columns["valid"] = np.array([res.valid for res in results])
+    columns["problems"] = np.array(["; ".join(res.problems) for res in results], dtype=object)
     columns["bonds"] = np.array([res.info["bonds"] for res in results])
     return Table(columns=columns, results=results, seconds=time.perf_counter() - t_start)
 

@@ -68,6 +68,7 @@ def tension(packing, binder, rn=None, rb=None, *, grip=GRIP, model=None, control
       ``TestResult`` with ``strain``, ``stress`` (MPa), ``modulus`` (MPa, the exact initial tangent),
       ``max_stress`` (MPa, the peak), ``strain_at_failure`` (fraction), ``to_dict()``.
     """
+    _validate.positive("grip", grip)
     model, control = configure(model, control, rn=rn, rb=rb, **options)
     return run_test("tension", lambda x, r, box: tension_setup(x, r, box, grip), packing, binder, model, control,
                     extra_options=dict(grip=float(grip)), progress=progress)

@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from coatjax import _validate
+from coatjax import _validate, io
 from fitting import loss as loss_lib
 from fitting.parameters import NAMES, Space, rn_range as packing_rn_range
 
@@ -91,6 +91,25 @@ class Fit:
 # A fit has met its targets when every residual is within this many sigmas (the measurement's
 # and the ensemble's together): a larger one is a misfit no noise explains.
 FIT_WITHIN = 3.0
+
+
+def _state_problem(saved, fresh, n_targets):
+    """Why a saved calibration state cannot be resumed, or None where it can."""
+    def numbers(value, n=None):
+        return (isinstance(value, list) and (n is None or len(value) == n)
+                and all(isinstance(v, (int, float)) and np.isfinite(v) for v in value))
+
+    if not numbers(saved.get("z"), len(fresh["z"])):
+        return f"z is not {len(fresh['z'])} finite numbers"
+    if not (isinstance(saved.get("lam"), (int, float)) and saved["lam"] > 0):
+        return "lam is not a positive number"
+    if not numbers(saved.get("loss")) or not isinstance(saved.get("params"), list):
+        return "loss or params is not a list"
+    if not (isinstance(saved.get("simulations"), int) and saved["simulations"] >= 0):
+        return "simulations is not a count"
+    if saved.get("spread") is not None and not numbers(saved["spread"], n_targets):
+        return f"spread is not {n_targets} numbers"
+    return None
 
 
 def calibrate(targets, packing, *, stf, init, steps=20, optimizer=None, smooth=0.05, residuals="smooth",
@@ -165,11 +184,11 @@ def calibrate(targets, packing, *, stf, init, steps=20, optimizer=None, smooth=0
                  options={k: repr(v) for k, v in sorted(options.items())})
     setup = json.loads(json.dumps(setup))
     state = dict(z=space.to_z(init).tolist(), lam=1e-2, loss=[], params=[], simulations=0, setup=setup, spread=None)
-    if resume and save is not None and Path(save).exists():
-        saved = json.loads(Path(save).read_text())
-        if saved.get("setup") != setup:
-            raise ValueError(f"{save} holds a fit of other targets or settings (targets, fixed, rn_range, stf, smooth, "
-                             "optimizer, options must match to resume); pass resume=False or another file")
+    saved = io.read_saved_json(save, setup, "calibration state") if resume and save and Path(save).exists() else None
+    problem = None if saved is None else _state_problem(saved, state, len(targets))
+    if problem:
+        warnings.warn(f"{save}: {problem}; starting afresh", RuntimeWarning, stacklevel=2)
+    elif saved is not None:
         state.update(saved)
         if optimizer is not None:
             warnings.warn("resuming with an optax optimizer restarts its internal state (moments)", RuntimeWarning,
@@ -233,7 +252,7 @@ def calibrate(targets, packing, *, stf, init, steps=20, optimizer=None, smooth=0
             state["params"].append(space.to_params(z))
         state["z"] = z.tolist()
         if save is not None:
-            Path(save).write_text(json.dumps(state, indent=1))
+            io.write_text(save, json.dumps(state, indent=1))
         bar.update(1)
         bar.set_postfix(loss=f"{state['loss'][-1]:.4g}", **{k: f"{v:.4g}" for k, v in zip(space.labels, _values(space, z))})
         decrease = current - state["loss"][-1]

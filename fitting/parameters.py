@@ -12,6 +12,8 @@ import dataclasses
 
 import numpy as np
 
+from coatjax import _validate
+
 NAMES = ("A", "B", "rn")
 PER_BLEND = ("A", "B")
 
@@ -52,8 +54,14 @@ class Space:
     def to_z(self, params) -> np.ndarray:
         """``params``: ``{"A", "B", "rn"}``; with several blends ``A`` and ``B`` may each be one
         value for all blends or a mapping from blend to value."""
+        if not isinstance(params, dict):
+            raise ValueError(f"init must be a dict {{'A': MPa, 'B': -, 'rn': mean radii}}, got {type(params).__name__}")
+        missing = [k for k in ("A", "B", "rn") if k not in params]
+        if missing:
+            raise ValueError(f"init gives no {', '.join(missing)}: it needs A (MPa), B and rn (mean radii), "
+                             f"got keys {sorted(params)}")
         lo, hi = self.rn_range
-        t = (float(params["rn"]) - lo) / (hi - lo)
+        t = (_validate.number("rn", params["rn"]) - lo) / (hi - lo)
         if not 0.0 < t < 1.0:
             raise ValueError(f"rn must lie inside the packing's range ({lo:.4g}, {hi:.4g}), got {params['rn']!r}")
         z = []
@@ -64,7 +72,7 @@ class Space:
                     if blend not in value:
                         raise ValueError(f"{name} gives no value for blend {blend!r} (blends: {list(self.blends)})")
                     value = value[blend]
-                if not float(value) > 0:
+                if not _validate.number(name, value) > 0:
                     raise ValueError(f"{name} must be > 0, got {value!r}")
                 z.append(np.log(float(value)))
         return np.array(z + [np.log(t / (1.0 - t))])

@@ -34,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from coatjax import io
 from fitting import loss as loss_lib
 from fitting.calibrate import Fit, _per_blend, calibrate, ensemble_rn_range
 from fitting.parameters import Space
@@ -123,11 +124,15 @@ def profile_rn(targets, packing, *, stf, init, inner=None, bounds=None, xtol=0.0
                                        inner=[dataclasses.astuple(t) for t in inner],
                                        options={k: repr(v) for k, v in sorted(options.items())})))
     done = {}  # rn -> (loss, params, simulations): evaluations of this search, and of a resumed one
-    if resume and save is not None and Path(save).exists():
-        saved = json.loads(Path(save).read_text())
-        if saved.get("setup") != setup:
-            raise ValueError(f"{save} holds a profile of other targets or settings; pass resume=False or another file")
-        done = {row["rn"]: (row["loss"], row["params"], row["simulations"]) for row in saved["rows"]}
+    saved = io.read_saved_json(save, setup, "profile") if resume and save and Path(save).exists() else None
+    for k, row in enumerate([] if saved is None else saved.get("rows", [])):
+        try:
+            if not isinstance(row["params"], dict):
+                raise TypeError("params")
+            done[float(row["rn"])] = (float(row["loss"]), row["params"], int(row["simulations"]))
+        except (TypeError, ValueError, KeyError, AttributeError):
+            warnings.warn(f"{save}: row {k} of the profile is incomplete; evaluated again", RuntimeWarning,
+                          stacklevel=2)
     order, fits = [], {}
     bar = tqdm(total=maxiter, desc="profile rn", disable=not progress)
 
@@ -146,7 +151,7 @@ def profile_rn(targets, packing, *, stf, init, inner=None, bounds=None, xtol=0.0
         order.append(rn)
         if save is not None:
             rows = [dict(rn=x, loss=done[x][0], params=done[x][1], simulations=done[x][2]) for x in order]
-            Path(save).write_text(json.dumps(dict(setup=setup, rows=rows), indent=1))
+            io.write_text(save, json.dumps(dict(setup=setup, rows=rows), indent=1))
         bar.update(1)
         bar.set_postfix(rn=f"{rn:.4g}", loss=f"{done[rn][0]:.4g}")
         return done[rn][0]

@@ -6,6 +6,7 @@ import dataclasses
 import math
 from pathlib import Path
 
+from coatjax import _validate, io
 from coatjax.summary import FIGURES as QUANTITIES
 
 TESTS = ("tension", "bending")
@@ -38,9 +39,9 @@ class Target:
             raise ValueError(f"Target.test must be one of {TESTS}, got {self.test!r}")
         if self.quantity not in QUANTITIES:
             raise ValueError(f"Target.quantity must be one of {QUANTITIES}, got {self.quantity!r}")
-        if not math.isfinite(float(self.value)):
+        if not math.isfinite(_validate.number("Target.value", self.value)):
             raise ValueError(f"Target.value must be finite, got {self.value!r}")
-        if not (math.isfinite(float(self.sigma)) and float(self.sigma) > 0):
+        if not (math.isfinite(_validate.number("Target.sigma", self.sigma)) and float(self.sigma) > 0):
             raise ValueError(f"Target.sigma must be finite and > 0, got {self.sigma!r}")
 
 
@@ -58,7 +59,7 @@ def read_targets(path: Path | str) -> list[Target]:
 
 def write_targets(targets, path: Path | str) -> None:
     """Write ``targets`` in the format ``read_targets`` reads."""
-    with open(path, "w", newline="") as fh:
+    with io.atomic(path) as tmp, open(tmp, "w", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=CSV_COLUMNS)
         writer.writeheader()
         for t in targets:

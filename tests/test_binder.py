@@ -26,6 +26,7 @@ def test_parse_binder_spec():
     (dict(A=1.0, B=0.0, stf=0.1), "Binder.B"),
     (dict(A=1.0, B=2.0, stf=float("nan")), "Binder.stf"),
     (dict(A=1.0, B=2.0, stf=0.0), "Binder.stf"),
+    (dict(A=[9.4], B=24.0, stf=2.0), "Binder.A"), (dict(A=9.4, B="24", stf=2.0), "Binder.B"),
 ])
 def test_bad_binder_names_the_parameter(kwargs, name):
     with pytest.raises(ValueError, match=name.replace(".", r"\.")):

@@ -3,6 +3,7 @@ import csv
 import json
 import math
 import sys
+import warnings
 
 import numpy as np
 import pytest
@@ -28,6 +29,7 @@ def test_tension_writes_curve_summary_and_figure(tmp_path, capsys):
     assert summary["test"] == "tension" and summary["modulus"] > 0
     assert summary["max_stress"] == pytest.approx(stress.max())
     assert summary["strain_at_failure"] > 0 and summary["failed"] is True
+    assert summary["valid"] is True and summary["problems"] == [] and "NOT VALID" not in printed
     assert summary["options"]["rn"] == 1.0 and summary["run_time"] > 0
     assert summary["packing"]["n"] == summary["info"]["particles"] > 10
     assert summary["binder"]["A"] == 9.4 and summary["sample"]["size"] == [40.0, 10.0]
@@ -206,3 +208,37 @@ def test_sweep_command_runs_a_toml_grid(tmp_path):
         cli.main(["sweep", str(config), "--out", str(out)])
     with pytest.raises(ValueError, match="params.A has 3 values for 2 rows"):
         cli.sweep_config(config)
+
+
+def test_a_results_file_cut_at_any_byte_resumes_its_complete_rows_only(tmp_path):
+    """A kill mid-write (of an older file, or of a copy) leaves a cut ``results.csv``: at every
+    byte offset, resume keeps exactly the rows written whole, warns where it drops one, and never
+    raises."""
+    full = []
+    for k, (source, latex) in enumerate((("zhu", 77.0), ("najafi", 40.0), ("zhu", 58.0))):
+        full.append(dict(source=source, latex=latex, dim=2, test="tension", rn=1.0, rb=1.0, seed=k, size="60x12",
+                         pvc=0.63, particles=100 + k, bonds=250 + k, broken=3, modulus=1234.5 + k, max_stress=6.5,
+                         strain_at_failure=0.0031, failed=k != 1, run_time=1.25, binder_A=9.4, binder_B=24.0,
+                         binder_E=225.6, binder_stf=2.0, warnings="w | x" if k == 2 else "", error=""))
+    path = tmp_path / "results.csv"
+    paper.write_results(full, path)
+    data = path.read_bytes()
+    # Where each row's fields end (before its "\r\n"): a row cut only in its line ending is whole.
+    ends = [i for i, b in enumerate(data) if b == ord("\r")][1:]
+    assert len(ends) == len(full)
+    for cut in range(len(data) + 1):
+        path.write_bytes(data[:cut])
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            kept = paper.resumable_rows(path)
+        assert len(kept) == sum(1 for e in ends if e <= cut), cut
+        for row, original in zip(kept, full):
+            assert paper._run_key(row) == paper._run_key(original)
+            assert row["modulus"] == original["modulus"] and row["failed"] == original["failed"]
+            assert row["warnings"] == original["warnings"]
+        tail = data[:cut].rsplit(b"\n", 1)[-1]  # what follows the last line ending
+        partial = tail.rstrip(b"\r") != b"" and cut not in ends and cut - 1 not in ends
+        if partial or not kept:
+            assert caught, cut  # a dropped row, or that nothing was kept, is said
+        else:
+            assert not caught, cut

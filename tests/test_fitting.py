@@ -1,12 +1,15 @@
 """The fitting package: targets, parameter space, the film fit and a twin calibration."""
 import json
 import time
+import warnings
 
 import numpy as np
 import pytest
 
 import coatjax as cj
 from fitting import QUANTITIES, Space, Target, calibrate, film_figures, fit_film, profile_rn, read_targets, write_targets
+from coatjax import io
+from fitting.calibrate import _state_problem
 from fitting.loss import simulate
 
 
@@ -17,6 +20,10 @@ def test_target_checks_its_fields():
         Target("tension", "toughness", 1.0, 0.1)
     with pytest.raises(ValueError, match="sigma"):
         Target("tension", "modulus", 1.0, 0.0)
+    with pytest.raises(ValueError, match=r"Target\.value must be a number"):
+        Target("tension", "modulus", "abc", 1.0)
+    with pytest.raises(ValueError, match=r"Target\.sigma must be a number"):
+        Target("tension", "modulus", 1.0, "")
 
 
 def test_targets_round_trip_through_csv(tmp_path):
@@ -37,6 +44,10 @@ def test_parameter_space_round_trip_and_bounds():
         assert p["A"] > 0 and p["B"] > 0 and 0.05 <= p["rn"] <= 2.0
     with pytest.raises(ValueError, match="rn"):
         space.to_z(dict(A=1.0, B=1.0, rn=3.0))
+    with pytest.raises(ValueError, match="init gives no B"):
+        space.to_z(dict(A=1.0, rn=1.0))
+    with pytest.raises(ValueError, match="A must be a number"):
+        space.to_z(dict(A="x", B=1.0, rn=1.0))
     z = space.to_z(params)
     h = 1e-6
     fd = [(space.to_params(z + h * e)[n] - space.to_params(z - h * e)[n]) / (2 * h) for e, n in zip(np.eye(3), "A B rn".split())]
@@ -118,6 +129,27 @@ def test_calibrate_takes_an_optax_optimizer_and_checks_resume(tmp_path):
     with pytest.raises(ValueError, match="other targets or settings"):
         calibrate(targets, packing, stf=0.5, init=dict(A=12.0, B=29.0, rn=1.0), fixed=("B", "rn"), steps=1,
                   optimizer=optax.adam(0.1), progress=False, save=save, resume=True, **options)
+    # A state cut at any byte (a copy interrupted, a disk full) is reported by name and never
+    # trusted; only the whole file resumes.
+    data = save.read_bytes()
+    whole = json.loads(data)
+    for cut in range(len(data) + 1):
+        save.write_bytes(data[:cut])
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            saved = io.read_saved_json(save, whole["setup"], "calibration state")
+        if cut < len(data):
+            assert saved is None and len(caught) == 1 and str(save) in str(caught[0].message), cut
+        else:
+            assert saved == whole and not caught and _state_problem(saved, whole, 1) is None
+    assert "z is not" in _state_problem(dict(whole, z=whole["z"][:-1]), whole, 1)
+    assert "spread" in _state_problem(dict(whole, spread=[1.0, "x"]), whole, 1)
+    # Resumed from a cut file: a warning, then a fit from the start that gives the same answer.
+    save.write_bytes(data[: len(data) // 2])
+    with pytest.warns(RuntimeWarning, match="unreadable calibration state"):
+        again = calibrate(targets, packing, stf=0.41, init=dict(A=12.0, B=29.0, rn=1.0), fixed=("B", "rn"), steps=3,
+                          optimizer=optax.adam(0.1), progress=False, save=save, resume=True, **options)
+    assert again.loss_history == pytest.approx(fit.loss_history, rel=1e-9)
 
 
 def test_multi_blend_calibration_shares_rn_and_fits_each_blend(tmp_path):

@@ -31,6 +31,7 @@ def test_tension_rows_equal_single_runs(packing, vectorize):
         for q in FIGURES:
             assert table[q][k] == pytest.approx(getattr(single, q), rel=1e-6), (k, q)
         assert table["failed"][k] == single.failed and table["bonds"][k] == single.info["bonds"]
+        assert table["valid"][k] == single.valid and table["problems"][k] == "; ".join(single.problems)
 
 
 @pytest.mark.parametrize("vectorize", [False, True])

@@ -81,6 +81,7 @@ def test_larger_rn_bonds_more_and_stiffens(small_2d):
     (dict(max_strain=-1.0), "max_strain"), (dict(contact="no"), "contact"), (dict(rnn=1.0), "rnn"),
     (dict(model="rn=1"), "model"), (dict(control=0.5), "control"), (dict(solver_options="x"), "solver_options"),
     (dict(smooth=0.05, compression="literal"), "smooth"), (dict(smooth=0.05, solver="dynamics"), "smooth"),
+    (dict(grip="5"), "grip"), (dict(rn=[1.0, 2.0]), "rn"), (dict(rb="1"), "rb"),
 ])
 def test_bad_options_raise_value_errors_naming_them(small_2d, kwargs, name):
     with pytest.raises(ValueError, match=name):
@@ -120,3 +121,7 @@ def test_bad_packings_are_refused():
         cj.tension(good, {"A": 1.0})
     with pytest.raises(ValueError, match="rn"):
         cj.tension(good, binder, rn=0.01)  # no pair that close: nothing bonded
+    # A binder valid on its own whose modulus makes the derived contact stiffness overflow: the
+    # message names A*B, not the C the user never set.
+    with pytest.raises(ValueError, match=r"A\*B"):
+        cj.tension(good, cj.Binder(1e6, 1e6, 2.0))

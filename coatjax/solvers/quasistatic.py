@@ -390,7 +390,8 @@ class _Loop(NamedTuple):
     iterations: jax.Array
     n_records: jax.Array
     records: jax.Array    # (R, 4): u, load, counter, broken
-    counts: jax.Array     # (5,) minimisations, Newton steps, CG steps, unconverged, refinements
+    counts: jax.Array     # (6,) minimisations, Newton steps, CG steps, unconverged, refinements,
+    #                       unconverged before failure
     max_residual: jax.Array
 
 
@@ -600,7 +601,11 @@ def _decide(c: _Loop, lane: Lane, options: QuasiStatic, failure_drop, du, u_try,
         dforce=dforce, first_overlap=jnp.where(overlap & jnp.isinf(c.first_overlap), u_try, c.first_overlap),
         steps=c.steps + accept, refinements=jnp.where(refine, c.refinements + 1, jnp.where(done, 0, c.refinements)),
         cascade=jnp.where(defer, c.cascade, breaking), polish=defer, ended=ended, iterations=c.iterations + 1,
-        n_records=c.n_records + record, records=records, counts=counts.at[4].add(refine) + c.counts,
+        n_records=c.n_records + record, records=records,
+        # The sixth counter: unconverged equilibria before the sample failed, the ones that can
+        # make a figure wrong (past failure, loose fragments need not settle).
+        counts=jnp.concatenate([counts.at[4].add(refine), jnp.where(jnp.isinf(c.u_failed), counts[3:4], 0)])
+        + c.counts,
         # (Of the equilibria solved to force_tol: a loose one that missed its own is ``unconverged``.)
         max_residual=jnp.where(c.polish | (loose <= lane.force_tol), jnp.maximum(c.max_residual, residual),
                                c.max_residual))
@@ -620,7 +625,7 @@ def _start(lane: Lane, options: QuasiStatic) -> _Loop:
     return _Loop(x=rest, eps_prev=jnp.zeros_like(scene.h0), alive=scene.bond_mask.astype(dtype), held=lane.held,
                  velocity=lane.path, x_new=rest, x_failed=rest, u=zero, du=lane.du, u_try=zero, peak=zero, u_failed=inf,
                  deps=zero, dforce=zero, first_overlap=inf, steps=0, refinements=0, cascade=False, polish=False,
-                 ended=False, iterations=0, n_records=1, records=jnp.zeros((n_rec, 4), dtype), counts=jnp.zeros(5, int),
+                 ended=False, iterations=0, n_records=1, records=jnp.zeros((n_rec, 4), dtype), counts=jnp.zeros(6, int),
                  max_residual=zero)
 
 
@@ -752,7 +757,7 @@ def path_of(state: _Loop, lane: Lane, tangent, options, *, u_max_chosen, t_start
     first = float(state.first_overlap)
     stats = dict(first_overlap_u=first if np.isfinite(first) else None, minimisations=counts[0],
                  newton_steps=counts[1], cg_steps=counts[2], unconverged=counts[3], max_residual=float(state.max_residual),
-                 refinements=counts[4], steps=steps, failed=ended, tangent_seconds=t_tangent,
+                 refinements=counts[4], unconverged_before_failure=counts[5], steps=steps, failed=ended, tangent_seconds=t_tangent,
                  seconds=0.0 if t_start is None else time.perf_counter() - t_start, force_tol=float(lane.force_tol),
                  u_end=u, stopped_early=not ended and not (u_max_chosen and u >= float(lane.u_max) * (1 - 1e-12)))
     x0 = np.asarray(lane.scene.x0, np.float64)

@@ -1,0 +1,64 @@
+"""Files written whole or not at all, and results that say when they cannot be trusted."""
+import json
+
+import numpy as np
+import pytest
+
+import coatjax as cj
+from coatjax import io, loading
+
+
+def test_an_atomic_write_replaces_the_file_only_when_it_completes(tmp_path):
+    path = tmp_path / "summary.json"
+    io.write_text(path, "old")
+    with pytest.raises(RuntimeError):
+        with io.atomic(path) as tmp:
+            assert tmp.parent == path.parent and tmp.suffix == path.suffix and tmp != path
+            tmp.write_text("half a fi")
+            raise RuntimeError("killed mid-write")
+    assert path.read_text() == "old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["summary.json"]  # no temporary left behind
+    io.write_text(path, "new")
+    assert path.read_text() == "new" and len(list(tmp_path.iterdir())) == 1
+
+
+def test_writers_keep_the_previous_file_when_they_fail(tmp_path):
+    """A writer that raises half-way (here: a value JSON cannot hold) leaves the file it would have
+    replaced as it was."""
+    path = io.write_json({"a": 1}, tmp_path / "d.json")
+    with pytest.raises(TypeError):
+        io.write_json({"a": object()}, path)
+    assert json.loads(path.read_text()) == {"a": 1}
+    assert len(list(tmp_path.iterdir())) == 1
+
+
+@pytest.mark.parametrize("stats, balance, missed, words", [
+    (dict(unconverged=3, minimisations=40), 1e-7, False, ["3 of 40 equilibria"]),
+    (dict(unconverged=0, minimisations=40), 0.5, False, ["grips do not balance"]),
+    (dict(unconverged=0, minimisations=40), float("nan"), False, ["grips do not balance"]),
+    (dict(unconverged=0, minimisations=40), 1e-7, True, ["contact set-up did not search"]),
+    (dict(unconverged=2, minimisations=9), 0.2, True, ["2 of 9", "balance", "contact"]),
+    (dict(unconverged=0, minimisations=40), 1e-7, False, []),
+    # Past failure, loose fragments need not settle: only the equilibria before it count.
+    (dict(unconverged=2, unconverged_before_failure=0, minimisations=40), 1e-7, False, []),
+    (dict(unconverged=2, unconverged_before_failure=1, minimisations=40), 1e-7, False, ["1 of 40"]),
+])
+def test_problems_name_each_reason_a_result_cannot_be_trusted(stats, balance, missed, words):
+    problems = loading._problems(stats, balance, missed)
+    assert len(problems) == len(words)
+    assert all(w in p for w, p in zip(words, problems))
+
+
+def test_a_result_carries_its_validity_to_its_summary(tmp_path):
+    packing = cj.pack(2, (20, 6), seed=0)
+    res = cj.tension(packing, cj.binder_from_table("zhu", 58))
+    assert res.valid and res.problems == ()
+    path = io.write_summary_json(res, tmp_path / "summary.json")
+    record = json.loads(path.read_text())
+    assert record["valid"] is True and record["problems"] == []
+    # A run stopped before failure is valid, and its strain at failure is the end of the run
+    # (a lower bound), marked by failed=False.
+    short = cj.tension(packing, cj.binder_from_table("zhu", 58), max_strain=1e-4)
+    assert short.valid and not short.failed
+    assert short.strain_at_failure == pytest.approx(short.strain[-1]) and short.strain_at_failure <= 1e-4 + 1e-12
+    assert np.isfinite(short.modulus) and short.modulus > 0
