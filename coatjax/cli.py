@@ -224,14 +224,18 @@ def run_one(test, binder_spec, *, dim, size, pvc, seed, out, rn=1.0, rb=1.0, C=N
     if C is not None:
         kwargs["C"] = C
     kwargs.update({k: v for k, v in (test_options or {}).items() if v is not None})
-    result = run(packing, binder, **kwargs)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    # summary.json marks a finished set: removed before the run, written last, naming the files
+    # it belongs with; a folder with curve files and no summary holds an unfinished run.
+    (out / "summary.json").unlink(missing_ok=True)
+    result = run(packing, binder, **kwargs)
     io.write_curve_csv(result, out / "curve.csv")
-    extra = dict(binder=dict(spec=binder_spec, A=binder.A, B=binder.B, E=binder.E, stf=binder.stf),
-                 sample=dict(dim=dim, size=list(size), pvc=pvc, seed=seed, pack_time=t_pack))
-    io.write_summary_json(result, out / "summary.json", packing=packing, extra=extra)
     plots.save_result_figure(result, out / "curve.png")
+    extra = dict(binder=dict(spec=binder_spec, A=binder.A, B=binder.B, E=binder.E, stf=binder.stf),
+                 sample=dict(dim=dim, size=list(size), pvc=pvc, seed=seed, pack_time=t_pack),
+                 files=["curve.csv", "curve.png"])
+    io.write_summary_json(result, out / "summary.json", packing=packing, extra=extra)
     failed = "" if result.failed else "  (did not fail within the run)"
     print(f"{test} {dim}D {'x'.join(f'{s:g}' for s in size)}, binder {binder_spec} "
           f"(film E = {binder.E:g} MPa), {packing.n} particles, {result.info['bonds']} bonds", file=stream)
@@ -268,8 +272,9 @@ def _cmd_pack(args):
     report.update(seed=args.seed, pvc=args.pvc, pack_time=elapsed)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    io.write_json(report, out / "packing.json")
-    np.savez(out / "packing.npz", positions=packing.positions, radii=packing.radii, box=packing.box)
+    with io.atomic(out / "packing.npz") as tmp:
+        np.savez(tmp, positions=packing.positions, radii=packing.radii, box=packing.box)
+    io.write_json(report, out / "packing.json")  # last: the report marks a finished pair
     print(json.dumps(report, indent=2))
     print(f"wrote {out / 'packing.json'} and {out / 'packing.npz'} ({elapsed:.1f} s)")
     return 0
@@ -357,6 +362,7 @@ def _cmd_sweep(args):
 
     t0 = time.perf_counter()
     cfg = sweep_config(args.config)
+    (Path(args.out) / "sweep.json").unlink(missing_ok=True)  # the completion mark, written last
     packings = {s: cj.pack(cfg["dim"], cfg["size"], pvc=cfg["pvc"], seed=s) for s in cfg["seeds"]}
     rows = cfg["rows"]
     column = lambda k, default=None: [r.get(k, default) for r in rows]
@@ -366,7 +372,6 @@ def _cmd_sweep(args):
                      progress=True, **cfg["options"])
     table.columns["seed"] = np.array(column("seed"))  # which packing, by its seed
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     table.to_csv(out / "sweep.csv")
     varied = [k for k in ("rn", "A", "B", "stf", "rb", "pvc") if len(set(np.asarray(table[k]).tolist())) > 1]
     import matplotlib
@@ -384,7 +389,7 @@ def _cmd_sweep(args):
         fig.savefig(tmp, dpi=110)
     plt.close(fig)
     write_json(dict(config=str(args.config), test=cfg["test"], runs=len(table), seconds=time.perf_counter() - t0,
-                    sweep_seconds=table.seconds), out / "sweep.json")
+                    sweep_seconds=table.seconds, files=["sweep.csv", "sweep.png"]), out / "sweep.json")
     print(f"sweep: {len(table)} runs in {time.perf_counter() - t0:.1f} s; wrote {out / 'sweep.csv'}, "
           f"{out / 'sweep.png'}, {out / 'sweep.json'}")
     return 0
@@ -415,7 +420,12 @@ def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        return int(args.func(args) or 0)
+        if getattr(args, "out", None) is None:
+            return int(args.func(args) or 0)
+        from coatjax import io
+
+        with io.claimed(args.out):  # checked before any work: a bad --out fails at once
+            return int(args.func(args) or 0)
     except ValueError as err:  # the library names the parameter and its range
         fail(str(err))
 

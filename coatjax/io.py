@@ -31,6 +31,67 @@ def atomic(path):
             os.remove(tmp)
 
 
+LOCK_NAME = ".coatjax.lock"
+
+
+@contextlib.contextmanager
+def claimed(folder):
+    """Hold ``folder`` (created if missing) for one run: a second run into it while this one
+    lives gets a ValueError naming the folder and the run that holds it, so two runs never
+    interleave their files. The lock is ``folder/.coatjax.lock`` (``pid@host``), made with
+    ``O_EXCL`` and removed at the end; one left by a run on this machine that no longer lives is
+    taken over."""
+    import socket
+
+    folder = Path(folder)
+    if folder.exists() and not folder.is_dir():
+        raise ValueError(f"--out {folder} is a file, not a folder")
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise ValueError(f"--out {folder}: cannot make the folder ({err.strerror})") from None
+    lock, me = folder / LOCK_NAME, f"{os.getpid()}@{socket.gethostname()}"
+    for _ in range(2):
+        try:
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            try:
+                holder = lock.read_text().strip()
+            except OSError:
+                holder = "?"
+            if _stale(holder, socket.gethostname()):
+                with contextlib.suppress(FileNotFoundError):
+                    os.remove(lock)
+                continue
+            raise ValueError(f"--out {folder} is in use by another coatjax run ({holder}); wait for it, choose "
+                             f"another --out, or remove {lock} if no such run is alive") from None
+        os.write(fd, me.encode())
+        os.close(fd)
+        break
+    else:
+        raise ValueError(f"--out {folder}: could not take its lock {lock}")
+    try:
+        yield folder
+    finally:
+        with contextlib.suppress(OSError):
+            if lock.read_text().strip() == me:
+                os.remove(lock)
+
+
+def _stale(holder: str, host: str) -> bool:
+    """Whether a lock's ``pid@host`` names a run of this machine that no longer lives."""
+    pid, _, where = holder.partition("@")
+    if where != host or not pid.isdigit():
+        return False
+    try:
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:  # alive, another user's
+        return False
+    return False
+
+
 def read_saved_json(path, setup, what: str):
     """The JSON object a long run saved to ``path`` to be resumed, or None where there is nothing
     usable to resume (a RuntimeWarning names the file and why: unreadable or not an object); a

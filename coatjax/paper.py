@@ -112,6 +112,8 @@ def reproduce(out, seeds=(0, 1, 2), quick=False, progress=True, binders=None, di
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     runs = plan(seeds, quick, binders, dims)
+    # timing.json marks a finished study: removed at the start, written last.
+    (out / "timing.json").unlink(missing_ok=True)
     rows = []
     if resume and (out / "results.csv").exists():
         done = {_run_key(r): r for r in resumable_rows(out / "results.csv")}
@@ -194,6 +196,7 @@ def reproduce(out, seeds=(0, 1, 2), quick=False, progress=True, binders=None, di
                                                                             for d in dims},
         machine=dict(platform=platform.platform(), python=platform.python_version(), cpus=os.cpu_count(),
                      jax_backend=_jax_backend()),
+        files=["results.csv", "summary.csv", "paper.png"],
     ), out / "timing.json")
     say(f"paper: {len(rows)} runs in {total:.1f} s; wrote {out / 'results.csv'}, {out / 'summary.csv'}, "
         f"{out / 'paper.png'}, {out / 'timing.json'}")

@@ -2,6 +2,7 @@
 import csv
 import json
 import math
+import os
 import sys
 import warnings
 
@@ -30,6 +31,8 @@ def test_tension_writes_curve_summary_and_figure(tmp_path, capsys):
     assert summary["max_stress"] == pytest.approx(stress.max())
     assert summary["strain_at_failure"] > 0 and summary["failed"] is True
     assert summary["valid"] is True and summary["problems"] == [] and "NOT VALID" not in printed
+    assert summary["files"] == ["curve.csv", "curve.png"]  # written last: the set is complete
+    assert sorted(p.name for p in out.iterdir()) == ["curve.csv", "curve.png", "summary.json"]
     assert summary["options"]["rn"] == 1.0 and summary["run_time"] > 0
     assert summary["packing"]["n"] == summary["info"]["particles"] > 10
     assert summary["binder"]["A"] == 9.4 and summary["sample"]["size"] == [40.0, 10.0]
@@ -242,3 +245,29 @@ def test_a_results_file_cut_at_any_byte_resumes_its_complete_rows_only(tmp_path)
             assert caught, cut  # a dropped row, or that nothing was kept, is said
         else:
             assert not caught, cut
+
+
+def test_one_out_folder_holds_one_run_at_a_time(tmp_path, capsys):
+    """A second run into a folder that a live run holds is refused at once, by name; a lock left
+    by a run that died is taken over; --out naming a file is refused before any work."""
+    import socket
+    import subprocess
+
+    out = tmp_path / "pack"
+    out.mkdir()
+    lock = out / io.LOCK_NAME
+    lock.write_text(f"{os.getpid()}@{socket.gethostname()}")  # held by a live process: this one
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["pack", "--size", SIZE_2D, "--out", str(out)])
+    assert exc.value.code == 2 and "in use by another coatjax run" in capsys.readouterr().err
+    assert not (out / "packing.json").exists() and lock.exists()
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    lock.write_text(f"{dead.stdout.strip()}@{socket.gethostname()}")  # its process has ended
+    assert cli.main(["pack", "--size", SIZE_2D, "--out", str(out)]) == 0
+    assert (out / "packing.json").exists() and not lock.exists()  # released at the end
+    assert sorted(p.name for p in out.iterdir()) == ["packing.json", "packing.npz"]  # no temporaries left
+    a_file = tmp_path / "a_file"
+    a_file.write_text("")
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["tension", "--binder", "zhu-77", "--size", SIZE_2D, "--out", str(a_file)])
+    assert exc.value.code == 2 and "is a file, not a folder" in capsys.readouterr().err
