@@ -16,6 +16,7 @@ Bad input ends the command with ``coatjax: error: ...`` on stderr and exit statu
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -289,6 +290,58 @@ def _cmd_paper(args):
     return 0
 
 
+SWEEP_VALUES = ("binder", "A", "B", "stf", "rn", "rb", "pvc")
+
+
+def _check_sweep_config(path, cfg):
+    """A ValueError naming the file and the key for anything in a sweep TOML that would run wrong:
+    misspelt or empty grid keys, text where a number belongs, a box given as a string."""
+    def number(value):
+        return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+    def check_value(where, key, value):
+        if key == "binder":
+            if not isinstance(value, str):
+                raise ValueError(f"{path}: {where} must be a Table 1 name such as \"zhu-77\", got {value!r}")
+        elif not number(value):
+            raise ValueError(f"{path}: {where} must be a number, got {value!r}")
+
+    if cfg["test"] not in ("tension", "bending"):
+        raise ValueError(f"{path}: test must be \"tension\" or \"bending\", got {cfg['test']!r}")
+    if cfg["dim"] not in (2, 3) or isinstance(cfg["dim"], bool):
+        raise ValueError(f"{path}: dim must be 2 or 3, got {cfg['dim']!r}")
+    size = cfg["size"]
+    if not (isinstance(size, list) and len(size) == cfg["dim"] and all(number(v) and v > 0 for v in size)):
+        raise ValueError(f"{path}: size must be a list of {cfg['dim']} box lengths in radii, e.g. "
+                         f"{[60, 12] if cfg['dim'] == 2 else [40, 6, 6]}, got {size!r}")
+    if "pvc" in cfg and not number(cfg["pvc"]):
+        raise ValueError(f"{path}: pvc must be a number, got {cfg['pvc']!r}")
+    seeds = cfg.get("seeds", [0])
+    if not (isinstance(seeds, list) and seeds and all(isinstance(s, int) and not isinstance(s, bool) and s >= 0
+                                                       for s in seeds)):
+        raise ValueError(f"{path}: seeds must be a non-empty list of whole numbers >= 0, got {seeds!r}")
+    for table in ("grid", "params", "options"):
+        if not isinstance(cfg.get(table, {}), dict):
+            raise ValueError(f"{path}: [{table}] must be a table of keys, got {cfg[table]!r}")
+    for table in ("grid", "params"):
+        unknown = sorted(set(cfg.get(table, {})) - set(SWEEP_VALUES))
+        if unknown:
+            raise ValueError(f"{path}: [{table}] has unknown keys {unknown}; allowed: {list(SWEEP_VALUES)}")
+    for key, values in cfg.get("grid", {}).items():
+        if not isinstance(values, list) or not values:
+            raise ValueError(f"{path}: grid.{key} must be a non-empty list of values, got {values!r}")
+        for k, value in enumerate(values):
+            check_value(f"grid.{key}[{k}]", key, value)
+    for key, value in cfg.get("params", {}).items():
+        if isinstance(value, list):
+            if not value:
+                raise ValueError(f"{path}: params.{key} is an empty list")
+            for k, v in enumerate(value):
+                check_value(f"params.{key}[{k}]", key, v)
+        else:
+            check_value(f"params.{key}", key, value)
+
+
 def sweep_config(path) -> dict:
     """Read a sweep's TOML file into ``cj.sweep`` arguments.
 
@@ -324,6 +377,7 @@ def sweep_config(path) -> dict:
     for key in ("test", "dim", "size"):
         if key not in cfg:
             raise ValueError(f"{path}: missing {key!r}")
+    _check_sweep_config(path, cfg)
     grid = dict(cfg.get("grid", {}))
     seeds = [int(s) for s in cfg.get("seeds", [0])]
     names = list(grid)
@@ -370,7 +424,12 @@ def _cmd_sweep(args):
                      stf=column("stf"), rn=column("rn", 1.0), rb=column("rb", 1.0),
                      pvc=None if all(r.get("pvc") is None for r in rows) else column("pvc", cfg["pvc"]),
                      progress=True, **cfg["options"])
-    table.columns["seed"] = np.array(column("seed"))  # which packing, by its seed
+    # The file names each row's packing by its seed, and its PVC where the row did not set one
+    # (the packings' own): the row index into the list of packings says nothing in a file.
+    columns = {"seed": np.array(column("seed"))}
+    columns.update((k, v) for k, v in table.columns.items() if k != "packing")
+    columns["pvc"] = np.where(np.isnan(columns["pvc"].astype(float)), cfg["pvc"], columns["pvc"])
+    table = dataclasses.replace(table, columns=columns)
     out = Path(args.out)
     table.to_csv(out / "sweep.csv")
     varied = [k for k in ("rn", "A", "B", "stf", "rb", "pvc") if len(set(np.asarray(table[k]).tolist())) > 1]

@@ -205,6 +205,8 @@ def test_sweep_command_runs_a_toml_grid(tmp_path):
     assert all(float(r["modulus"]) > 0 and r["seed"] == "0" for r in rows)
     assert (out / "sweep.png").read_bytes().startswith(PNG_MAGIC)
     assert json.loads((out / "sweep.json").read_text())["runs"] == 4
+    # Each row's packing by its seed and its PVC (the packings' default where the row set none).
+    assert "packing" not in rows[0] and all(float(r["pvc"]) == 0.63 for r in rows)
     # A params list must match the rows; errors name the key.
     config.write_text('test = "tension"\ndim = 2\nsize = [24, 8]\n[grid]\nrn = [0.9, 1.1]\n[params]\nA = [1, 2, 3]\n')
     with pytest.raises(SystemExit):
@@ -271,3 +273,27 @@ def test_one_out_folder_holds_one_run_at_a_time(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         cli.main(["tension", "--binder", "zhu-77", "--size", SIZE_2D, "--out", str(a_file)])
     assert exc.value.code == 2 and "is a file, not a folder" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("top, tables, words", [
+    ("", '[grid]\nrnn = [0.8, 1.0]\n', "[grid] has unknown keys ['rnn']"),
+    ("", '[params]\nAA = 3\n', "[params] has unknown keys ['AA']"),
+    ("", '[grid]\nrn = []\n', "grid.rn must be a non-empty list"),
+    ("", '[grid]\nrn = 1.0\n', "grid.rn must be a non-empty list"),
+    ("", '[grid]\nrn = ["abc"]\n', "grid.rn[0] must be a number, got 'abc'"),
+    ("", '[grid]\nbinder = [77]\n', "grid.binder[0] must be a Table 1 name"),
+    ("", '[grid]\nrn = [1.0]\n[params]\nrn = []\n', "params.rn is an empty list"),
+    ("", '[grid]\nrn = [1.0]\n[params]\nA = "x"\n', "params.A must be a number"),
+    ("seeds = []\n", "", "seeds must be a non-empty list"),
+    ('seeds = ["a"]\n', "", "seeds must be a non-empty list"),
+    ('pvc = "0.5"\n', "", "pvc must be a number"),
+    ('size = "20x6"\n', "", "size must be a list of 2 box lengths in radii"),
+])
+def test_a_sweep_config_names_what_is_wrong(tmp_path, top, tables, words):
+    config = tmp_path / "sweep.toml"
+    size = "" if "size" in top else "size = [24, 8]\n"
+    binder = "" if "binder" in tables else '[options]\n'
+    config.write_text('test = "tension"\ndim = 2\n' + size + top + tables + binder)
+    with pytest.raises(ValueError) as err:
+        cli.sweep_config(config)
+    assert str(config) in str(err.value) and words in str(err.value)
