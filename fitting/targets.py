@@ -39,22 +39,45 @@ class Target:
             raise ValueError(f"Target.test must be one of {TESTS}, got {self.test!r}")
         if self.quantity not in QUANTITIES:
             raise ValueError(f"Target.quantity must be one of {QUANTITIES}, got {self.quantity!r}")
-        if not math.isfinite(_validate.number("Target.value", self.value)):
+        # Read from text, the numbers are kept as floats: a target compares equal to its copy.
+        object.__setattr__(self, "value", _validate.number("Target.value", self.value))
+        object.__setattr__(self, "sigma", _validate.number("Target.sigma", self.sigma))
+        if not math.isfinite(self.value):
             raise ValueError(f"Target.value must be finite, got {self.value!r}")
-        if not (math.isfinite(_validate.number("Target.sigma", self.sigma)) and float(self.sigma) > 0):
+        if not (math.isfinite(self.sigma) and self.sigma > 0):
             raise ValueError(f"Target.sigma must be finite and > 0, got {self.sigma!r}")
 
 
 def read_targets(path: Path | str) -> list[Target]:
     """Targets from a CSV with columns ``test, quantity, value, sigma, source`` and optionally
     ``blend`` (one row per measurement; lines starting with ``#`` are comments)."""
-    with open(path, newline="") as fh:
-        rows = list(csv.DictReader(line for line in fh if not line.startswith("#")))
-    missing = [c for c in REQUIRED_COLUMNS if rows and c not in rows[0]]
+    try:
+        with open(path, newline="") as fh:
+            # Line numbers as an editor shows them: comments and blank lines counted.
+            lines = [(k, line) for k, line in enumerate(fh, start=1) if line.strip() and not line.startswith("#")]
+    except (OSError, UnicodeDecodeError) as err:
+        raise ValueError(f"cannot read targets file {path}: {err}") from None
+    if not lines:
+        raise ValueError(f"{path}: no header and no targets; expected columns {list(CSV_COLUMNS)} (blend optional)")
+    reader = csv.DictReader(line for _, line in lines)
+    header = reader.fieldnames or []
+    missing = [c for c in REQUIRED_COLUMNS if c not in header]
     if missing:
-        raise ValueError(f"{path}: missing columns {missing}; expected {CSV_COLUMNS} (blend optional)")
-    return [Target(test=r["test"], quantity=r["quantity"], value=float(r["value"]), sigma=float(r["sigma"]),
-                   source=r["source"], blend=r.get("blend") or "") for r in rows]
+        raise ValueError(f"{path}: missing columns {missing}; expected {list(CSV_COLUMNS)} (blend optional)")
+    targets = []
+    for (number, _), r in zip(lines[1:], reader):
+        short = [c for c in REQUIRED_COLUMNS if r.get(c) is None]
+        if short or None in r:
+            raise ValueError(f"{path}, line {number}: {len(header) + len(r.get(None, [])) - len(short)} fields for "
+                             f"the {len(header)} columns {header}")
+        try:
+            targets.append(Target(test=r["test"].strip(), quantity=r["quantity"].strip(), value=r["value"].strip(),
+                                  sigma=r["sigma"].strip(), source=r["source"], blend=(r.get("blend") or "").strip()))
+        except ValueError as err:
+            raise ValueError(f"{path}, line {number}: {err}") from None
+    if not targets:
+        raise ValueError(f"{path}: a header and no targets; add one row per measured figure")
+    return targets
 
 
 def write_targets(targets, path: Path | str) -> None:

@@ -31,6 +31,19 @@ def test_targets_round_trip_through_csv(tmp_path):
                Target("bending", "strain_at_failure", 0.012, 0.002, "a paper, Fig. 5")]
     write_targets(targets, tmp_path / "t.csv")
     assert read_targets(tmp_path / "t.csv") == targets
+    # A bad file names itself, the line (as an editor counts it) and what is wrong there.
+    head = "# measured\ntest,quantity,value,sigma,source\n"
+    for body, words in [("tension,modulus,350\n", "line 3: 3 fields for the 5 columns"),
+                        ("tension,modulus,350,20,a,b\n", "line 3: 6 fields for the 5 columns"),
+                        ("tension,modulus,abc,20,a\n", "line 3: Target.value must be a number"),
+                        ("tension,modulus,350,20,a\n\nbending,modulus,1,,b\n", "line 5: Target.sigma must be a number"),
+                        ("", "a header and no targets")]:
+        (tmp_path / "bad.csv").write_text(head + body)
+        with pytest.raises(ValueError, match="bad.csv.*" + words.replace(".", r"\.")):
+            read_targets(tmp_path / "bad.csv")
+    (tmp_path / "empty.csv").write_text("")
+    with pytest.raises(ValueError, match="no header and no targets"):
+        read_targets(tmp_path / "empty.csv")
 
 
 def test_parameter_space_round_trip_and_bounds():
