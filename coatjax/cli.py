@@ -160,6 +160,8 @@ def build_parser() -> argparse.ArgumentParser:
                        "sweep.csv, sweep.png and sweep.json. See coatjax.cli.sweep_config for the file's format.")
     p.add_argument("config", type=Path, metavar="CONFIG.toml")
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
+    p.add_argument("--resume", action="store_true",
+                   help="keep the complete rows already in DIR/sweep.csv and run the rest")
     p.set_defaults(func=_cmd_sweep)
 
     from coatjax.bench import KNOBS  # (numpy only: cheap)
@@ -409,29 +411,88 @@ def sweep_config(path) -> dict:
                 pvc=float(cfg.get("pvc", DEFAULT_PVC)), seeds=seeds, rows=rows, options=dict(cfg.get("options", {})))
 
 
+SWEEP_KEYS = ("seed", "A", "B", "stf", "rn", "rb", "pvc")  # what makes a row of sweep.csv the row it is
+# sweep.csv: each row's packing by its seed and the PVC it ran at (the row index into the list of
+# packings, ``Table``'s ``packing``, says nothing in a file), then the figures and flags.
+SWEEP_COLUMNS = SWEEP_KEYS + ("modulus", "max_stress", "strain_at_failure", "failed", "valid", "problems", "bonds")
+SWEEP_CHUNK = 16  # rows run between two writes of sweep.csv: what a killed sweep can lose
+
+
+def _sweep_key(row) -> tuple:
+    return tuple(int(row["seed"]) if k == "seed" else float(row[k]) for k in SWEEP_KEYS)
+
+
+def resumable_sweep_rows(path) -> dict:
+    """``{key: row}`` of the complete rows of a ``sweep.csv`` (``_sweep_key`` of its inputs; the
+    figures parsed). A row cut short or holding a field that does not parse is named (file,
+    line) in a RuntimeWarning and left to run again; an unreadable file is reported the same way."""
+    import csv
+    import warnings
+
+    figures = ("modulus", "max_stress", "strain_at_failure")
+    try:
+        with open(path, newline="") as fh:
+            rows = list(csv.DictReader(fh))
+    except (OSError, UnicodeDecodeError, csv.Error) as err:
+        warnings.warn(f"{path}: unreadable ({err}); running every row again", RuntimeWarning, stacklevel=2)
+        return {}
+    done, bad = {}, []
+    for line, row in enumerate(rows, start=2):
+        try:
+            if None in row or any(row.get(k) is None for k in SWEEP_COLUMNS):
+                raise ValueError("cut short")
+            key = _sweep_key(row)
+            parsed = dict(zip(SWEEP_KEYS, key), **{k: float(row[k]) for k in figures}, bonds=int(row["bonds"]),
+                          problems=row["problems"])
+            for k in ("failed", "valid"):
+                if row[k] not in ("True", "False"):
+                    raise ValueError(f"{k} {row[k]!r}")
+                parsed[k] = row[k] == "True"
+            done[key] = parsed
+        except ValueError as err:
+            bad.append(f"line {line} ({err})")
+    if bad:
+        warnings.warn(f"{path}: {', '.join(bad)} not kept; run again", RuntimeWarning, stacklevel=2)
+    return done
+
+
 def _cmd_sweep(args):
+    import csv
+
     import coatjax as cj
     from coatjax import io
     from coatjax.io import write_json
 
     t0 = time.perf_counter()
     cfg = sweep_config(args.config)
-    (Path(args.out) / "sweep.json").unlink(missing_ok=True)  # the completion mark, written last
-    packings = {s: cj.pack(cfg["dim"], cfg["size"], pvc=cfg["pvc"], seed=s) for s in cfg["seeds"]}
-    rows = cfg["rows"]
-    column = lambda k, default=None: [r.get(k, default) for r in rows]
-    table = cj.sweep(cfg["test"], [packings[r["seed"]] for r in rows], A=column("A"), B=column("B"),
-                     stf=column("stf"), rn=column("rn", 1.0), rb=column("rb", 1.0),
-                     pvc=None if all(r.get("pvc") is None for r in rows) else column("pvc", cfg["pvc"]),
-                     progress=True, **cfg["options"])
-    # The file names each row's packing by its seed, and its PVC where the row did not set one
-    # (the packings' own): the row index into the list of packings says nothing in a file.
-    columns = {"seed": np.array(column("seed"))}
-    columns.update((k, v) for k, v in table.columns.items() if k != "packing")
-    columns["pvc"] = np.where(np.isnan(columns["pvc"].astype(float)), cfg["pvc"], columns["pvc"])
-    table = dataclasses.replace(table, columns=columns)
     out = Path(args.out)
-    table.to_csv(out / "sweep.csv")
+    (out / "sweep.json").unlink(missing_ok=True)  # the completion mark, written last
+    rows = [dict(r, rn=r.get("rn", 1.0), rb=r.get("rb", 1.0), pvc=r.get("pvc", cfg["pvc"])) for r in cfg["rows"]]
+    keys = [_sweep_key(r) for r in rows]
+    done = resumable_sweep_rows(out / "sweep.csv") if args.resume and (out / "sweep.csv").exists() else {}
+    todo = [k for k, key in enumerate(keys) if key not in done]
+    if done:
+        print(f"sweep: {len(rows) - len(todo)} of {len(rows)} rows kept from {out / 'sweep.csv'}")
+    packings = {s: cj.pack(cfg["dim"], cfg["size"], pvc=cfg["pvc"], seed=s) for s in {rows[k]["seed"] for k in todo}}
+    for first in range(0, len(todo), SWEEP_CHUNK):
+        part = [rows[k] for k in todo[first:first + SWEEP_CHUNK]]
+        column = lambda k: [r[k] for r in part]
+        table = cj.sweep(cfg["test"], [packings[r["seed"]] for r in part], A=column("A"), B=column("B"),
+                         stf=column("stf"), rn=column("rn"), rb=column("rb"),
+                         pvc=None if all(r.get("pvc") == cfg["pvc"] for r in part) else column("pvc"),
+                         progress=True, **cfg["options"])
+        for local, r in enumerate(part):
+            done[_sweep_key(r)] = dict({n: table[n][local] for n in SWEEP_COLUMNS[1:]}, seed=r["seed"], pvc=r["pvc"])
+        # After every chunk: a killed sweep keeps what it has, and --resume takes up the rest.
+        with io.atomic(out / "sweep.csv") as tmp, open(tmp, "w", newline="") as fh:
+            writer = csv.writer(fh)
+            writer.writerow(SWEEP_COLUMNS)
+            for key in keys:
+                if key in done:
+                    writer.writerow([repr(float(v)) if isinstance(v, (float, np.floating)) else v
+                                     for v in (done[key][n] for n in SWEEP_COLUMNS)])
+    columns = {n: np.array([done[key][n] for key in keys]) for n in SWEEP_COLUMNS}
+    table = cj.Table(columns=columns, results=[None] * len(rows), seconds=time.perf_counter() - t0)
     varied = [k for k in ("rn", "A", "B", "stf", "rb", "pvc") if len(set(np.asarray(table[k]).tolist())) > 1]
     import matplotlib
 
@@ -448,7 +509,7 @@ def _cmd_sweep(args):
         fig.savefig(tmp, dpi=110)
     plt.close(fig)
     write_json(dict(config=str(args.config), test=cfg["test"], runs=len(table), seconds=time.perf_counter() - t0,
-                    sweep_seconds=table.seconds, files=["sweep.csv", "sweep.png"]), out / "sweep.json")
+                    files=["sweep.csv", "sweep.png"]), out / "sweep.json")
     print(f"sweep: {len(table)} runs in {time.perf_counter() - t0:.1f} s; wrote {out / 'sweep.csv'}, "
           f"{out / 'sweep.png'}, {out / 'sweep.json'}")
     return 0

@@ -207,6 +207,16 @@ def test_sweep_command_runs_a_toml_grid(tmp_path):
     assert json.loads((out / "sweep.json").read_text())["runs"] == 4
     # Each row's packing by its seed and its PVC (the packings' default where the row set none).
     assert "packing" not in rows[0] and all(float(r["pvc"]) == 0.63 for r in rows)
+    # Resume: a file cut inside its third row keeps two rows and runs the other two again; a
+    # whole file runs nothing.
+    data = (out / "sweep.csv").read_bytes()
+    lines = data.splitlines(keepends=True)
+    (out / "sweep.csv").write_bytes(b"".join(lines[:3]) + lines[3][: len(lines[3]) // 2])
+    with pytest.warns(RuntimeWarning, match=r"sweep.csv: line 4 \(cut short\) not kept"):
+        assert cli.main(["sweep", str(config), "--out", str(out), "--resume"]) == 0
+    assert (out / "sweep.csv").read_bytes() == data  # the same rows, the same figures
+    assert cli.main(["sweep", str(config), "--out", str(out), "--resume"]) == 0
+    assert json.loads((out / "sweep.json").read_text())["runs"] == 4
     # A params list must match the rows; errors name the key.
     config.write_text('test = "tension"\ndim = 2\nsize = [24, 8]\n[grid]\nrn = [0.9, 1.1]\n[params]\nA = [1, 2, 3]\n')
     with pytest.raises(SystemExit):

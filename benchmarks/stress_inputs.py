@@ -1,0 +1,109 @@
+"""Parameter sets drawn over a wide prior: does every run return trustworthy figures, refuse with a
+message, or say it is not valid?
+
+Each set draws A and B log-uniformly over six decades (1e-2 to 1e4 MPa, 1e-2 to 1e4), stf
+log-uniformly from 1e-3 to 5, rn from 0.3 to 2.5 and rb from 0.2 to 2 radii, PVC from 0.3 to 0.63,
+the test (tension, bending), the dimension (2D 40 x 8, 3D 40 x 5 x 5), the packing seed (0 to 2)
+and the model (hard, or smooth at width 0.1). Every run lands in one of four outcomes:
+
+- ``valid``: it returned, ``result.valid``, with finite figures and a positive modulus;
+- ``refused``: a ValueError whose message names a parameter;
+- ``flagged``: it returned with ``result.valid`` False (``result.problems`` says why);
+- ``unflagged``: anything else (a non-finite or non-positive modulus, or a non-finite peak or
+  failure strain, marked valid; or an exception other than ValueError). There must be none.
+
+Prints the counts and writes ``stress_inputs.json`` to ``--out`` (the counts, every refusal's
+and every problem's message, and each run's draw). The test suite runs a smaller draw of the same
+function (``tests/test_stress.py``).
+
+Usage: ``python benchmarks/stress_inputs.py --sets 240 --out docs/results``.
+"""
+import argparse
+import json
+import math
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+import coatjax as cj
+
+SIZES = {2: (40.0, 8.0), 3: (40.0, 5.0, 5.0)}
+
+
+def draw(rng, dims=(2, 3), models=("hard", "smooth")) -> dict:
+    """One parameter set from the prior (the module's docstring)."""
+    log = lambda lo, hi: float(10.0 ** rng.uniform(math.log10(lo), math.log10(hi)))
+    return dict(A=log(1e-2, 1e4), B=log(1e-2, 1e4), stf=log(1e-3, 5.0), rn=float(rng.uniform(0.3, 2.5)),
+                rb=float(rng.uniform(0.2, 2.0)), pvc=float(rng.uniform(0.3, 0.63)),
+                test=str(rng.choice(["tension", "bending"])), dim=int(rng.choice(dims)), seed=int(rng.integers(0, 3)),
+                model=str(rng.choice(models)))
+
+
+def outcome(params, packing) -> dict:
+    """Run one set on ``packing`` (its PVC applied); ``{"outcome", "message", "seconds"}``."""
+    run = cj.tension if params["test"] == "tension" else cj.bending
+    t0 = time.perf_counter()
+    try:
+        binder = cj.Binder(params["A"], params["B"], params["stf"])
+        sample = cj.with_pvc(packing, params["pvc"])
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # what they say is in result.problems
+            res = run(sample, binder, rn=params["rn"], rb=params["rb"],
+                      smooth=0.1 if params["model"] == "smooth" else None)
+    except ValueError as err:
+        return dict(outcome="refused", message=str(err), seconds=time.perf_counter() - t0)
+    except Exception as err:  # noqa: BLE001 - counted: there must be none
+        return dict(outcome="unflagged", message=f"{type(err).__name__}: {err}", seconds=time.perf_counter() - t0)
+    figures = (res.modulus, res.max_stress, res.strain_at_failure)
+    sound = all(math.isfinite(f) for f in figures) and res.modulus > 0
+    if not res.valid:
+        kind, message = "flagged", "; ".join(res.problems)
+    elif sound:
+        kind, message = "valid", ""
+    else:
+        kind, message = "unflagged", f"valid with figures {figures}"
+    return dict(outcome=kind, message=message, seconds=time.perf_counter() - t0,
+                figures=[float(f) for f in figures], failed=bool(res.failed))
+
+
+def stress(sets, seed=0, dims=(2, 3), models=("hard", "smooth"), progress=False) -> list:
+    """``sets`` draws (``draw``) and their ``outcome``s, one packing per (dimension, seed)."""
+    rng = np.random.default_rng(seed)
+    packings, rows = {}, []
+    for k in range(sets):
+        params = draw(rng, dims, models)
+        key = (params["dim"], params["seed"])
+        if key not in packings:
+            packings[key] = cj.pack(params["dim"], SIZES[params["dim"]], seed=params["seed"])
+        rows.append(dict(params, **outcome(params, packings[key])))
+        if progress:
+            print(f"{k + 1}/{sets} {rows[-1]['outcome']:<9} {rows[-1]['seconds']:6.1f} s "
+                  f"{ {n: params[n] for n in ('test', 'dim', 'model')} } {rows[-1]['message'][:100]}", flush=True)
+    return rows
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sets", type=int, default=240)
+    ap.add_argument("--seed", type=int, default=0, help="of the draws")
+    ap.add_argument("--out", type=Path, default=Path("docs/results"))
+    args = ap.parse_args(argv)
+    t0 = time.perf_counter()
+    rows = stress(args.sets, args.seed, progress=True)
+    counts = {k: sum(r["outcome"] == k for r in rows) for k in ("valid", "refused", "flagged", "unflagged")}
+    messages = lambda kind: sorted({r["message"].split(", got")[0] for r in rows if r["outcome"] == kind})
+    out = dict(command="python benchmarks/stress_inputs.py " + " ".join(sys.argv[1:] if argv is None else argv),
+               sets=args.sets, seed=args.seed, seconds=time.perf_counter() - t0, counts=counts,
+               refusals=messages("refused"), problems=messages("flagged"), unflagged=messages("unflagged"),
+               runs=rows)
+    from coatjax import io
+
+    io.write_json(out, args.out / "stress_inputs.json")
+    print(f"{args.sets} sets in {out['seconds']:.0f} s: " + ", ".join(f"{k} {v}" for k, v in counts.items()))
+
+
+if __name__ == "__main__":
+    main()
