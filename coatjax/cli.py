@@ -504,6 +504,8 @@ def _cmd_sweep(args):
     by = varied[1] if len(varied) > 1 else None
     for ax, q in zip(axes, ("modulus", "max_stress", "strain_at_failure")):
         table.plot(x, q, ax=ax, by=by)
+    fig.suptitle(f"{cfg['test']}, {cfg['dim']}D {'x'.join(f'{v:g}' for v in cfg['size'])} radii, PVC {cfg['pvc']:g}, "
+                 f"seeds {', '.join(map(str, cfg['seeds']))} ({args.config.name})", fontsize=10)
     fig.tight_layout()
     with io.atomic(out / "sweep.png") as tmp:
         fig.savefig(tmp, dpi=110)

@@ -96,10 +96,16 @@ class Table:
         for value, rows in groups:
             order = np.argsort(self[x][rows])
             ax.plot(self[x][rows][order], self[y][rows][order], "o-", label=None if by is None else f"{by}={value:g}")
-        ax.set(xlabel=x, ylabel=y)
+        ax.set(xlabel=AXIS_LABELS.get(x, x), ylabel=AXIS_LABELS.get(y, y))
         if by is not None:
             ax.legend(fontsize=8)
         return ax
+
+
+# Axis labels with units: columns are in MPa, fractions and mean radii.
+AXIS_LABELS = dict(A="A (MPa)", B="B", stf="stf (fraction)", rn="rn (mean radii)", rb="rb (mean radii)", pvc="PVC",
+                   modulus="modulus (MPa)", max_stress="max stress (MPa)", strain_at_failure="strain at failure",
+                   bonds="bonds")
 
 
 def _cell(value):
