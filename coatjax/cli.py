@@ -344,6 +344,15 @@ def _check_sweep_config(path, cfg):
             check_value(f"params.{key}", key, value)
 
 
+def _toml_binder(path, where, spec):
+    from coatjax.binder import parse_binder
+
+    try:
+        return parse_binder(spec)
+    except ValueError as err:
+        raise ValueError(f"{path}: {where} {spec!r}: {err}") from None
+
+
 def sweep_config(path) -> dict:
     """Read a sweep's TOML file into ``cj.sweep`` arguments.
 
@@ -367,8 +376,6 @@ def sweep_config(path) -> dict:
     import itertools
     import tomllib
 
-    from coatjax.binder import parse_binder
-
     try:
         cfg = tomllib.loads(Path(path).read_text())
     except (OSError, tomllib.TOMLDecodeError) as err:
@@ -388,12 +395,12 @@ def sweep_config(path) -> dict:
         for combo in itertools.product(*(grid[n] for n in names)) if names else [()]:
             row = dict(seed=seed, **dict(zip(names, combo)))
             if "binder" in row:
-                b = parse_binder(row.pop("binder"))
+                b = _toml_binder(path, "grid.binder", row.pop("binder"))
                 row.update(A=b.A, B=b.B, stf=b.stf)
             rows.append(row)
     params = dict(cfg.get("params", {}))
     if "binder" in params:
-        b = parse_binder(params.pop("binder"))
+        b = _toml_binder(path, "params.binder", params.pop("binder"))
         params.update(A=b.A, B=b.B, stf=b.stf)
     for k, v in params.items():
         if isinstance(v, list):

@@ -74,6 +74,7 @@ def run_test(name, make_setup, packing, binder, model: BondModel, control: LoadC
     put the Jacobian of the summary figures in ``info["jacobian"]``.
     """
     t_start = time.perf_counter()
+    _validate.boolean("progress", progress)
     if model.smooth is not None and gradients.is_traced(binder.A, binder.B, binder.stf, model.rn, model.rb):
         def rerun(b, rn, rb, derivatives):
             concrete = dataclasses.replace(model, rn=rn, rb=rb)

@@ -139,7 +139,18 @@ def _setup(test, geometry):
 def _rows(packing, params):
     """Broadcast the varied inputs (scalars or equal-length sequences) to a list of rows."""
     packings = list(packing) if isinstance(packing, (list, tuple)) else [packing]
-    arrays = {k: np.atleast_1d(np.asarray(v, dtype=float)) for k, v in params.items() if v is not None}
+    if not packings:
+        raise ValueError("packing must be a Packing or a non-empty list of them")
+    arrays = {}
+    for k, v in params.items():
+        if v is None:
+            continue
+        try:
+            arrays[k] = np.atleast_1d(np.asarray(v, dtype=float))
+        except (TypeError, ValueError):
+            raise ValueError(f"sweep input {k} must be a number or a sequence of numbers, got {v!r}") from None
+        if arrays[k].size == 0:
+            raise ValueError(f"sweep input {k} is empty: give a number or a non-empty sequence")
     lengths = {k: a.size for k, a in arrays.items() if a.size != 1}
     if len(packings) != 1:
         lengths["packing"] = len(packings)

@@ -298,6 +298,7 @@ def test_one_out_folder_holds_one_run_at_a_time(tmp_path, capsys):
     ('seeds = ["a"]\n', "", "seeds must be a non-empty list"),
     ('pvc = "0.5"\n', "", "pvc must be a number"),
     ('size = "20x6"\n', "", "size must be a list of 2 box lengths in radii"),
+    ("", '[grid]\nbinder = ["zhu-99"]\n', "grid.binder 'zhu-99': latex must be one of"),
 ])
 def test_a_sweep_config_names_what_is_wrong(tmp_path, top, tables, words):
     config = tmp_path / "sweep.toml"

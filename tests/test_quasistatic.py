@@ -32,6 +32,8 @@ def test_bad_solver_options():
         cj.QuasiStatic(force_tol=1.0)
     with pytest.raises(ValueError, match="dtype"):
         cj.QuasiStatic(dtype="float16")
+    with pytest.raises(ValueError, match="max_steps must be a whole number"):
+        cj.QuasiStatic(max_steps=1.5)
 
 
 @pytest.mark.parametrize("test", ["tension", "bending"])

@@ -79,6 +79,12 @@ def test_table_csv_plot_and_bad_input(packing, tmp_path):
         cj.sweep("tension", packing, A=1.0, B=1.0, stf=0.4, rn=[1.0, -1.0])
     with pytest.raises(ValueError, match="test"):
         cj.sweep("shear", packing, A=1.0, B=1.0, stf=0.4)
+    with pytest.raises(ValueError, match="sweep input A is empty"):
+        cj.sweep("tension", packing, A=[], B=1.0, stf=0.4)
+    with pytest.raises(ValueError, match="sweep input rn must be a number"):
+        cj.sweep("tension", packing, A=1.0, B=1.0, stf=0.4, rn=["abc"])
+    with pytest.raises(ValueError, match="non-empty list"):
+        cj.sweep("tension", [], A=1.0, B=1.0, stf=0.4)
 
 
 def test_a_vmapped_batch_on_the_host_solver_is_refused(packing):

@@ -81,7 +81,7 @@ def test_larger_rn_bonds_more_and_stiffens(small_2d):
     (dict(max_strain=-1.0), "max_strain"), (dict(contact="no"), "contact"), (dict(rnn=1.0), "rnn"),
     (dict(model="rn=1"), "model"), (dict(control=0.5), "control"), (dict(solver_options="x"), "solver_options"),
     (dict(smooth=0.05, compression="literal"), "smooth"), (dict(smooth=0.05, solver="dynamics"), "smooth"),
-    (dict(grip="5"), "grip"), (dict(rn=[1.0, 2.0]), "rn"), (dict(rb="1"), "rb"),
+    (dict(grip="5"), "grip"), (dict(rn=[1.0, 2.0]), "rn"), (dict(rb="1"), "rb"), (dict(progress="yes"), "progress"),
 ])
 def test_bad_options_raise_value_errors_naming_them(small_2d, kwargs, name):
     with pytest.raises(ValueError, match=name):

@@ -88,6 +88,8 @@ class QuasiStatic:
         _validate.positive("break_tol", self.break_tol, upper=1.0)
         _validate.positive("force_tol", self.force_tol, upper=1e-2)
         _validate.positive("max_steps", self.max_steps, upper=1e7)
+        if not isinstance(self.max_steps, (int, np.integer)) or isinstance(self.max_steps, bool):
+            raise ValueError(f"max_steps must be a whole number of load steps, got {self.max_steps!r}")
         _validate.in_range("stop_fraction", self.stop_fraction, 0.0, 0.5)
         _validate.in_range("tail", self.tail, 1.0, 100.0)
         _validate.positive("cg_rtol", self.cg_rtol, upper=0.5)
