@@ -682,6 +682,8 @@ def _twin_ensemble(res: Results, name) -> list[str]:
            "sample-run is one packing run through one test.", ""]
     rows = []
     for method, m in d["methods"].items():
+        if "params" not in m:  # a search still running: its path so far only
+            continue
         p, e, u = m["params"], m["errors"], m.get("uncertainty", {})
         rows.append([method, num(p["A"], 4), num(p["B"], 4), num(p["rn"], 4),
                      f"{pct(e['A'], 2, True)}, {pct(e['B'], 2, True)}, {pct(e['rn'], 2, True)}",
@@ -694,6 +696,13 @@ def _twin_ensemble(res: Results, name) -> list[str]:
         out += ["", f"The gradient fit: converged {g['converged']} ({g['reason']}); the ensemble's standard "
                 "errors at the start, relative to each target: " +
                 ", ".join(pct(sp / tg["value"], 2) for sp, tg in zip(g["spread"], d["targets"])) + "."]
+    for method, m in d["methods"].items():
+        if "trajectory" not in m or "within" not in m:
+            continue
+        tol, w = pct(m["tolerance"], 0), m["within"]
+        out += ["", f"*{method}*: its best point so far was within {tol} of the truth in A, B and rn "
+                + (f"after {w['sample_runs']} sample-runs and {num(w['seconds'] / 60, 2)} min"
+                   if w else f"at none of its {m['evaluations']} evaluations") + "."]
     return out
 
 
@@ -773,7 +782,33 @@ def optional_sections(res: Results) -> str:
                         f"{r['minimisations']} / {r['newton_steps']} / {r['cg_steps']}"] for r in rows])]
     else:
         out.append(missing([name], command))
+    out += ["", "### Inputs over a wide prior", ""] + _stress_inputs(res)
     return "\n".join(out)
+
+
+def _stress_inputs(res: Results) -> list[str]:
+    """``stress_inputs.json`` (benchmarks/stress_inputs.py): how the draws ended, and why."""
+    name, command = "stress_inputs.json", "python benchmarks/stress_inputs.py --out docs/results"
+    if not res.exists(name):
+        return [missing([name], command)]
+    d = res.json(name)
+    c = d["counts"]
+    runs = d["runs"]
+    by = lambda key: sorted({r[key] for r in runs})
+    rows = [[f"{test}, {dim}D, {model}"] + [sum(1 for r in runs if (r["test"], r["dim"], r["model"]) == (test, dim, model)
+                                                and r["outcome"] == k) for k in c]
+            for test in by("test") for dim in by("dim") for model in by("model")]
+    out = [source(res, [name], d.get("command", command), "benchmarks/stress_inputs.py"), "",
+           f"{d['sets']} parameter sets (A and B log-uniform over 1e-2 to 1e4, stf 1e-3 to 5, rn 0.3 to 2.5, rb 0.2 "
+           "to 2, PVC 0.3 to 0.63, tension or bending, 2D 40 x 8 or 3D 40 x 5 x 5, seeds 0 to 2, hard or smooth at "
+           f"w = 0.1) in {num(d['seconds'] / 60, 3)} min. *valid*: returned, valid, finite figures and a positive "
+           "modulus; *refused*: a ValueError naming the parameter; *flagged*: returned with `valid` False; "
+           "*unflagged*: anything else.", "",
+           table(["draw", *c], rows + [["**all**", *(f"**{v}**" for v in c.values())]]), ""]
+    for key, title in (("refusals", "Refusals"), ("problems", "Problems flagged"), ("unflagged", "Unflagged")):
+        if d[key]:
+            out += [f"{title} (distinct messages, values left out):", ""] + [f"- {m}" for m in d[key]] + [""]
+    return out[:-1]
 
 
 def answers(res: Results) -> str:

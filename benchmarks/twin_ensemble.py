@@ -31,16 +31,20 @@ from fitting.loss import ensemble_figures
 from fitting.targets import QUANTITIES
 
 
-def nelder_mead(targets, packings, init, *, stf, maxfev):
+def nelder_mead(targets, packings, init, *, stf, maxfev, on_eval=None):
     """scipy's Nelder-Mead on the loss ``calibrate`` minimises with ``residuals="hard"``
     (``fitting.loss.residuals`` of the hard model's ensemble means, the sigmas widened by the
     ensemble's standard errors at the start), over ``(log A, log B, rn)``. Returns ``(params,
-    sample-runs, loss)``; the start's spread is counted in the sample-runs."""
+    sample-runs, loss, trajectory)``; the start's spread is counted in the sample-runs. The
+    trajectory holds, after every evaluation, the sample-runs and seconds so far and the best
+    point found so far (what a user who stopped the search there would get); ``on_eval(trajectory)``
+    is called after each, so that a long search can be written out as it goes."""
     from scipy.optimize import minimize
 
+    t0 = time.perf_counter()
     space, stf = Space(ensemble_rn_range(packings)), {"": stf}
     _, _, spread, runs = loss_lib.predict(targets, packings, space, space.to_z(init), stf=stf, smooth=None)
-    runs = [runs]
+    runs, trajectory, best = [runs], [], [np.inf, None]
 
     def loss(z):
         params = dict(A=float(np.exp(z[0])), B=float(np.exp(z[1])), rn=float(z[2]))
@@ -49,7 +53,13 @@ def nelder_mead(targets, packings, init, *, stf, maxfev):
         r, _, n = loss_lib.residuals(targets, packings, space, space.to_z(params), stf=stf, smooth=None,
                                      spread=spread)
         runs[0] += n
-        return 0.5 * float(r @ r)
+        value = 0.5 * float(r @ r)
+        if value < best[0]:
+            best[:] = value, params
+        trajectory.append(dict(sample_runs=runs[0], seconds=time.perf_counter() - t0, loss=best[0], params=best[1]))
+        if on_eval is not None:
+            on_eval(trajectory)
+        return value
 
     z0 = np.array([np.log(init["A"]), np.log(init["B"]), init["rn"]])
     # The simplex's first steps: a factor 1.25 in A and B, 0.05 radii in rn (scipy's default 5 %
@@ -57,7 +67,17 @@ def nelder_mead(targets, packings, init, *, stf, maxfev):
     simplex = np.vstack([z0, z0 + [np.log(1.25), 0, 0], z0 + [0, np.log(1.25), 0], z0 + [0, 0, 0.05]])
     res = minimize(loss, z0, method="Nelder-Mead",
                    options=dict(maxfev=maxfev, xatol=1e-3, fatol=1e-3, initial_simplex=simplex))
-    return dict(A=float(np.exp(res.x[0])), B=float(np.exp(res.x[1])), rn=float(res.x[2])), runs[0], float(res.fun)
+    params = dict(A=float(np.exp(res.x[0])), B=float(np.exp(res.x[1])), rn=float(res.x[2]))
+    return params, runs[0], float(res.fun), trajectory
+
+
+def first_within(trajectory, truth, tolerance):
+    """The first entry of a trajectory whose best point is within ``tolerance`` (relative) of the
+    truth in every parameter, as ``{"sample_runs", "seconds"}``; None where none is."""
+    for entry in trajectory:
+        if entry["params"] and all(abs(entry["params"][k] / truth[k] - 1) < tolerance for k in truth):
+            return dict(sample_runs=entry["sample_runs"], seconds=entry["seconds"])
+    return None
 
 
 def main(argv=None):
@@ -78,6 +98,8 @@ def main(argv=None):
                     choices=["gradient", "profile", "nelder-mead"])
     ap.add_argument("--bounds", type=float, nargs=2, default=[0.8, 1.4], help="profile_rn's bracket of rn")
     ap.add_argument("--maxfev", type=int, default=200, help="Nelder-Mead's evaluations at most")
+    ap.add_argument("--tolerance", type=float, default=0.05,
+                    help="relative error in every parameter at which Nelder-Mead's path counts as arrived")
     ap.add_argument("--out", type=Path, default=Path("docs/results"))
     ap.add_argument("--name", default="twin_ensemble", help="the result file's name, without .json")
     args = ap.parse_args(argv)
@@ -100,6 +122,13 @@ def main(argv=None):
                particles=[int(p.positions.shape[0]) for p in fitted_on], smooth=args.smooth, targets=[t.__dict__ for t in targets],
                pack_seconds=t_pack, methods={})
     print(f"truth {truth}, start {init}")
+
+    def save(out):
+        args.out.mkdir(parents=True, exist_ok=True)
+        path = args.out / f"{args.name}.json"
+        tmp = path.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(out, indent=1))
+        tmp.replace(path)
     for method in args.methods:
         t1 = time.perf_counter()
         if method == "gradient":
@@ -107,7 +136,7 @@ def main(argv=None):
                             steps=args.steps, progress=False)
             params, runs, loss = fit.params, fit.simulations, fit.loss_history[-1]
             extra = dict(uncertainty=fit.uncertainty, identifiable=fit.identifiable, converged=fit.converged,
-                         reason=fit.reason, loss_history=fit.loss_history, residuals=np.asarray(fit.residuals).tolist(),
+                         reason=fit.reason, loss_history=fit.loss_history, params_history=fit.params_history, residuals=np.asarray(fit.residuals).tolist(),
                          spread=np.asarray(fit.spread).tolist())
         elif method == "profile":
             prof = profile_rn(targets, fitted_on, stf=binder.stf, init=dict(A=init["A"], B=init["B"]),
@@ -116,16 +145,23 @@ def main(argv=None):
             params, runs, loss = prof.fit.params, prof.fit.simulations, prof.fit.loss_history[-1]
             extra = dict(uncertainty=prof.fit.uncertainty, rn_tried=prof.rn, profile_loss=prof.loss)
         else:
-            params, runs, loss = nelder_mead(targets, fitted_on, init, stf=binder.stf, maxfev=args.maxfev)
-            extra = dict(maxfev=args.maxfev)
+            def write_partial(trajectory):
+                # A long search is written as it goes, so that a stopped one still shows its path.
+                if len(trajectory) % 5 == 0:
+                    out["methods"]["nelder-mead (running)"] = dict(maxfev=args.maxfev, trajectory=trajectory)
+                    save(out)
+            params, runs, loss, trajectory = nelder_mead(targets, fitted_on, init, stf=binder.stf,
+                                                         maxfev=args.maxfev, on_eval=write_partial)
+            out["methods"].pop("nelder-mead (running)", None)
+            extra = dict(maxfev=args.maxfev, evaluations=len(trajectory), trajectory=trajectory,
+                         within=first_within(trajectory, truth, args.tolerance), tolerance=args.tolerance)
         seconds = time.perf_counter() - t1
         errors = {k: params[k] / truth[k] - 1 for k in truth}
         out["methods"][method] = dict(params=params, errors=errors, sample_runs=runs, seconds=seconds, loss=loss,
                                       **extra)
         print(f"{method}: " + ", ".join(f"{k} {params[k]:.4g} ({100 * e:+.2f} %)" for k, e in errors.items())
               + f"; loss {loss:.3g}; {runs} sample-runs in {seconds:.0f} s")
-        args.out.mkdir(parents=True, exist_ok=True)
-        (args.out / f"{args.name}.json").write_text(json.dumps(out, indent=1))
+        save(out)
 
 
 if __name__ == "__main__":
