@@ -799,7 +799,7 @@ def _stress_inputs(res: Results) -> list[str]:
                                                 and r["outcome"] == k) for k in c]
             for test in by("test") for dim in by("dim") for model in by("model")]
     out = [source(res, [name], d.get("command", command), "benchmarks/stress_inputs.py"), "",
-           f"{d['sets']} parameter sets (A and B log-uniform over 1e-2 to 1e4, stf 1e-3 to 5, rn 0.3 to 2.5, rb 0.2 "
+           f"{d['sets']} parameter sets{'' if d.get('of', d['sets']) == d['sets'] else ' (of ' + str(d['of']) + ' drawn: stopped)'} (A and B log-uniform over 1e-2 to 1e4, stf 1e-3 to 5, rn 0.3 to 2.5, rb 0.2 "
            "to 2, PVC 0.3 to 0.63, tension or bending, 2D 40 x 8 or 3D 40 x 5 x 5, seeds 0 to 2, hard or smooth at "
            f"w = 0.1) in {num(d['seconds'] / 60, 3)} min. *valid*: returned, valid, finite figures and a positive "
            "modulus; *refused*: a ValueError naming the parameter; *flagged*: returned with `valid` False; "

@@ -69,11 +69,20 @@ def outcome(params, packing) -> dict:
                 figures=[float(f) for f in figures], failed=bool(res.failed))
 
 
-def stress(sets, seed=0, dims=(2, 3), models=("hard", "smooth"), progress=False) -> list:
-    """``sets`` draws (``draw``) and their ``outcome``s, one packing per (dimension, seed)."""
+def stress(sets, seed=0, dims=(2, 3), models=("hard", "smooth"), progress=False, on_row=None) -> list:
+    """``sets`` draws (``draw``) and their ``outcome``s, one packing per (dimension, seed);
+    ``on_row(rows)`` after each."""
+    import jax
+
     rng = np.random.default_rng(seed)
     packings, rows = {}, []
     for k in range(sets):
+        if k and k % 25 == 0:
+            # Every draw compiles programs of its own shapes, and each compiled CPU program holds
+            # memory mappings: some hundred draws reach the kernel's limit on them (LLVM then
+            # fails with "Cannot allocate memory"). Dropping the compiled programs keeps the
+            # count bounded at the cost of compiling again what recurs.
+            jax.clear_caches()
         params = draw(rng, dims, models)
         key = (params["dim"], params["seed"])
         if key not in packings:
@@ -82,6 +91,8 @@ def stress(sets, seed=0, dims=(2, 3), models=("hard", "smooth"), progress=False)
         if progress:
             print(f"{k + 1}/{sets} {rows[-1]['outcome']:<9} {rows[-1]['seconds']:6.1f} s "
                   f"{ {n: params[n] for n in ('test', 'dim', 'model')} } {rows[-1]['message'][:100]}", flush=True)
+        if on_row is not None:
+            on_row(rows)
     return rows
 
 
@@ -91,18 +102,29 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0, help="of the draws")
     ap.add_argument("--out", type=Path, default=Path("docs/results"))
     args = ap.parse_args(argv)
-    t0 = time.perf_counter()
-    rows = stress(args.sets, args.seed, progress=True)
-    counts = {k: sum(r["outcome"] == k for r in rows) for k in ("valid", "refused", "flagged", "unflagged")}
-    messages = lambda kind: sorted({r["message"].split(", got")[0] for r in rows if r["outcome"] == kind})
-    out = dict(command="python benchmarks/stress_inputs.py " + " ".join(sys.argv[1:] if argv is None else argv),
-               sets=args.sets, seed=args.seed, seconds=time.perf_counter() - t0, counts=counts,
-               refusals=messages("refused"), problems=messages("flagged"), unflagged=messages("unflagged"),
-               runs=rows)
     from coatjax import io
 
-    io.write_json(out, args.out / "stress_inputs.json")
-    print(f"{args.sets} sets in {out['seconds']:.0f} s: " + ", ".join(f"{k} {v}" for k, v in counts.items()))
+    t0 = time.perf_counter()
+
+    def save(rows):
+        counts = {k: sum(r["outcome"] == k for r in rows) for k in ("valid", "refused", "flagged", "unflagged")}
+        messages = lambda kind: sorted({_kind_of(r["message"]) for r in rows if r["outcome"] == kind})
+        out = dict(command="python benchmarks/stress_inputs.py " + " ".join(sys.argv[1:] if argv is None else argv),
+                   sets=len(rows), of=args.sets, seed=args.seed, seconds=time.perf_counter() - t0, counts=counts,
+                   refusals=messages("refused"), problems=messages("flagged"), unflagged=messages("unflagged"),
+                   runs=rows)
+        io.write_json(out, args.out / "stress_inputs.json")  # as it goes: a stopped run keeps its rows
+        return out
+
+    out = save(stress(args.sets, args.seed, progress=True, on_row=save))
+    print(f"{args.sets} sets in {out['seconds']:.0f} s: " + ", ".join(f"{k} {v}" for k, v in out["counts"].items()))
+
+
+def _kind_of(message: str) -> str:
+    """A message with its numbers left out, so that messages of one kind count once."""
+    import re
+
+    return re.sub(r"-?\d+(\.\d+)?(e[-+]?\d+)?", "#", message.split(", got")[0])
 
 
 if __name__ == "__main__":
