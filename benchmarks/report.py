@@ -805,9 +805,22 @@ def _stress_inputs(res: Results) -> list[str]:
            "modulus; *refused*: a ValueError naming the parameter; *flagged*: returned with `valid` False; "
            "*unflagged*: anything else.", "",
            table(["draw", *c], rows + [["**all**", *(f"**{v}**" for v in c.values())]]), ""]
-    for key, title in (("refusals", "Refusals"), ("problems", "Problems flagged"), ("unflagged", "Unflagged")):
-        if d[key]:
-            out += [f"{title} (distinct messages, values left out):", ""] + [f"- {m}" for m in d[key]] + [""]
+    import collections
+    import re
+
+    def kinds(outcome, split):
+        """Each distinct message of the runs with that outcome, numbers left out, with its count."""
+        found = collections.Counter()
+        for r in runs:
+            if r["outcome"] == outcome:
+                found.update({re.sub(r"-?\d+(\.\d+)?(e[-+]?\d+)?", "#", m.split(", got")[0])
+                              for m in (r["message"].split("; ") if split else [r["message"]])})
+        return [f"- {m} ({n})" for m, n in found.most_common()]
+
+    for outcome, title, split in (("refused", "Refusals", False), ("flagged", "Problems of the flagged runs (a run "
+                                  "can have several)", True), ("unflagged", "Unflagged", False)):
+        if c[outcome]:
+            out += [f"{title}, with the number of runs:", ""] + kinds(outcome, split) + [""]
     return out[:-1]
 
 

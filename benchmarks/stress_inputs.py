@@ -12,8 +12,8 @@ and the model (hard, or smooth at width 0.1). Every run lands in one of four out
 - ``unflagged``: anything else (a non-finite or non-positive modulus, or a non-finite peak or
   failure strain, marked valid; or an exception other than ValueError). There must be none.
 
-Prints the counts and writes ``stress_inputs.json`` to ``--out`` (the counts, every refusal's
-and every problem's message, and each run's draw). The test suite runs a smaller draw of the same
+Prints the counts and writes ``stress_inputs.json`` to ``--out`` (the counts, and each run's draw,
+outcome and message; ``benchmarks/report.py`` counts the messages by kind). The test suite runs a smaller draw of the same
 function (``tests/test_stress.py``).
 
 Usage: ``python benchmarks/stress_inputs.py --sets 240 --out docs/results``.
@@ -108,23 +108,14 @@ def main(argv=None):
 
     def save(rows):
         counts = {k: sum(r["outcome"] == k for r in rows) for k in ("valid", "refused", "flagged", "unflagged")}
-        messages = lambda kind: sorted({_kind_of(r["message"]) for r in rows if r["outcome"] == kind})
         out = dict(command="python benchmarks/stress_inputs.py " + " ".join(sys.argv[1:] if argv is None else argv),
                    sets=len(rows), of=args.sets, seed=args.seed, seconds=time.perf_counter() - t0, counts=counts,
-                   refusals=messages("refused"), problems=messages("flagged"), unflagged=messages("unflagged"),
                    runs=rows)
         io.write_json(out, args.out / "stress_inputs.json")  # as it goes: a stopped run keeps its rows
         return out
 
     out = save(stress(args.sets, args.seed, progress=True, on_row=save))
     print(f"{args.sets} sets in {out['seconds']:.0f} s: " + ", ".join(f"{k} {v}" for k, v in out["counts"].items()))
-
-
-def _kind_of(message: str) -> str:
-    """A message with its numbers left out, so that messages of one kind count once."""
-    import re
-
-    return re.sub(r"-?\d+(\.\d+)?(e[-+]?\d+)?", "#", message.split(", got")[0])
 
 
 if __name__ == "__main__":
