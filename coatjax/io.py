@@ -125,7 +125,6 @@ def write_curve_csv(result, path) -> Path:
     Strain is a fraction, stress in MPa; values are written with full float64 precision.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     strain = np.asarray(result.strain, dtype=float).ravel()
     stress = np.asarray(result.stress, dtype=float).ravel()
     if strain.shape != stress.shape:
@@ -161,7 +160,6 @@ def write_summary_json(result, path, packing=None, extra: dict | None = None) ->
       extra: further JSON-able entries (e.g. the binder, the command line) merged in at top level.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     record = result.to_dict()
     if packing is not None:
         from coatjax.packing import packing_report
@@ -179,7 +177,6 @@ def write_summary_json(result, path, packing=None, extra: dict | None = None) ->
 def write_json(data, path) -> Path:
     """Write any JSON-able dict (NumPy scalars and arrays allowed) to ``path``."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     with atomic(path) as tmp, open(tmp, "w") as fh:
         json.dump(data, fh, indent=2, default=_jsonable)
         fh.write("\n")

@@ -221,7 +221,6 @@ def result_figure(result, magnification: float | None = None) -> Figure:
 def save_result_figure(result, path, dpi: int = 120, magnification: float | None = None) -> Path:
     """Write :func:`result_figure` to ``path`` (format from the suffix, e.g. ``.png``)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     fig = result_figure(result, magnification=magnification)
     with io.atomic(path) as tmp:
         fig.savefig(tmp, dpi=dpi)
@@ -361,7 +360,6 @@ def plot_paper(rows, path, binders=None) -> Path:
       binders: Table 1 rows to draw (default: all of ``binder_table()``).
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     fig = paper_figure(rows, binders=binders)
     with io.atomic(path) as tmp:
         fig.savefig(tmp, dpi=110)
