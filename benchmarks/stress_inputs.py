@@ -16,7 +16,8 @@ Prints the counts and writes ``stress_inputs.json`` to ``--out`` (the counts, an
 outcome and message; ``benchmarks/report.py`` counts the messages by kind). The test suite runs a smaller draw of the same
 function (``tests/test_stress.py``).
 
-Usage: ``python benchmarks/stress_inputs.py --sets 240 --out docs/results``.
+Usage: ``python benchmarks/stress_inputs.py --sets 240 --out docs/results`` (``--resume`` goes on
+from the runs saved there).
 """
 import argparse
 import json
@@ -69,14 +70,22 @@ def outcome(params, packing) -> dict:
                 figures=[float(f) for f in figures], failed=bool(res.failed))
 
 
-def stress(sets, seed=0, dims=(2, 3), models=("hard", "smooth"), progress=False, on_row=None) -> list:
+def stress(sets, seed=0, dims=(2, 3), models=("hard", "smooth"), progress=False, on_row=None, done=()) -> list:
     """``sets`` draws (``draw``) and their ``outcome``s, one packing per (dimension, seed);
-    ``on_row(rows)`` after each."""
+    ``on_row(rows)`` after each. ``done``: rows of an earlier run of the same seed, kept where
+    their draws are the ones this seed gives (the draws are a fixed sequence), so a stopped run
+    goes on where it stopped."""
     import jax
 
     rng = np.random.default_rng(seed)
     packings, rows = {}, []
     for k in range(sets):
+        if k < len(done):
+            params = draw(rng, dims, models)
+            if {n: done[k].get(n) for n in params} != params:
+                raise ValueError(f"row {k} of the saved runs is not draw {k} of seed {seed}; resume another file")
+            rows.append(done[k])
+            continue
         if k and k % 25 == 0:
             # Every draw compiles programs of its own shapes, and each compiled CPU program holds
             # memory mappings: some hundred draws reach the kernel's limit on them (LLVM then
@@ -101,20 +110,30 @@ def main(argv=None):
     ap.add_argument("--sets", type=int, default=240)
     ap.add_argument("--seed", type=int, default=0, help="of the draws")
     ap.add_argument("--out", type=Path, default=Path("docs/results"))
+    ap.add_argument("--resume", action="store_true", help="keep the runs saved in --out and draw the rest")
     args = ap.parse_args(argv)
     from coatjax import io
 
-    t0 = time.perf_counter()
+    path = args.out / "stress_inputs.json"
+    done, before = [], 0.0
+    if args.resume and path.exists():
+        saved = json.loads(path.read_text())
+        if saved.get("seed") != args.seed:
+            raise SystemExit(f"{path} holds the draws of seed {saved.get('seed')}, not {args.seed}")
+        done, before = saved["runs"][:args.sets], float(saved["seconds"])
+        print(f"{path}: {len(done)} runs kept", flush=True)
+    t0 = time.perf_counter() - before
 
     def save(rows):
         counts = {k: sum(r["outcome"] == k for r in rows) for k in ("valid", "refused", "flagged", "unflagged")}
-        out = dict(command="python benchmarks/stress_inputs.py " + " ".join(sys.argv[1:] if argv is None else argv),
+        out = dict(command="python benchmarks/stress_inputs.py " + " ".join(
+            a for a in (sys.argv[1:] if argv is None else argv) if a != "--resume"),
                    sets=len(rows), of=args.sets, seed=args.seed, seconds=time.perf_counter() - t0, counts=counts,
                    runs=rows)
-        io.write_json(out, args.out / "stress_inputs.json")  # as it goes: a stopped run keeps its rows
+        io.write_json(out, path)  # as it goes: a stopped run keeps its rows
         return out
 
-    out = save(stress(args.sets, args.seed, progress=True, on_row=save))
+    out = save(stress(args.sets, args.seed, progress=True, on_row=save, done=done))
     print(f"{args.sets} sets in {out['seconds']:.0f} s: " + ", ".join(f"{k} {v}" for k, v in out["counts"].items()))
 
 

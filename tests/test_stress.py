@@ -39,3 +39,22 @@ def test_an_unsound_result_marked_valid_is_counted_unflagged(monkeypatch, small_
     monkeypatch.setattr(cj, "tension", lambda *a, **k: dataclasses.replace(real(*a, **k), modulus=float("nan")))
     params = dict(A=15.5, B=29.0, stf=0.41, rn=1.0, rb=1.0, pvc=0.63, test="tension", dim=2, seed=0, model="hard")
     assert stress_inputs.outcome(params, small_2d)["outcome"] == "unflagged"
+
+
+def test_a_stopped_stress_run_goes_on_where_it_stopped(monkeypatch):
+    """``done`` rows are kept where they are the seed's draws, the rest run; a row of other draws
+    is refused, not mixed in."""
+    calls = []
+
+    def outcome(params, packing):
+        calls.append(params)
+        return dict(outcome="valid", message="", seconds=0.0)
+
+    monkeypatch.setattr(stress_inputs, "outcome", outcome)
+    monkeypatch.setattr(stress_inputs.cj, "pack", lambda *a, **k: None)
+    whole = stress_inputs.stress(4, seed=5)
+    calls.clear()
+    resumed = stress_inputs.stress(4, seed=5, done=whole[:3])
+    assert resumed == whole and len(calls) == 1 and calls[0] == {k: whole[3][k] for k in calls[0]}
+    with pytest.raises(ValueError, match="row 1"):
+        stress_inputs.stress(4, seed=5, done=[whole[0], dict(whole[1], rn=whole[1]["rn"] + 0.1)])
