@@ -69,10 +69,40 @@ def binder_from_table(source: str, latex: float, path: Path | str = DATA_FILE) -
 
 
 def parse_binder(spec: str) -> Binder:
-    """A binder from a ``SOURCE-LATEX`` string such as ``"zhu-77"`` (as the CLI takes it)."""
-    source, _, latex = spec.partition("-")
+    """A binder from the CLI's text: a Table 1 name ``SOURCE-LATEX`` (``"zhu-77"``,
+    ``"Najafi-40"``; any case), or a film's own eq. (1) data ``"A=9.4,B=24,stf=2.0"`` (A in MPa,
+    B dimensionless, stf a fraction; fields in any order, each once)."""
+    spec = str(spec).strip()
+    if "=" in spec:
+        return _binder_fields(spec)
+    source, _, latex = spec.lower().partition("-")
     try:
         value = float(latex)
     except ValueError:
-        raise ValueError(f"binder must look like 'zhu-77' or 'najafi-40', got {spec!r}") from None
+        raise ValueError(f"binder must be a Table 1 name such as 'zhu-77' or 'najafi-40', or A=MPa,B=-,stf=fraction "
+                         f"such as 'A=9.4,B=24,stf=2.0', got {spec!r}") from None
     return binder_from_table(source, value)
+
+
+def _binder_fields(spec: str) -> Binder:
+    """``"A=9.4,B=24,stf=2.0"`` as a ``Binder`` (``parse_binder``)."""
+    fields = {}
+    for part in spec.split(","):
+        key, eq, text = (t.strip() for t in part.partition("="))
+        if not eq or key not in BINDER_FIELDS:
+            raise ValueError(f"binder fields are {', '.join(f'{k}=' for k in BINDER_FIELDS)} (A in MPa, B "
+                             f"dimensionless, stf a fraction), e.g. 'A=9.4,B=24,stf=2.0'; got {part.strip()!r} in {spec!r}")
+        if key in fields:
+            raise ValueError(f"binder gives {key} twice in {spec!r}")
+        try:
+            fields[key] = float(text)
+        except ValueError:
+            raise ValueError(f"binder {key} must be a number, got {text!r} in {spec!r}") from None
+    missing = [k for k in BINDER_FIELDS if k not in fields]
+    if missing:
+        raise ValueError(f"binder {spec!r} gives no {', '.join(missing)}: it needs A (MPa), B and stf (fraction)")
+    return Binder(**fields)
+
+
+# The fields of a binder given by its film data (``parse_binder``).
+BINDER_FIELDS = ("A", "B", "stf")

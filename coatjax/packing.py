@@ -149,6 +149,47 @@ class Packing:
         ``sum(pi r^2) / prod(box)``."""
         return _solid_measure(self.radii, self.dim) / float(np.prod(self.box))
 
+    def save(self, path):
+        """Write the packing to ``path`` as a NumPy ``.npz`` archive of float64 ``positions``,
+        ``radii`` and ``box`` (what ``coatjax pack`` writes), whole or not at all
+        (``io.atomic``); ``Packing.load`` reads it back bit for bit. Returns the path."""
+        from pathlib import Path
+
+        from coatjax import io
+
+        path = Path(path)
+        with io.atomic(path) as tmp, open(tmp, "wb") as fh:  # a file object: savez adds no suffix
+            np.savez(fh, positions=self.positions, radii=self.radii, box=self.box)
+        return path
+
+    @classmethod
+    def load(cls, path) -> "Packing":
+        """The packing that ``save`` (or ``coatjax pack``) wrote to ``path``. A file that is
+        missing, is not such an archive, or holds an invalid packing is a ValueError naming it."""
+        import pickle
+        import zipfile
+
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                missing = [k for k in PACKING_ARRAYS if k not in data.files]
+                if missing:
+                    raise ValueError(f"{path}: not a saved packing (no {', '.join(missing)}; it holds "
+                                     f"{sorted(data.files)})")
+                arrays = {k: data[k] for k in PACKING_ARRAYS}
+        except (OSError, EOFError, zipfile.BadZipFile, pickle.UnpicklingError) as err:
+            raise ValueError(f"{path}: not a saved packing ({type(err).__name__}: {err})") from None
+        except ValueError as err:
+            raise ValueError(str(err) if str(err).startswith(str(path)) else f"{path}: not a saved packing ({err})") \
+                from None
+        try:
+            return cls(**arrays)
+        except ValueError as err:
+            raise ValueError(f"{path}: {err}") from None
+
+
+# The arrays of a saved packing (``Packing.save``), in the order the constructor takes them.
+PACKING_ARRAYS = ("positions", "radii", "box")
+
 
 def _as_float_array(name, value) -> np.ndarray:
     try:

@@ -1,4 +1,5 @@
 import math
+import re
 
 import pytest
 
@@ -19,6 +20,19 @@ def test_table_rows_match_the_csv_and_E_is_A_times_B():
 
 def test_parse_binder_spec():
     assert cj.parse_binder("zhu-77") == cj.binder_from_table("zhu", 77)
+    assert cj.parse_binder(" Najafi-40 ") == cj.parse_binder("NAJAFI-40") == cj.binder_from_table("najafi", 40)
+    assert cj.parse_binder("A=9.4,B=24,stf=2.0") == cj.Binder(9.4, 24.0, 2.0)
+    assert cj.parse_binder(" stf=0.4 , A=1e3,B=2") == cj.Binder(1000.0, 2.0, 0.4)
+
+
+@pytest.mark.parametrize("spec, words", [
+    ("foo", "Table 1 name"), ("zhu-7", "latex must be one of"), ("A=1,B=2", "gives no stf"),
+    ("A=1,B=2,stf=x", "binder stf must be a number, got 'x'"), ("A=1,C=2,stf=1", "got 'C=2'"),
+    ("A=1,A=2,B=1,stf=1", "gives A twice"), ("A=-1,B=2,stf=1", "Binder.A"), ("A=1,B=2,stf=500", "Binder.stf"),
+])
+def test_a_bad_binder_spec_names_what_is_wrong(spec, words):
+    with pytest.raises(ValueError, match=re.escape(words)):
+        cj.parse_binder(spec)
 
 
 @pytest.mark.parametrize("kwargs, name", [

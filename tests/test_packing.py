@@ -5,6 +5,7 @@ sees a sample: cut ends and faces) and with periodic images (how the packing was
 """
 import json
 import math
+import re
 import os
 import subprocess
 import sys
@@ -54,6 +55,35 @@ def test_packing_converts_and_derives():
     assert math.isclose(p.volume_fraction, 2 * math.pi * 0.25 / 20.0, rel_tol=1e-14)
     p3 = Packing(positions=[[1.0, 1.0, 1.0]], radii=[0.7], box=[2.0, 3.0, 4.0])
     assert math.isclose(p3.volume_fraction, 4 / 3 * math.pi * 0.7**3 / 24.0, rel_tol=1e-14)
+
+
+def test_a_saved_packing_loads_back_bit_for_bit(tmp_path):
+    rng = np.random.default_rng(0)
+    box = np.array([7.0, 5.0, 3.0])
+    original = Packing(positions=rng.uniform(0, 1, (9, 3)) * box, radii=rng.uniform(0.5, 1.5, 9), box=box)
+    path = original.save(tmp_path / "sample.npz")
+    loaded = Packing.load(path)
+    for name in ("positions", "radii", "box"):
+        assert np.array_equal(getattr(loaded, name), getattr(original, name))
+        assert getattr(loaded, name).dtype == np.float64
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["sample.npz"]  # no temporary left beside it
+
+
+def test_a_file_that_is_no_saved_packing_is_named(tmp_path):
+    text = tmp_path / "notes.npz"
+    text.write_text("not an archive")
+    other = tmp_path / "other.npz"
+    np.savez(other, positions=np.zeros((2, 2)))
+    bad = tmp_path / "bad.npz"
+    np.savez(bad, positions=[[1.0, 1.0]], radii=[-1.0], box=[4.0, 4.0])
+    cut = tmp_path / "cut.npz"
+    Packing(**_valid()).save(cut)
+    cut.write_bytes(cut.read_bytes()[:100])
+    for path, words in ((tmp_path / "missing.npz", "missing.npz: not a saved packing"),
+                        (text, "notes.npz: not a saved packing"), (other, "other.npz: not a saved packing (no radii, box"),
+                        (bad, "bad.npz: radii[0]"), (cut, "cut.npz: not a saved packing")):
+        with pytest.raises(ValueError, match=re.escape(words)):
+            Packing.load(path)
 
 
 def test_packing_arrays_are_private_and_read_only():
