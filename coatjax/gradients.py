@@ -65,4 +65,5 @@ def traced_result(name, rerun, binder, rn, rb):
     empty = np.zeros(0)
     return TestResult(test=name, strain=empty, stress=empty, modulus=modulus, max_stress=max_stress,
                       strain_at_failure=strain_at_failure, failed=failed, options={}, run_time=0.0, info={},
-                      positions=empty, reference_positions=empty, radii=empty, bonds=empty, alive=empty)
+                      positions=empty, reference_positions=empty, radii=empty, bonds=empty, alive=empty,
+                      bond_strain=empty, bond_force=empty)

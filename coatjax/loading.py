@@ -114,7 +114,8 @@ class Job:
 
     def solve(self, progress=False):
         """The load path, from the solver the job names."""
-        kw = dict(u_max=self.u_max, failure_drop=self.failure_drop, progress=progress, label=self.label)
+        kw = dict(u_max=self.u_max, failure_drop=self.failure_drop, progress=progress, label=self.label,
+                  scale=(self.setup.strain_per_u, self.setup.stress_per_load))
         if self.solver == "dynamics":
             from coatjax.solvers import dynamics
 
@@ -162,14 +163,29 @@ class Job:
                     force_balance_error=balance, C=self.used["C"], geometry=setup.geometry, solver_stats=path.stats)
         if jacobian is not None:
             info["jacobian"] = jacobian
+        bond_strain, bond_force = _final_bonds(scene, path.x, np.asarray(alive)[real], real)
         return TestResult(
             test=self.name, strain=strain_curve, stress=stress_curve,
             modulus=modulus, max_stress=peak, strain_at_failure=fail_strain, failed=failed,
             options=self.used, run_time=time.perf_counter() - t_start, info=info, problems=problems,
             positions=path.x, reference_positions=x, radii=self.radii,
             bonds=np.stack([np.asarray(scene.bond_i), np.asarray(scene.bond_j)], axis=1)[real],
-            alive=np.asarray(alive)[real],
+            alive=np.asarray(alive)[real], bond_strain=bond_strain, bond_force=bond_force,
         )
+
+
+def _final_bonds(scene, x, alive, real):
+    """``(strain, force)`` of each real bond at positions ``x``: the model's local strain
+    (``bonds.bond_strain``) and eq. (1)'s force (``bonds.bond_force``) times its state ``alive``.
+    Evaluated over every slot of the scene's bond arrays, padding included, and then selected: their
+    length is the scene's capacity, so runs that share a capacity share these programs too."""
+    from coatjax import bonds
+
+    disp = np.asarray(x, np.float64) - np.asarray(scene.x0, np.float64)
+    _, _, stretch = bonds.pair_stretch(disp, scene.bond_i, scene.bond_j, scene.sep0, scene.d0)
+    strain = bonds.bond_strain(stretch, scene.h0, scene.d0, scene.structure.strain)
+    force = bonds.bond_force(strain, scene.A, scene.B, scene.area)
+    return np.asarray(strain, np.float64)[real], np.asarray(force, np.float64)[real] * alive
 
 
 def prepare(name, make_setup, packing, binder, model: BondModel, control: LoadControl, *, extra_options,

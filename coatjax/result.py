@@ -21,6 +21,8 @@ class TestResult:
       options: every option used (JSON-able). run_time: wall seconds, compilation included.
       info: scene and solver diagnostics (particles, bonds, broken bonds, force balance, ...).
       positions, bonds, alive: final positions, (M, 2) bonded pairs and their final state, for plots.
+      bond_strain, bond_force: (M,) each bridge's local strain and force (MPa * length^2,
+        positive pulling; 0 once broken) at the final positions.
       reference_positions, radii: the packing as loaded.
       problems: why the figures cannot be trusted, in words (equilibria above the force
         tolerance, grips that do not balance, contacts the set-up missed); empty when they can.
@@ -44,6 +46,8 @@ class TestResult:
     radii: np.ndarray = dataclasses.field(repr=False)
     bonds: np.ndarray = dataclasses.field(repr=False)
     alive: np.ndarray = dataclasses.field(repr=False)
+    bond_strain: np.ndarray = dataclasses.field(repr=False)
+    bond_force: np.ndarray = dataclasses.field(repr=False)
     problems: tuple = ()
 
     @property
@@ -61,6 +65,13 @@ class TestResult:
         out.update(strain=self.strain.tolist(), stress=self.stress.tolist(), options=self.options,
                    run_time=self.run_time, info=self.info)
         return json.loads(json.dumps(out, default=_jsonable))
+
+    def to_vtk(self, directory):
+        """The sample as VTK files for ParaView or OVITO (``coatjax.vtk.write_vtk``): returns the
+        ``.pvd`` series file."""
+        from coatjax import vtk
+
+        return vtk.write_vtk(self, directory)
 
 
 def _jsonable(value):

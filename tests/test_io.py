@@ -62,3 +62,45 @@ def test_a_result_carries_its_validity_to_its_summary(tmp_path):
     assert short.valid and not short.failed
     assert short.strain_at_failure == pytest.approx(short.strain[-1]) and short.strain_at_failure <= 1e-4 + 1e-12
     assert np.isfinite(short.modulus) and short.modulus > 0
+
+
+def test_vtk_frames_hold_the_particles_and_bonds_meshio_reads_back(tmp_path):
+    """The .vtu frames read back (meshio) with every particle and bond, the bonds' strains are the
+    gap strains of the positions written, their forces eq. (1)'s, and the .pvd orders the frames
+    by strain."""
+    import xml.etree.ElementTree as ET
+
+    import meshio
+
+    packing = cj.pack(2, (20, 6), seed=0)
+    binder = cj.binder_from_table("zhu", 58)
+    res = cj.tension(packing, binder)
+    assert res.failed and res.info["broken"] > 0
+    series = res.to_vtk(tmp_path / "vtk")
+    entries = ET.parse(series).getroot().find("Collection").findall("DataSet")
+    assert [float(e.get("timestep")) for e in entries] == [0.0, res.strain[-1]]
+    first, last = (meshio.read(series.parent / e.get("file")) for e in entries)
+    n, m = packing.n, len(res.bonds)
+    for mesh, x in ((first, res.reference_positions), (last, res.positions)):
+        assert mesh.points.shape == (n, 3) and np.array_equal(mesh.points[:, :2], x) and not mesh.points[:, 2].any()
+        assert np.array_equal(mesh.cells_dict["line"], res.bonds) and len(mesh.cells_dict["vertex"]) == n
+        assert np.array_equal(mesh.point_data["radius"], res.radii)
+    lines = [k for k, c in enumerate(last.cells) if c.type == "line"][0]
+    strain, force, broken = (last.cell_data[k][lines] for k in ("strain", "force", "broken"))
+    i, j = res.bonds.T
+    gap = lambda x: np.linalg.norm(x[j] - x[i], axis=1) - res.radii[i] - res.radii[j]
+    h0 = gap(res.reference_positions)
+    np.testing.assert_allclose(strain, (gap(res.positions) - h0) / h0, rtol=1e-7, atol=1e-9)
+    intact = broken == 0
+    area = np.pi * np.mean(res.radii) ** 2
+    np.testing.assert_allclose(force[intact], binder.A * area * -np.expm1(-binder.B * strain[intact]) *
+                               (strain[intact] > 0) + binder.A * binder.B * area * np.minimum(strain[intact], 0),
+                               rtol=1e-9, atol=1e-12)
+    assert not force[~intact].any() and broken.sum() == res.info["broken"]
+    assert strain[intact].max() <= binder.stf * (1 + 1e-6)  # the hard model keeps no bond past stf
+    assert last.point_data["broken_bonds"].sum() == 2 * res.info["broken"]
+    np.testing.assert_allclose(last.point_data["displacement"][:, :2], res.positions - res.reference_positions)
+    assert not first.cell_data["broken"][lines].any() and not first.cell_data["strain"][lines].any()
+    assert sorted(p.name for p in series.parent.iterdir()) == ["frame_0000.vtu", "frame_0001.vtu", "sample.pvd"]
+    with pytest.raises(ValueError, match="is a file"):
+        res.to_vtk(series)
