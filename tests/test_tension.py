@@ -125,3 +125,19 @@ def test_bad_packings_are_refused():
     # message names A*B, not the C the user never set.
     with pytest.raises(ValueError, match=r"A\*B"):
         cj.tension(good, cj.Binder(1e6, 1e6, 2.0))
+
+
+@pytest.mark.parametrize("smooth", [None, 0.1])
+def test_the_progress_bar_says_compiling_then_shows_strain_and_stress(small_2d, capsys, smooth):
+    """The bar's last figures are the curve's last point, in % and MPa (the hard model's host
+    loop and the smooth model's driver)."""
+    import re
+
+    res = cj.tension(small_2d, cj.Binder(15.5, 29.0, 0.41), smooth=smooth, progress=True)
+    err = capsys.readouterr().err
+    assert "tension 2D (compiling)" in err
+    shown = re.findall(r"strain ([-\d.e+]+) %, stress ([-\d.e+]+) MPa", err)
+    assert shown, err[-500:]
+    strain, stress = (float(v) for v in shown[-1])
+    assert strain == pytest.approx(100 * res.strain[-1], rel=5e-3)
+    assert stress == pytest.approx(res.stress[-1], rel=5e-4, abs=1e-6 * res.max_stress)

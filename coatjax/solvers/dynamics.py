@@ -332,7 +332,7 @@ def _initial_slope(u, load, u_window):
 
 
 def run(scene, options: Dynamics = Dynamics(), *, u_max=None, failure_drop=0.5, progress=False,
-        label="") -> quasistatic.LoadPath:
+        label="", scale=(1.0, 1.0)) -> quasistatic.LoadPath:
     """Load ``scene`` dynamically at constant grip speed until it fails (or ``u_max`` / ``max_steps``).
 
     The sample has failed once, after a break, the load has stayed at or below ``failure_drop``
@@ -407,7 +407,7 @@ def run(scene, options: Dynamics = Dynamics(), *, u_max=None, failure_drop=0.5, 
     peak, chunks = max(load0, 0.0), 0
     run_failed = run_below = 0  # consecutive records after a break at or below failure_drop / stop_fraction
     u_failed, ended = None, False
-    bar = _progress(progress, label)
+    bar = quasistatic.LoadBar(progress, label, scale)
     steps = 0
     while steps < limit and not ended:
         spacing = fine if steps * du_step <= u_window else coarse
@@ -434,7 +434,7 @@ def run(scene, options: Dynamics = Dynamics(), *, u_max=None, failure_drop=0.5, 
                 ended = True
         bar.update(int(step_c[-1]) - steps)
         steps = int(step_c[-1])
-        bar.set_postfix(u=f"{steps * du_step:.3g}", load=f"{rec['load'][-1]:.3g}", broken=rec["broken"][-1])
+        bar.show(steps * du_step, rec["load"][-1], rec["broken"][-1])
     bar.close()
     if not ended and not (limit_chosen and steps * du_step >= u_max * (1 - 1e-12)):
         warnings.warn(f"{label or 'the run'} stopped at u={steps * du_step:.4g} after {steps} steps before the sample "
@@ -454,8 +454,3 @@ def run(scene, options: Dynamics = Dynamics(), *, u_max=None, failure_drop=0.5, 
     return quasistatic.LoadPath(u=u, load=load, counter=np.array(rec["counter"]), broken=np.array(rec["broken"]),
                                 tangent=tangent, x=np.asarray(scene.x0) + np.asarray(state.x), alive=np.asarray(state.alive), stats=stats)
 
-
-def _progress(enabled, label):
-    from tqdm.auto import tqdm
-
-    return tqdm(desc=label or "dynamics", unit="step", disable=not enabled, leave=False)

@@ -715,7 +715,7 @@ def _load_on_host(state, lane, options, failure_drop, axis, progress, chunk, sol
                                                                       start, s)
             if bool(decided):
                 done += 1
-                if progress is not None and done % chunk == 0:
+                if progress is not None and (done == 1 or done % chunk == 0):
                     progress(state)
     if progress is not None:
         progress(state)
@@ -799,7 +799,7 @@ class Breakage:
             bar.update(steps - seen[0])
             seen[0] = steps
             last = np.asarray(state.records)[max(int(state.n_records) - 1, 0)]
-            bar.set_postfix(u=f"{last[0]:.3g}", load=f"{last[1]:.3g}", broken=int(last[3]))
+            bar.show(float(last[0]), float(last[1]), int(last[3]))
 
         # One host solver for the run (where it has one): a pattern of its pairs, made once.
         with _host_solver(resolved(options, scene)) or contextlib.nullcontext() as solver:
@@ -811,7 +811,7 @@ class Breakage:
 
 
 def run(scene, options: QuasiStatic = QuasiStatic(), *, failure=Breakage(), u_max=None, failure_drop=0.5,
-        progress=False, label="") -> LoadPath:
+        progress=False, label="", scale=(1.0, 1.0)) -> LoadPath:
     """Load ``scene`` quasi-statically until it fails (or ``u_max`` / ``max_steps``).
 
     The one load-path driver of both bond models: ``failure`` is the strategy that steps the
@@ -821,10 +821,11 @@ def run(scene, options: QuasiStatic = QuasiStatic(), *, failure=Breakage(), u_ma
     (``load_rate``), solve each equilibrium with ``Constraints.equilibrate``'s Newton solver, and
     end once the load has fallen well below ``failure_drop`` times the peak. The driver shows the
     progress bar and warns (``warn_incomplete``) about a run that stopped before the sample
-    failed, equilibria left above the force tolerance and inexact derivatives.
+    failed, equilibria left above the force tolerance and inexact derivatives. ``scale``: the
+    sample's strain and stress per unit ``u`` and load, for the bar (``LoadBar``).
     """
     t_start = time.perf_counter()
-    bar = _progress(progress, label)
+    bar = LoadBar(progress, label, scale)
     try:
         path = failure.load(scene, options, u_max=u_max, failure_drop=failure_drop, bar=bar if progress else None,
                             label=label)
@@ -851,7 +852,28 @@ def warn_incomplete(stats, label, stacklevel=5):
                       RuntimeWarning, stacklevel=stacklevel)
 
 
-def _progress(enabled, label):
-    from tqdm.auto import tqdm
+class LoadBar:
+    """The progress bar of a loading run: load steps done, and the sample's strain (%) and stress
+    (MPa) at the last recorded equilibrium. ``scale``: strain and stress per unit of the driver's
+    ``u`` and ``load`` (the test's ``Setup``). Until the first figures come it says it is
+    compiling, since the first equilibria compile the run's programs."""
 
-    return tqdm(desc=label or "loading", unit="step", disable=not enabled, leave=False)
+    def __init__(self, enabled, label, scale=(1.0, 1.0)):
+        from tqdm.auto import tqdm
+
+        self.label, self.scale, self.compiling = label or "loading", scale, True
+        self.tqdm = tqdm(desc=self.label + " (compiling)", unit="step", disable=not enabled, leave=False)
+
+    def update(self, steps):
+        self.tqdm.update(steps)
+
+    def show(self, u, load, broken=None):
+        """The figures at load displacement ``u`` and load ``load`` (``broken`` bonds so far)."""
+        if self.compiling:
+            self.compiling = False
+            self.tqdm.set_description_str(self.label, refresh=False)
+        text = f"strain {100.0 * u * self.scale[0]:.3g} %, stress {load * self.scale[1]:.4g} MPa"
+        self.tqdm.set_postfix_str(text + ("" if broken is None else f", broken bonds {broken}"))
+
+    def close(self):
+        self.tqdm.close()

@@ -358,7 +358,7 @@ class Softening:
             failed = failed or min(rec["load"][n_before:]) < failure_drop * peak
             if bar is not None:
                 bar.update(1)
-                bar.set_postfix(u=f"{u:.3g}", load=f"{load:.3g}")
+                bar.show(u, load)
             # Far enough below the failure level that the soft failure strain no longer sees the
             # points to come (its sigmoid argument below -30), or nearly unloaded.
             if load < max(failure_drop - 30 * smooth_lib.FIGURE_SOFTNESS * float(base.width), options.stop_fraction) * peak:
