@@ -131,8 +131,8 @@ def plot_sample(result, ax=None, magnification: float | None = None, *, show_int
     """The sample in the x-y plane (3D: projected along z), deformed and cracked.
 
     Particles are drawn as circles at ``reference + magnification * displacement``; intact bonds
-    as thin grey lines between the drawn centres; failed bonds (``alive == 0``) as red lines at
-    their *reference* positions, so the crack path shows where it started, whatever the opening.
+    as thin grey lines between the drawn centres; failed bonds (``alive == 0``) as red lines
+    between the same drawn centres, so a crack shows as red bridges stretched across its opening.
 
     Args:
       result: a ``TestResult``.
@@ -175,13 +175,12 @@ def plot_sample(result, ax=None, magnification: float | None = None, *, show_int
         segs = np.stack([shown[bonds[keep, 0]], shown[bonds[keep, 1]]], axis=1)
         ax.add_collection(LineCollection(segs, colors="0.35", linewidths=0.4 if not three_d else 0.25,
                                          alpha=0.8 if not three_d else 0.4, label=INTACT_LABEL, zorder=2))
-    ref = x0[:, :2]
-    fsegs = np.stack([ref[bonds[failed, 0]], ref[bonds[failed, 1]]], axis=1) if bonds.size else np.zeros((0, 2, 2))
+    fsegs = np.stack([shown[bonds[failed, 0]], shown[bonds[failed, 1]]], axis=1) if bonds.size else np.zeros((0, 2, 2))
     ax.add_collection(LineCollection(fsegs, colors="red", linewidths=1.6, label=FAILED_LABEL, zorder=3))
 
     r_max = float(radii.max()) if radii.size else 1.0
-    lo = np.minimum(shown.min(axis=0), ref.min(axis=0)) - r_max
-    hi = np.maximum(shown.max(axis=0), ref.max(axis=0)) + r_max
+    lo = shown.min(axis=0) - r_max
+    hi = shown.max(axis=0) + r_max
     pad = 0.02 * (hi - lo)
     ax.set_xlim(lo[0] - pad[0], hi[0] + pad[0])
     ax.set_ylim(lo[1] - pad[1], hi[1] + pad[1])
@@ -191,7 +190,7 @@ def plot_sample(result, ax=None, magnification: float | None = None, *, show_int
     n_failed = int(failed.sum())
     proj = ", projected along z" if three_d else ""
     ax.set_title(f"{result.test} {dim}D sample{proj}, displacements magnified x{magnification:.3g}\n"
-                 f"intact bonds grey; {n_failed} of {bonds.shape[0]} bonds failed (red, at reference positions)",
+                 f"intact bonds grey; {n_failed} of {bonds.shape[0]} bonds failed (red)",
                  fontsize=10)
     return ax
 
@@ -204,8 +203,9 @@ def _sample_figsize(x0, radii):
     return width, float(np.clip(width * aspect + 1.3, 2.2, 8.0))
 
 
-def result_figure(result, magnification: float | None = None) -> Figure:
-    """A figure with the stress-strain curve (top) and the deformed, cracked sample (bottom)."""
+def result_figure(result, magnification: float | None = None, title: str | None = None) -> Figure:
+    """A figure with the stress-strain curve (top) and the deformed, cracked sample (bottom);
+    ``title``: what the run was (binder, sample, seed, PVC), above both."""
     x0 = np.asarray(result.reference_positions, dtype=float)
     radii = np.asarray(result.radii, dtype=float)
     width, sample_h = _sample_figsize(x0, radii)
@@ -215,13 +215,15 @@ def result_figure(result, magnification: float | None = None) -> Figure:
     top, bottom = fig.subplots(2, 1, height_ratios=[curve_h, sample_h])
     plot_curve(result, ax=top)
     plot_sample(result, ax=bottom, magnification=magnification)
+    if title:
+        fig.suptitle(title, fontsize=11)
     return fig
 
 
-def save_result_figure(result, path, dpi: int = 120, magnification: float | None = None) -> Path:
+def save_result_figure(result, path, dpi: int = 120, magnification: float | None = None, title: str | None = None) -> Path:
     """Write :func:`result_figure` to ``path`` (format from the suffix, e.g. ``.png``)."""
     path = Path(path)
-    fig = result_figure(result, magnification=magnification)
+    fig = result_figure(result, magnification=magnification, title=title)
     with io.atomic(path) as tmp:
         fig.savefig(tmp, dpi=dpi)
     return path

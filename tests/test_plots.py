@@ -32,7 +32,8 @@ def synthetic_result(n_failed=3, dim=2, seed=0):
     stress = np.array([0.0, 2.0, 3.0, 3.5, 2.5, 2.6, 1.0])
     return _Result(test="tension", strain=strain, stress=stress, modulus=2.5e4, max_stress=3.5,
                       strain_at_failure=4e-4, failed=True, options=dict(failure_drop=0.5), run_time=0.1, info={},
-                      positions=x1, reference_positions=x0, radii=np.full(n, 1.0), bonds=bonds, alive=alive)
+                      positions=x1, reference_positions=x0, radii=np.full(n, 1.0), bonds=bonds, alive=alive,
+                   bond_strain=np.zeros(len(bonds)), bond_force=np.zeros(len(bonds)))
 
 
 def _collection(ax, label, kind):
@@ -52,16 +53,18 @@ def no_pyplot_leak():
 
 
 @pytest.mark.parametrize("dim,n_failed", [(2, 3), (2, 0), (3, 5)])
-def test_sample_failed_bonds_red_at_reference(dim, n_failed, no_pyplot_leak):
+def test_sample_failed_bonds_red_where_the_particles_are_drawn(dim, n_failed, no_pyplot_leak):
     r = synthetic_result(n_failed=n_failed, dim=dim, seed=dim + n_failed)
     ax = plots.plot_sample(r)
     failed = _collection(ax, plots.FAILED_LABEL, LineCollection)
+    shown = _collection(ax, plots.PARTICLES_LABEL, EllipseCollection).get_offsets()
     segs = failed.get_segments()
     dead = np.flatnonzero(r.alive == 0)
     assert len(segs) == len(dead) == n_failed
     for seg, k in zip(segs, dead):
         i, j = r.bonds[k]
-        np.testing.assert_allclose(seg, r.reference_positions[[i, j], :2])
+        np.testing.assert_allclose(seg, shown[[i, j]])
+        assert not np.allclose(seg, r.reference_positions[[i, j], :2])  # magnified, not as loaded
     assert np.allclose(failed.get_colors()[0][:3], (1.0, 0.0, 0.0))
     intact = _collection(ax, plots.INTACT_LABEL, LineCollection)
     assert len(intact.get_segments()) == int(np.sum(r.alive != 0))
@@ -115,6 +118,7 @@ def test_real_result_figure(tension_result, tmp_path, no_pyplot_leak):
     failed = _collection(sample_ax, plots.FAILED_LABEL, LineCollection)
     assert int(np.sum(r.alive == 0)) > 0, "the tension test should have broken bonds"
     assert len(failed.get_segments()) == int(np.sum(r.alive == 0))
+    assert fig.get_suptitle() == "" and plots.result_figure(r, title="zhu-77, seed 0").get_suptitle() == "zhu-77, seed 0"
     path = plots.save_result_figure(r, tmp_path / "sub" / "fig.png")
     data = path.read_bytes()
     assert data.startswith(PNG_MAGIC) and len(data) > 10_000
