@@ -105,22 +105,29 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     sub.required = True
 
-    def geometry(p, pvc_default):
+    def geometry(p, pvc_default, saved=False):
+        """The sample's options; ``saved``: a ``--packing FILE`` may give the sample instead."""
         p.add_argument("--dim", type=int, choices=(2, 3), default=None,
                        help="2 (disc monolayer) or 3 (spheres); default: the number of --size entries")
-        p.add_argument("--size", type=parse_size, required=True,
-                       help="box lengths in radii, one per dimension: AxB (2D) or AxBxC (3D), e.g. 100x10x10")
-        p.add_argument("--seed", type=_seed, default=0, help="packing seed (default 0)")
-        p.add_argument("--pvc", type=_pvc, default=pvc_default,
+        p.add_argument("--size", type=parse_size, required=not saved, default=None,
+                       help="box lengths in radii, one per dimension: AxB (2D) or AxBxC (3D), e.g. 100x10x10"
+                       + (" (or --packing)" if saved else ""))
+        p.add_argument("--seed", type=_seed, default=None if saved else 0, help="packing seed (default 0)")
+        p.add_argument("--pvc", type=_pvc, default=None if saved else pvc_default,
                        help=f"pigment volume concentration (default {pvc_default})" if pvc_default is not None
                        else "pigment volume concentration to thin the packing to (default: as packed)")
+        if saved:
+            p.add_argument("--packing", type=Path, default=None, metavar="FILE",
+                           help="run on a saved packing (Packing.save, or coatjax pack's packing.npz) as it is, "
+                           "instead of packing one (then give no --size, --dim, --seed or --pvc)")
         p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
 
     for name, what in (("tension", "uniaxial tension to failure"), ("bending", "three-point bending to failure")):
         p = sub.add_parser(name, help=what, description=f"Pack a sample and run {what}. Writes DIR/curve.csv, "
                            "DIR/summary.json and DIR/curve.png.")
-        p.add_argument("--binder", required=True, help="Table 1 binder as SOURCE-LATEX, e.g. zhu-77 or najafi-40")
-        geometry(p, DEFAULT_PVC)
+        p.add_argument("--binder", required=True, help="Table 1 binder as SOURCE-LATEX, e.g. zhu-77 or najafi-40, "
+                       "or the film's own data as A=MPa,B=-,stf=fraction, e.g. A=9.4,B=24,stf=2.0")
+        geometry(p, DEFAULT_PVC, saved=True)
         p.add_argument("--rn", type=_positive, default=1.0, help="bond criterion: max initial gap, mean radii (default 1)")
         p.add_argument("--rb", type=_positive, default=1.0, help="bridge radius, mean radii (default 1)")
         p.add_argument("--C", type=_positive, default=None, help="overlap stiffness, MPa*radius^2 (default: library's)")
@@ -133,6 +140,9 @@ def build_parser() -> argparse.ArgumentParser:
                            help="width of the pull-up zone, radii (default: library's, 20)")
         p.add_argument("--solver", choices=("quasistatic", "dynamics"), default="quasistatic",
                        help="quasistatic (default) or dynamics")
+        p.add_argument("--vtk", action="store_true",
+                       help="also write DIR/vtk/: the sample as loaded and at the end, .vtu frames and a .pvd series "
+                       "(ParaView, OVITO)")
         p.add_argument("--smooth", type=float, default=None,
                        help="run the smooth surrogate model with this relative width in (0, 0.5] (default: the hard model)")
         p.set_defaults(func=_cmd_test, test=name)
@@ -206,8 +216,11 @@ def _check_size(args):
 
 
 def run_one(test, binder_spec, *, dim, size, pvc, seed, out, rn=1.0, rb=1.0, C=None, solver="quasistatic",
-            test_options=None, progress=True, stream=None):
-    """Pack, run one test, write ``out/curve.csv``, ``out/summary.json``, ``out/curve.png``; print the figures.
+            test_options=None, progress=True, stream=None, packing=None, vtk=False):
+    """Pack (or load ``packing``, a file ``Packing.save`` wrote, as it is: then ``dim``, ``size``,
+    ``pvc`` and ``seed`` are the file's), run one test, write ``out/curve.csv``,
+    ``out/summary.json``, ``out/curve.png`` (with ``vtk``, ``out/vtk/``: ``TestResult.to_vtk``);
+    print the figures.
 
     Raises ValueError (from the library) on bad input. Returns the ``TestResult``.
     """
@@ -220,7 +233,15 @@ def run_one(test, binder_spec, *, dim, size, pvc, seed, out, rn=1.0, rb=1.0, C=N
     except ValueError as err:
         raise ValueError(f"argument --binder {binder_spec!r}: {err}") from None
     t0 = time.perf_counter()
-    packing = coatjax.pack(dim, size, pvc=pvc, seed=seed, progress=progress)
+    if packing is None:
+        packing = coatjax.pack(dim, size, pvc=pvc, seed=seed, progress=progress)
+        sample = dict(dim=dim, size=list(size), pvc=pvc, seed=seed)
+    else:
+        source = packing
+        packing = coatjax.Packing.load(source)
+        dim, size = packing.dim, tuple(float(b) for b in packing.box)
+        sample = dict(dim=dim, size=list(size), pvc=packing.volume_fraction if dim == 3 else None, seed=None,
+                      packing=str(source))
     t_pack = time.perf_counter() - t0
     run = coatjax.tension if test == "tension" else coatjax.bending
     kwargs = dict(rn=rn, rb=rb, solver=solver, progress=progress)
@@ -234,10 +255,17 @@ def run_one(test, binder_spec, *, dim, size, pvc, seed, out, rn=1.0, rb=1.0, C=N
     (out / "summary.json").unlink(missing_ok=True)
     result = run(packing, binder, **kwargs)
     io.write_curve_csv(result, out / "curve.csv")
-    plots.save_result_figure(result, out / "curve.png")
+    where = (f"seed {seed}, PVC {pvc:g}" if sample.get("packing") is None
+             else f"packing {Path(sample['packing']).name}")
+    plots.save_result_figure(result, out / "curve.png", title=f"{test}, binder {binder_spec} (A {binder.A:g} MPa, B "
+                             f"{binder.B:g}, stf {binder.stf:g}), {dim}D {'x'.join(f'{v:g}' for v in size)}, {where}")
+    files = ["curve.csv", "curve.png"]
+    if vtk:
+        series = result.to_vtk(out / "vtk")
+        files += sorted(str(p.relative_to(out)) for p in series.parent.iterdir() if p.suffix in (".vtu", ".pvd"))
     extra = dict(binder=dict(spec=binder_spec, A=binder.A, B=binder.B, E=binder.E, stf=binder.stf),
-                 sample=dict(dim=dim, size=list(size), pvc=pvc, seed=seed, pack_time=t_pack),
-                 files=["curve.csv", "curve.png"])
+                 sample=dict(sample, pack_time=t_pack),
+                 files=files)
     io.write_summary_json(result, out / "summary.json", packing=packing, extra=extra)
     failed = "" if result.failed else "  (did not fail within the run)"
     print(f"{test} {dim}D {'x'.join(f'{s:g}' for s in size)}, binder {binder_spec} "
@@ -248,22 +276,31 @@ def run_one(test, binder_spec, *, dim, size, pvc, seed, out, rn=1.0, rb=1.0, C=N
     print(f"  run time           {result.run_time:.1f} s (test) + {t_pack:.1f} s (packing)", file=stream)
     for problem in result.problems:
         print(f"  NOT VALID: {problem}", file=stream)
-    print(f"  wrote {out / 'curve.csv'}, {out / 'summary.json'}, {out / 'curve.png'}", file=stream)
+    print(f"  wrote {out / 'curve.csv'}, {out / 'summary.json'}, {out / 'curve.png'}"
+          + (f", {out / 'vtk' / 'sample.pvd'}" if vtk else ""), file=stream)
     return result
 
 
 def _cmd_test(args):
-    _check_size(args)
+    if args.packing is not None:
+        given = [f"--{k}" for k in ("size", "dim", "seed", "pvc") if getattr(args, k) is not None]
+        if given:
+            fail(f"argument --packing: the file gives the sample; leave out {', '.join(given)}")
+    else:
+        if args.size is None:
+            fail("the following arguments are required: --size (or --packing FILE)")
+        args.seed = 0 if args.seed is None else args.seed
+        args.pvc = DEFAULT_PVC if args.pvc is None else args.pvc
+        _check_size(args)
     options = dict(grip=args.grip) if args.test == "tension" else dict(support=args.support, zone=args.zone)
     options["smooth"] = args.smooth
     run_one(args.test, args.binder, dim=args.dim, size=args.size, pvc=args.pvc, seed=args.seed, out=args.out,
-            rn=args.rn, rb=args.rb, C=args.C, solver=args.solver, test_options=options)
+            rn=args.rn, rb=args.rb, C=args.C, solver=args.solver, test_options=options, packing=args.packing,
+            vtk=args.vtk)
     return 0
 
 
 def _cmd_pack(args):
-    import numpy as np
-
     import coatjax
     from coatjax import io
 
@@ -275,8 +312,7 @@ def _cmd_pack(args):
     report.update(seed=args.seed, pvc=args.pvc, pack_time=elapsed)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    with io.atomic(out / "packing.npz") as tmp:
-        np.savez(tmp, positions=packing.positions, radii=packing.radii, box=packing.box)
+    packing.save(out / "packing.npz")
     io.write_json(report, out / "packing.json")  # last: the report marks a finished pair
     print(json.dumps(report, indent=2))
     print(f"wrote {out / 'packing.json'} and {out / 'packing.npz'} ({elapsed:.1f} s)")
@@ -387,6 +423,13 @@ def sweep_config(path) -> dict:
         if key not in cfg:
             raise ValueError(f"{path}: missing {key!r}")
     _check_sweep_config(path, cfg)
+    from coatjax.sweep import SHARED_OPTIONS
+
+    allowed = (("grip",) if cfg["test"] == "tension" else ("support", "zone")) + SHARED_OPTIONS
+    unknown = sorted(set(cfg.get("options", {})) - set(allowed))
+    if unknown:
+        raise ValueError(f"{path}: unknown [options] keys {unknown} for a {cfg['test']} sweep; allowed: {list(allowed)} "
+                         "(sweeps run the hard model, quasi-statically)")
     grid = dict(cfg.get("grid", {}))
     seeds = [int(s) for s in cfg.get("seeds", [0])]
     names = list(grid)

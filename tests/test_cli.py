@@ -106,6 +106,38 @@ def test_pack_command(tmp_path, capsys):
     assert data["positions"].shape == (report["n"], 2)
 
 
+def test_a_test_runs_on_a_saved_packing_as_on_the_packed_one(tmp_path, capsys):
+    """``--packing FILE`` runs what ``coatjax pack`` wrote, and gives the figures of the same
+    sample packed in place; ``--binder`` takes a film's own data."""
+    assert cli.main(["pack", "--size", SIZE_2D, "--out", str(tmp_path / "pack")]) == 0
+    film = "A=9.4,B=24,stf=2.0"  # zhu-77's Table 1 row
+    assert cli.main(["tension", "--binder", film, "--packing", str(tmp_path / "pack" / "packing.npz"), "--vtk",
+                     "--out", str(tmp_path / "saved")]) == 0
+    assert cli.main(["tension", "--binder", "Zhu-77", "--size", SIZE_2D, "--out", str(tmp_path / "packed")]) == 0
+    saved, packed = (json.loads((tmp_path / k / "summary.json").read_text()) for k in ("saved", "packed"))
+    for figure in ("modulus", "max_stress", "strain_at_failure"):
+        assert saved[figure] == packed[figure]
+    assert saved["binder"]["A"] == packed["binder"]["A"] == 9.4 and saved["binder"]["spec"] == film
+    assert saved["sample"]["packing"].endswith("packing.npz") and saved["sample"]["size"] == [40.0, 10.0]
+    assert saved["sample"]["seed"] is None and packed["sample"]["seed"] == 0
+    vtk = ["vtk/frame_0000.vtu", "vtk/frame_0001.vtu", "vtk/sample.pvd"]
+    assert saved["files"] == ["curve.csv", "curve.png", *vtk] and all((tmp_path / "saved" / f).is_file() for f in vtk)
+    assert packed["files"] == ["curve.csv", "curve.png"] and not (tmp_path / "packed" / "vtk").exists()
+
+
+@pytest.mark.parametrize("extra, words", [
+    (["--size", SIZE_2D], "leave out --size"), (["--seed", "1", "--pvc", "0.5"], "leave out --seed, --pvc"),
+    ([], "not a saved packing"),
+])
+def test_a_bad_saved_packing_run_exits_2_naming_why(extra, words, tmp_path, capsys):
+    notes = tmp_path / "notes.txt"
+    notes.write_text("positions")
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["bending", "--binder", "zhu-77", "--packing", str(notes), *extra, "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and words in err and "Traceback" not in err
+
+
 def test_python_dash_m(tmp_path, monkeypatch, capsys):
     # ``python -m coatjax`` runs coatjax/__main__.py; run it in-process (a subprocess would re-import JAX)
     import runpy
@@ -299,12 +331,23 @@ def test_one_out_folder_holds_one_run_at_a_time(tmp_path, capsys):
     ('pvc = "0.5"\n', "", "pvc must be a number"),
     ('size = "20x6"\n', "", "size must be a list of 2 box lengths in radii"),
     ("", '[grid]\nbinder = ["zhu-99"]\n', "grid.binder 'zhu-99': latex must be one of"),
+    ("", '[grid]\nrn = [1.0]\n[options]\ngripp = 5\n', "unknown [options] keys ['gripp']"),
+    ("", '[grid]\nrn = [1.0]\n[options]\nsmooth = 0.1\n', "unknown [options] keys ['smooth']"),
 ])
 def test_a_sweep_config_names_what_is_wrong(tmp_path, top, tables, words):
     config = tmp_path / "sweep.toml"
     size = "" if "size" in top else "size = [24, 8]\n"
-    binder = "" if "binder" in tables else '[options]\n'
+    binder = "" if "binder" in tables or "[options]" in tables else '[options]\n'
     config.write_text('test = "tension"\ndim = 2\n' + size + top + tables + binder)
     with pytest.raises(ValueError) as err:
         cli.sweep_config(config)
     assert str(config) in str(err.value) and words in str(err.value)
+
+
+def test_a_sweep_config_takes_binders_by_name_in_any_case_or_by_their_film_data(tmp_path):
+    config = tmp_path / "sweep.toml"
+    config.write_text('test = "bending"\ndim = 2\nsize = [24, 8]\n[grid]\nbinder = ["Zhu-77", "A=15.5,B=29,stf=0.41"]\n'
+                      '[options]\nsupport = 4.0\n')
+    cfg = cli.sweep_config(config)
+    assert [(r["A"], r["B"], r["stf"]) for r in cfg["rows"]] == [(9.4, 24.0, 2.0), (15.5, 29.0, 0.41)]
+    assert cfg["options"] == {"support": 4.0}
