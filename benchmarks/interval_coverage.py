@@ -12,6 +12,8 @@ binomial 95 % range of that count for intervals that are right (so a count outsi
 intervals are too narrow or too wide), the median relative half-width and the fits that did not
 converge are printed and written to ``interval_coverage.json`` in ``--out``.
 
+The file is rewritten after every twin; ``--resume`` keeps the twins it holds and fits the rest.
+
 Usage: ``python benchmarks/interval_coverage.py --out docs/results``.
 """
 import argparse
@@ -25,6 +27,7 @@ import numpy as np
 from scipy import stats
 
 import coatjax as cj
+from coatjax import io
 from fitting import Target, calibrate
 from fitting.loss import ensemble_figures
 from fitting.targets import QUANTITIES as FIGURES
@@ -45,6 +48,7 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=12)
     ap.add_argument("--seed", type=int, default=0, help="seed of the noise draws")
     ap.add_argument("--out", type=Path, default=Path("docs/results"))
+    ap.add_argument("--resume", action="store_true", help="keep the twins saved in --out and fit the rest")
     args = ap.parse_args(argv)
     size = tuple(float(s) for s in args.size.split("x"))
     binder = cj.parse_binder(args.binder)
@@ -60,9 +64,30 @@ def main(argv=None):
     truth_seconds = time.perf_counter() - t0
     truth_values = np.array([mean[test][FIGURES.index(q)] for test, q in TARGETS])
     rng = np.random.default_rng(args.seed)
+    setup = dict(size=args.size, binder=args.binder, truth=truth, truth_seeds=args.truth_seeds,
+                 fit_seeds=args.fit_seeds, sigma=args.sigma, smooth=args.smooth, steps=args.steps,
+                 noise_seed=args.seed, targets=[test + " " + q for test, q in TARGETS])
+    path = args.out / "interval_coverage.json"
     twins = []
+    if args.resume and path.exists():
+        saved = json.loads(path.read_text())
+        if {k: saved.get(k) for k in setup} != json.loads(json.dumps(setup)):
+            raise SystemExit(f"{path} holds twins of another set-up; pass another --out")
+        twins = saved["twins"][:args.replicates]
+        print(f"{path}: {len(twins)} twins kept", flush=True)
+
+    def save():
+        record = dict(command=" ".join(["python", *(a for a in sys.argv if a != "--resume")]), **setup,
+                      replicates=args.replicates, truth_values=truth_values.tolist(), pack_seconds=pack_seconds,
+                      truth_seconds=truth_seconds, unconverged=sum(not t["converged"] for t in twins),
+                      summary=coverage(twins, truth), twins=twins)
+        io.write_json(record, path)  # after every twin: a stopped run keeps what it fitted
+        return record
+
     for k in range(args.replicates):
         values = truth_values * (1 + args.sigma * rng.standard_normal(truth_values.size))
+        if k < len(twins):  # the noise is a fixed sequence: a kept twin's draw is skipped
+            continue
         targets = [Target(test, q, float(v), args.sigma * float(t), source=f"twin {k}")
                    for (test, q), v, t in zip(TARGETS, values, truth_values)]
         t1 = time.perf_counter()
@@ -74,29 +99,28 @@ def main(argv=None):
         covered = {n: bool(abs(fit.params[n] - truth[n]) <= 1.96 * fit.uncertainty[n]) for n in truth}
         twins.append(dict(params=fit.params, uncertainty=fit.uncertainty, covered=covered, converged=fit.converged,
                           reason=fit.reason, sample_runs=fit.simulations, seconds=seconds))
+        save()
         print(f"twin {k + 1}/{args.replicates}: " + ", ".join(
             f"{n} {fit.params[n]:.4g} +- {1.96 * fit.uncertainty[n]:.3g} ({'in' if covered[n] else 'OUT'})" for n in truth)
               + f"; {fit.simulations} sample-runs, {seconds:.0f} s{'' if fit.converged else ', not converged'}",
               flush=True)
-    n = len(twins)
-    # The counts a right 95 % interval gives in 95 % of such studies (binomial, n twins).
-    expected = [int(stats.binom.ppf(0.025, n, 0.95)), int(stats.binom.ppf(0.975, n, 0.95))]
-    summary = {name: dict(covered=sum(t["covered"][name] for t in twins), of=n, expected_range=expected,
-                          median_half_width=float(np.median([1.96 * t["uncertainty"][name] / truth[name] for t in twins])))
-               for name in truth}
-    for name, s in summary.items():
-        print(f"{name}: truth inside the 95 % interval in {s['covered']} of {n} twins (right intervals: "
-              f"{expected[0]} to {expected[1]}); median half-width {100 * s['median_half_width']:.1f} % of the truth")
-    record = dict(command=" ".join(["python", *sys.argv]), size=args.size, binder=args.binder, truth=truth,
-                  truth_seeds=args.truth_seeds, fit_seeds=args.fit_seeds, sigma=args.sigma, smooth=args.smooth,
-                  steps=args.steps, noise_seed=args.seed, targets=[test + " " + q for test, q in TARGETS],
-                  truth_values=truth_values.tolist(), pack_seconds=pack_seconds, truth_seconds=truth_seconds,
-                  unconverged=sum(not t["converged"] for t in twins), summary=summary, twins=twins)
-    args.out.mkdir(parents=True, exist_ok=True)
-    path = args.out / "interval_coverage.json"
-    path.write_text(json.dumps(record, indent=1))
+    record = save()
+    for name, s in record["summary"].items():
+        print(f"{name}: truth inside the 95 % interval in {s['covered']} of {s['of']} twins (right intervals: "
+              f"{s['expected_range'][0]} to {s['expected_range'][1]}); median half-width "
+              f"{100 * s['median_half_width']:.1f} % of the truth")
     print(f"wrote {path}")
 
+
+def coverage(twins, truth) -> dict:
+    """Per parameter: the twins whose 95 % interval holds the truth, the range of that count that
+    right intervals give in 95 % of such studies (binomial), and the median relative half-width."""
+    n = len(twins)
+    expected = [int(stats.binom.ppf(0.025, n, 0.95)), int(stats.binom.ppf(0.975, n, 0.95))]
+    return {name: dict(covered=sum(t["covered"][name] for t in twins), of=n, expected_range=expected,
+                       median_half_width=float(np.median([1.96 * t["uncertainty"][name] / truth[name]
+                                                          for t in twins])))
+            for name in truth}
 
 if __name__ == "__main__":
     main()

@@ -632,7 +632,37 @@ def ensembles(res: Results) -> str:
     if not names:
         out.append(missing(["twin_ensemble.json"], "python benchmarks/twin_ensemble.py --out docs/results"))
     out += ["", "### A fit that knows when it failed", ""] + _twin_flags(res)
+    out += ["", "### Do the intervals cover?", ""] + _interval_coverage(res)
     return "\n".join(out)
+
+
+def _interval_coverage(res: Results) -> list[str]:
+    """``interval_coverage.json`` (benchmarks/interval_coverage.py): how often the 95 % intervals hold
+    the truth over repeated noisy twins."""
+    name, command = "interval_coverage.json", "python benchmarks/interval_coverage.py --out docs/results"
+    if not res.exists(name):
+        return [missing([name], command)]
+    d = res.json(name)
+    t = d["truth"]
+    size = f"{d['size'].count('x') + 1}D {d['size']}"
+    n = len(d["twins"])
+    stopped = "" if n == d.get("replicates", n) else f" (of {d['replicates']}: stopped)"
+    out = [source(res, [name], d.get("command", command), "benchmarks/interval_coverage.py"), "",
+           f"{n} twins{stopped}. Each draws the targets ({', '.join(d['targets'])}) as the smooth model's "
+           f"(w = {num(d['smooth'], 2)}) mean over {size} packings of seeds {d['truth_seeds'][0]} to "
+           f"{d['truth_seeds'][1] - 1} at {d['binder']} (A = {num(t['A'], 4)} MPa, B = {num(t['B'], 4)}), rn = "
+           f"{num(t['rn'], 3)}, times 1 + {num(d['sigma'], 2)} N(0, 1), and fits A, B and rn with "
+           f"`calibrate(..., residuals=\"smooth\")` from the truth on seeds {d['fit_seeds'][0]} to "
+           f"{d['fit_seeds'][1] - 1}. *Covered*: |fitted - truth| <= 1.96 sigma. *Right intervals*: the counts "
+           f"that correct 95 % intervals give in 95 % of such studies of {n} twins (binomial).", ""]
+    rows = [[k, f"{s['covered']} of {s['of']}", f"{s['expected_range'][0]} to {s['expected_range'][1]}",
+             pct(s["median_half_width"], 2)] for k, s in d["summary"].items()]
+    out.append(table(["parameter", "covered", "right intervals", "median half-width (of the truth)"], rows))
+    seconds = [w["seconds"] for w in d["twins"]]
+    runs = [w["sample_runs"] for w in d["twins"]]
+    out += ["", f"{d['unconverged']} of {n} fits not converged; per twin a median of {int(statistics.median(runs))} "
+            f"sample-runs and {num(statistics.median(seconds) / 60, 2)} min."]
+    return out
 
 
 def _twin_flags(res: Results) -> list[str]:
