@@ -178,9 +178,9 @@ class Packing:
                 arrays = {k: data[k] for k in PACKING_ARRAYS}
         except (OSError, EOFError, zipfile.BadZipFile, pickle.UnpicklingError) as err:
             raise ValueError(f"{path}: not a saved packing ({type(err).__name__}: {err})") from None
-        except ValueError as err:
-            raise ValueError(str(err) if str(err).startswith(str(path)) else f"{path}: not a saved packing ({err})") \
-                from None
+        except ValueError as err:  # np.load takes a file that is no archive for a pickle, and refuses it
+            raise ValueError(str(err) if str(err).startswith(str(path)) else
+                             f"{path}: not a saved packing (not a NumPy .npz archive)") from None
         try:
             return cls(**arrays)
         except ValueError as err:
