@@ -438,12 +438,12 @@ def sweep_config(path) -> dict:
         for combo in itertools.product(*(grid[n] for n in names)) if names else [()]:
             row = dict(seed=seed, **dict(zip(names, combo)))
             if "binder" in row:
-                b = _toml_binder(path, "grid.binder", row.pop("binder"))
+                b = _toml_binder(path, "grid.binder", row["binder"])
                 row.update(A=b.A, B=b.B, stf=b.stf)
             rows.append(row)
     params = dict(cfg.get("params", {}))
-    if "binder" in params:
-        b = _toml_binder(path, "params.binder", params.pop("binder"))
+    if "binder" in params and not isinstance(params["binder"], list):
+        b = _toml_binder(path, "params.binder", params["binder"])
         params.update(A=b.A, B=b.B, stf=b.stf)
     for k, v in params.items():
         if isinstance(v, list):
@@ -454,6 +454,10 @@ def sweep_config(path) -> dict:
         else:
             for row in rows:
                 row[k] = v
+    if isinstance(params.get("binder"), list):  # one binder per row
+        for k, row in enumerate(rows):
+            b = _toml_binder(path, f"params.binder[{k}]", row["binder"])
+            row.update(A=b.A, B=b.B, stf=b.stf)
     missing = [k for k in ("A", "B", "stf") if any(k not in r for r in rows)]
     if missing:
         raise ValueError(f"{path}: every row needs {missing}: give them (or a binder) in [params] or [grid]")
@@ -462,9 +466,11 @@ def sweep_config(path) -> dict:
 
 
 SWEEP_KEYS = ("seed", "A", "B", "stf", "rn", "rb", "pvc")  # what makes a row of sweep.csv the row it is
-# sweep.csv: each row's packing by its seed and the PVC it ran at (the row index into the list of
-# packings, ``Table``'s ``packing``, says nothing in a file), then the figures and flags.
-SWEEP_COLUMNS = SWEEP_KEYS + ("modulus", "max_stress", "strain_at_failure", "failed", "valid", "problems", "bonds")
+# sweep.csv: the binder's name (where the row named one) and the sample's size, each row's packing
+# by its seed and the PVC it ran at (the row index into the list of packings, ``Table``'s
+# ``packing``, says nothing in a file), then the figures and flags.
+SWEEP_COLUMNS = ("binder", "size") + SWEEP_KEYS + ("modulus", "max_stress", "strain_at_failure", "failed", "valid",
+                                                   "problems", "bonds")
 SWEEP_CHUNK = 16  # rows run between two writes of sweep.csv: what a killed sweep can lose
 
 
@@ -493,7 +499,7 @@ def resumable_sweep_rows(path) -> dict:
                 raise ValueError("cut short")
             key = _sweep_key(row)
             parsed = dict(zip(SWEEP_KEYS, key), **{k: float(row[k]) for k in figures}, bonds=int(row["bonds"]),
-                          problems=row["problems"])
+                          problems=row["problems"], binder=row["binder"], size=row["size"])
             for k in ("failed", "valid"):
                 if row[k] not in ("True", "False"):
                     raise ValueError(f"{k} {row[k]!r}")
@@ -517,7 +523,9 @@ def _cmd_sweep(args):
     cfg = sweep_config(args.config)
     out = Path(args.out)
     (out / "sweep.json").unlink(missing_ok=True)  # the completion mark, written last
-    rows = [dict(r, rn=r.get("rn", 1.0), rb=r.get("rb", 1.0), pvc=r.get("pvc", cfg["pvc"])) for r in cfg["rows"]]
+    size = "x".join(f"{v:g}" for v in cfg["size"])
+    rows = [dict(r, rn=r.get("rn", 1.0), rb=r.get("rb", 1.0), pvc=r.get("pvc", cfg["pvc"]), binder=r.get("binder", ""),
+                 size=size) for r in cfg["rows"]]
     keys = [_sweep_key(r) for r in rows]
     done = resumable_sweep_rows(out / "sweep.csv") if args.resume and (out / "sweep.csv").exists() else {}
     todo = [k for k, key in enumerate(keys) if key not in done]
@@ -532,7 +540,8 @@ def _cmd_sweep(args):
                          pvc=None if all(r.get("pvc") == cfg["pvc"] for r in part) else column("pvc"),
                          progress=True, **cfg["options"])
         for local, r in enumerate(part):
-            done[_sweep_key(r)] = dict({n: table[n][local] for n in SWEEP_COLUMNS[1:]}, seed=r["seed"], pvc=r["pvc"])
+            done[_sweep_key(r)] = dict({n: table[n][local] for n in SWEEP_COLUMNS[3:]}, seed=r["seed"], pvc=r["pvc"],
+                                       binder=r["binder"], size=r["size"])
         # After every chunk: a killed sweep keeps what it has, and --resume takes up the rest.
         with io.atomic(out / "sweep.csv") as tmp, open(tmp, "w", newline="") as fh:
             writer = csv.writer(fh)
@@ -543,15 +552,19 @@ def _cmd_sweep(args):
                                      for v in (done[key][n] for n in SWEEP_COLUMNS)])
     columns = {n: np.array([done[key][n] for key in keys]) for n in SWEEP_COLUMNS}
     table = cj.Table(columns=columns, results=[None] * len(rows), seconds=time.perf_counter() - t0)
-    varied = [k for k in ("rn", "A", "B", "stf", "rb", "pvc") if len(set(np.asarray(table[k]).tolist())) > 1]
+    # Rows that name their binders are told apart by name, not by the A, B and stf the names set.
+    names = set(table["binder"].tolist())
+    by_name = len(names) > 1 and "" not in names
+    inputs = ("rn", "rb", "pvc") if by_name else ("rn", "A", "B", "stf", "rb", "pvc")
+    varied = [k for k in inputs if len(set(np.asarray(table[k]).tolist())) > 1]
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 3, figsize=(12, 3.6))
-    x = varied[0] if varied else "A"
-    by = varied[1] if len(varied) > 1 else None
+    x = varied[0] if varied else ("binder" if by_name else "A")
+    by = "binder" if by_name and varied else (varied[1] if len(varied) > 1 else None)
     for ax, q in zip(axes, ("modulus", "max_stress", "strain_at_failure")):
         table.plot(x, q, ax=ax, by=by)
     fig.suptitle(f"{cfg['test']}, {cfg['dim']}D {'x'.join(f'{v:g}' for v in cfg['size'])} radii, PVC {cfg['pvc']:g}, "

@@ -95,7 +95,8 @@ class Table:
             (v, self[by] == v) for v in np.unique(self[by])]
         for value, rows in groups:
             order = np.argsort(self[x][rows])
-            ax.plot(self[x][rows][order], self[y][rows][order], "o-", label=None if by is None else f"{by}={value:g}")
+            label = None if by is None else (value if isinstance(value, str) else f"{by}={value:g}")
+            ax.plot(self[x][rows][order], self[y][rows][order], "o-", label=label)
         ax.set(xlabel=AXIS_LABELS.get(x, x), ylabel=AXIS_LABELS.get(y, y))
         if by is not None:
             ax.legend(fontsize=8)
@@ -103,7 +104,7 @@ class Table:
 
 
 # Axis labels with units: columns are in MPa, fractions and mean radii.
-AXIS_LABELS = dict(A="A (MPa)", B="B", stf="stf (fraction)", rn="rn (mean radii)", rb="rb (mean radii)", pvc="PVC",
+AXIS_LABELS = dict(binder="binder", A="A (MPa)", B="B", stf="stf (fraction)", rn="rn (mean radii)", rb="rb (mean radii)", pvc="PVC",
                    modulus="modulus (MPa)", max_stress="max stress (MPa)", strain_at_failure="strain at failure",
                    bonds="bonds")
 

@@ -234,6 +234,8 @@ def test_sweep_command_runs_a_toml_grid(tmp_path):
     with open(out / "sweep.csv", newline="") as fh:
         rows = list(csv.DictReader(fh))
     assert [(float(r["A"]), float(r["rn"])) for r in rows] == [(15.5, 0.9), (15.5, 1.1), (4.9, 0.9), (4.9, 1.1)]
+    assert [r["binder"] for r in rows] == ["zhu-58", "zhu-58", "najafi-80", "najafi-80"]
+    assert all(r["size"] == "24x8" for r in rows)
     assert all(float(r["modulus"]) > 0 and r["seed"] == "0" for r in rows)
     assert (out / "sweep.png").read_bytes().startswith(PNG_MAGIC)
     assert json.loads((out / "sweep.json").read_text())["runs"] == 4
@@ -350,4 +352,9 @@ def test_a_sweep_config_takes_binders_by_name_in_any_case_or_by_their_film_data(
                       '[options]\nsupport = 4.0\n')
     cfg = cli.sweep_config(config)
     assert [(r["A"], r["B"], r["stf"]) for r in cfg["rows"]] == [(9.4, 24.0, 2.0), (15.5, 29.0, 0.41)]
+    assert [r["binder"] for r in cfg["rows"]] == ["Zhu-77", "A=15.5,B=29,stf=0.41"]
     assert cfg["options"] == {"support": 4.0}
+    config.write_text('test = "bending"\ndim = 2\nsize = [24, 8]\n[grid]\nrn = [0.9, 1.1]\n'
+                      '[params]\nbinder = ["zhu-38", "najafi-40"]\n')
+    cfg = cli.sweep_config(config)  # one binder per row
+    assert [(r["binder"], r["A"], r["rn"]) for r in cfg["rows"]] == [("zhu-38", 32.0, 0.9), ("najafi-40", 11.0, 1.1)]
