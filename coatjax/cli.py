@@ -141,8 +141,8 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--solver", choices=("quasistatic", "dynamics"), default="quasistatic",
                        help="quasistatic (default) or dynamics")
         p.add_argument("--vtk", action="store_true",
-                       help="also write DIR/vtk/: the sample as loaded and at the end, .vtu frames and a .pvd series "
-                       "(ParaView, OVITO)")
+                       help="also write DIR/vtk/: the sample at every point of the curve, .vtu frames and a .pvd "
+                       "series (ParaView, OVITO)")
         p.add_argument("--smooth", type=float, default=None,
                        help="run the smooth surrogate model with this relative width in (0, 0.5] (default: the hard model)")
         p.set_defaults(func=_cmd_test, test=name)
@@ -248,6 +248,8 @@ def run_one(test, binder_spec, *, dim, size, pvc, seed, out, rn=1.0, rb=1.0, C=N
     if C is not None:
         kwargs["C"] = C
     kwargs.update({k: v for k, v in (test_options or {}).items() if v is not None})
+    if vtk:
+        kwargs["frames"] = True  # a frame per point of the curve
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     # summary.json marks a finished set: removed before the run, written last, naming the files

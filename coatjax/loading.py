@@ -19,7 +19,7 @@ from coatjax import scene as scene_lib
 from coatjax import summary
 from coatjax.binder import Binder
 from coatjax.model import CONTACT_FACTOR, BondModel, LoadControl
-from coatjax.result import TestResult
+from coatjax.result import Frame, TestResult
 from coatjax.solvers import quasistatic, sensitivity
 
 @dataclasses.dataclass(frozen=True)
@@ -104,6 +104,7 @@ class Job:
     contact: bool
     contact_factor: float | None
     derivatives: bool
+    frames: bool
     used: dict
     x: np.ndarray
     radii: np.ndarray
@@ -120,7 +121,7 @@ class Job:
             from coatjax.solvers import dynamics
 
             return dynamics.run(self.scene, self.options, **kw)
-        return quasistatic.run(self.scene, self.options, failure=self.failure, **kw)
+        return quasistatic.run(self.scene, self.options, failure=self.failure, frames=self.frames, **kw)
 
     @property
     def failure(self):
@@ -164,13 +165,17 @@ class Job:
         if jacobian is not None:
             info["jacobian"] = jacobian
         bond_strain, bond_force = _final_bonds(scene, path.x, np.asarray(alive)[real], real)
+        frames = ()
+        if path.frames is not None:
+            frames = tuple(Frame(float(e), float(s), xk, ak[real], *_final_bonds(scene, xk, ak[real], real))
+                           for e, s, xk, ak in zip(strain_curve, stress_curve, path.frames.positions, path.frames.alive))
         return TestResult(
             test=self.name, strain=strain_curve, stress=stress_curve,
             modulus=modulus, max_stress=peak, strain_at_failure=fail_strain, failed=failed,
             options=self.used, run_time=time.perf_counter() - t_start, info=info, problems=problems,
             positions=path.x, reference_positions=x, radii=self.radii,
             bonds=np.stack([np.asarray(scene.bond_i), np.asarray(scene.bond_j)], axis=1)[real],
-            alive=np.asarray(alive)[real], bond_strain=bond_strain, bond_force=bond_force,
+            alive=np.asarray(alive)[real], bond_strain=bond_strain, bond_force=bond_force, frames=frames,
         )
 
 
@@ -233,11 +238,13 @@ def prepare(name, make_setup, packing, binder, model: BondModel, control: LoadCo
         options = options or dynamics.Dynamics()
     used = dict(rn=rn, rb=rb, C=float(C), contact=bool(model.contact), compression=model.compression,
                 strain=model.strain, solver=control.solver, solver_options=dataclasses.asdict(options),
-                max_strain=control.max_strain, failure_drop=control.failure_drop, smooth=width, **extra_options)
+                max_strain=control.max_strain, failure_drop=control.failure_drop, frames=control.frames, smooth=width,
+                **extra_options)
     u_max = None if control.max_strain is None else control.max_strain / setup.strain_per_u
     return Job(name=name, scene=scene, setup=setup, binder=binder, width=width, options=options,
                solver=control.solver, u_max=u_max, failure_drop=control.failure_drop, contact=bool(model.contact),
-               contact_factor=contact_factor, derivatives=derivatives, used=used, x=x, radii=radii)
+               contact_factor=contact_factor, derivatives=derivatives, frames=control.frames, used=used, x=x,
+               radii=radii)
 
 
 def _smallest_gap(x, radii, box):

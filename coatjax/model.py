@@ -86,15 +86,22 @@ class LoadControl:
         loads to 100x the strain of the first break predicted by the initial tangent.
       failure_drop: the sample has failed once the stress falls to this fraction of the peak
         (0 < failure_drop <= 0.99).
+      frames: also keep the sample at every point of the curve (``TestResult.frames``: positions
+        and bond states, N x dim + 3 M floats a point; what ``to_vtk`` writes as a series). The
+        quasi-static solver only.
     """
 
     solver: str = "quasistatic"
     solver_options: object = None
     max_strain: float | None = None
     failure_drop: float = 0.5
+    frames: bool = False
 
     def __post_init__(self):
         _validate.choice("solver", self.solver, SOLVERS)
+        _validate.boolean("frames", self.frames)
+        if self.frames and self.solver != "quasistatic":
+            raise ValueError("frames needs solver='quasistatic' (the dynamics solver keeps no states between steps)")
         _validate.positive("failure_drop", self.failure_drop, upper=0.99)
         if self.max_strain is not None:
             _validate.positive("max_strain", self.max_strain, upper=10.0)

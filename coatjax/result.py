@@ -3,8 +3,22 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from typing import NamedTuple
 
 import numpy as np
+
+
+class Frame(NamedTuple):
+    """The sample at one point of a test's curve: ``strain`` and ``stress`` there (fraction,
+    MPa), ``positions`` (N, dim), and per bond ``alive`` (its state), ``bond_strain`` and
+    ``bond_force`` (MPa * length^2, positive pulling, 0 once broken)."""
+
+    strain: float
+    stress: float
+    positions: np.ndarray
+    alive: np.ndarray
+    bond_strain: np.ndarray
+    bond_force: np.ndarray
 
 
 @dataclasses.dataclass(frozen=True)
@@ -27,6 +41,7 @@ class TestResult:
       problems: why the figures cannot be trusted, in words (equilibria above the force
         tolerance, grips that do not balance, contacts the set-up missed); empty when they can.
       valid: whether ``problems`` is empty.
+      frames: with ``frames=True`` (``LoadControl``), a ``Frame`` per point of the curve; else ().
     """
 
     __test__ = False  # not a pytest test class, despite the name
@@ -49,6 +64,7 @@ class TestResult:
     bond_strain: np.ndarray = dataclasses.field(repr=False)
     bond_force: np.ndarray = dataclasses.field(repr=False)
     problems: tuple = ()
+    frames: tuple = dataclasses.field(default=(), repr=False)
 
     @property
     def valid(self) -> bool:

@@ -123,8 +123,8 @@ def _geometry(test):
 
 # The options a sweep takes, the same for every row: the bond model's and the load control's
 # fields, less those a row varies (rn, rb) and those the batched loop does not run (the smooth
-# model, the dynamics solver).
-SHARED_OPTIONS = tuple(n for n in MODEL_FIELDS + CONTROL_FIELDS if n not in ("rn", "rb", "smooth", "solver"))
+# model, the dynamics solver, frames).
+SHARED_OPTIONS = tuple(n for n in MODEL_FIELDS + CONTROL_FIELDS if n not in ("rn", "rb", "smooth", "solver", "frames"))
 
 
 def _setup(test, geometry):

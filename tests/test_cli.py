@@ -120,8 +120,9 @@ def test_a_test_runs_on_a_saved_packing_as_on_the_packed_one(tmp_path, capsys):
     assert saved["binder"]["A"] == packed["binder"]["A"] == 9.4 and saved["binder"]["spec"] == film
     assert saved["sample"]["packing"].endswith("packing.npz") and saved["sample"]["size"] == [40.0, 10.0]
     assert saved["sample"]["seed"] is None and packed["sample"]["seed"] == 0
-    vtk = ["vtk/frame_0000.vtu", "vtk/frame_0001.vtu", "vtk/sample.pvd"]
+    vtk = [f"vtk/frame_{k:04d}.vtu" for k in range(len(saved["strain"]))] + ["vtk/sample.pvd"]  # a frame a point
     assert saved["files"] == ["curve.csv", "curve.png", *vtk] and all((tmp_path / "saved" / f).is_file() for f in vtk)
+    assert saved["options"]["frames"] is True and packed["options"]["frames"] is False
     assert packed["files"] == ["curve.csv", "curve.png"] and not (tmp_path / "packed" / "vtk").exists()
 
 

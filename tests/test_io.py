@@ -104,3 +104,37 @@ def test_vtk_frames_hold_the_particles_and_bonds_meshio_reads_back(tmp_path):
     assert sorted(p.name for p in series.parent.iterdir()) == ["frame_0000.vtu", "frame_0001.vtu", "sample.pvd"]
     with pytest.raises(ValueError, match="is a file"):
         res.to_vtk(series)
+
+
+@pytest.mark.parametrize("smooth", [None, 0.1])
+def test_frames_follow_the_curve_point_by_point(tmp_path, smooth):
+    """``frames=True`` keeps the sample at every point of the curve (hard and smooth drivers):
+    the first as loaded, each bond's state never recovering, the last as the result ends; the
+    figures are those of the run without frames, and to_vtk writes one file per frame."""
+    import xml.etree.ElementTree as ET
+
+    packing = cj.pack(2, (20, 6), seed=0)
+    binder = cj.binder_from_table("zhu", 58)
+    plain = cj.tension(packing, binder, smooth=smooth)
+    res = cj.tension(packing, binder, smooth=smooth, frames=True)
+    assert (res.modulus, res.max_stress, res.strain_at_failure) == (plain.modulus, plain.max_stress,
+                                                                    plain.strain_at_failure)
+    assert plain.frames == () and len(res.frames) == len(res.strain) > 5
+    assert [f.strain for f in res.frames] == list(res.strain) and [f.stress for f in res.frames] == list(res.stress)
+    assert np.array_equal(res.frames[0].positions, res.reference_positions) and res.frames[0].alive.min() > 0
+    np.testing.assert_allclose(res.frames[-1].positions, res.positions, atol=1e-9)
+    np.testing.assert_allclose(res.frames[-1].alive, res.alive, atol=1e-12)
+    alive = np.array([f.alive for f in res.frames])
+    assert np.all(np.diff(alive, axis=0) <= 1e-12)  # a broken or softened bond never recovers
+    if smooth is None:
+        assert [int(np.sum(f.alive == 0)) for f in res.frames][-1] == res.info["broken"]
+    series = res.to_vtk(tmp_path / "vtk")
+    entries = ET.parse(series).getroot().find("Collection").findall("DataSet")
+    assert [float(e.get("timestep")) for e in entries] == list(res.strain)
+    assert len(list((tmp_path / "vtk").glob("frame_*.vtu"))) == len(res.frames)
+    plain.to_vtk(tmp_path / "vtk")  # a shorter series into the same folder leaves no stale frames
+    assert sorted(p.name for p in (tmp_path / "vtk").iterdir()) == ["frame_0000.vtu", "frame_0001.vtu", "sample.pvd"]
+    with pytest.raises(ValueError, match="frames must be True or False"):
+        cj.LoadControl(frames="yes")
+    with pytest.raises(ValueError, match="frames needs solver='quasistatic'"):
+        cj.tension(packing, binder, solver="dynamics", frames=True)

@@ -135,6 +135,28 @@ class LoadPath:
     dtangent: np.ndarray | None = None
     kappa: np.ndarray | None = None
     weights: np.ndarray | None = None
+    frames: "Frames | None" = None
+
+
+class Frames:
+    """The sample at each recorded equilibrium of a run (the curve's points), kept on the host as
+    the run records them: positions (length) and bond states, for ``TestResult.frames``. A run
+    that keeps them hands ``keep`` its loop state after every equilibrium (``_Loop.x_rec``,
+    ``alive_rec``), or ``add`` each recorded state (the smooth model's driver)."""
+
+    def __init__(self, scene, alive=None):
+        self.x0 = np.asarray(scene.x0, np.float64)
+        self.positions = [self.x0.copy()]  # the curve's first point: the packing as loaded
+        self.alive = [np.asarray(scene.bond_mask if alive is None else alive, np.float64)]
+
+    def add(self, displacement, alive):
+        self.positions.append(self.x0 + np.asarray(displacement, np.float64))
+        self.alive.append(np.asarray(alive, np.float64))
+
+    def keep(self, state):
+        """Add the loop's last record if it is new: one equilibrium records once at most."""
+        if int(state.n_records) > len(self.positions):
+            self.add(state.x_rec, state.alive_rec)
 
 
 # Where the direct solver starts to win (after compilation, Zhu 77 % tension to failure at rn = 1,
@@ -392,6 +414,8 @@ class _Loop(NamedTuple):
     iterations: jax.Array
     n_records: jax.Array
     records: jax.Array    # (R, 4): u, load, counter, broken
+    x_rec: jax.Array      # the last recorded equilibrium and the bond states it was solved with
+    alive_rec: jax.Array  # (what ``Frames`` keeps of each record)
     counts: jax.Array     # (6,) minimisations, Newton steps, CG steps, unconverged, refinements,
     #                       unconverged before failure
     max_residual: jax.Array
@@ -603,7 +627,8 @@ def _decide(c: _Loop, lane: Lane, options: QuasiStatic, failure_drop, du, u_try,
         dforce=dforce, first_overlap=jnp.where(overlap & jnp.isinf(c.first_overlap), u_try, c.first_overlap),
         steps=c.steps + accept, refinements=jnp.where(refine, c.refinements + 1, jnp.where(done, 0, c.refinements)),
         cascade=jnp.where(defer, c.cascade, breaking), polish=defer, ended=ended, iterations=c.iterations + 1,
-        n_records=c.n_records + record, records=records,
+        n_records=c.n_records + record, records=records, x_rec=jnp.where(record, x_eq, c.x_rec),
+        alive_rec=jnp.where(record, c.alive, c.alive_rec),
         # The sixth counter: unconverged equilibria before the sample failed, the ones that can
         # make a figure wrong (past failure, loose fragments need not settle).
         counts=jnp.concatenate([counts.at[4].add(refine), jnp.where(jnp.isinf(c.u_failed), counts[3:4], 0)])
@@ -627,7 +652,8 @@ def _start(lane: Lane, options: QuasiStatic) -> _Loop:
     return _Loop(x=rest, eps_prev=jnp.zeros_like(scene.h0), alive=scene.bond_mask.astype(dtype), held=lane.held,
                  velocity=lane.path, x_new=rest, x_failed=rest, u=zero, du=lane.du, u_try=zero, peak=zero, u_failed=inf,
                  deps=zero, dforce=zero, first_overlap=inf, steps=0, refinements=0, cascade=False, polish=False,
-                 ended=False, iterations=0, n_records=1, records=jnp.zeros((n_rec, 4), dtype), counts=jnp.zeros(6, int),
+                 ended=False, iterations=0, n_records=1, records=jnp.zeros((n_rec, 4), dtype),
+                 x_rec=rest, alive_rec=scene.bond_mask.astype(dtype), counts=jnp.zeros(6, int),
                  max_residual=zero)
 
 
@@ -790,11 +816,16 @@ class Breakage:
     failure), or until the load falls below ``stop_fraction`` of the peak.
     """
 
-    def load(self, scene, options: QuasiStatic, *, u_max, failure_drop, bar, label) -> LoadPath:
+    def load(self, scene, options: QuasiStatic, *, u_max, failure_drop, bar, label, frames=False) -> LoadPath:
         t_start = time.perf_counter()
         seen = [0]
+        kept = Frames(scene) if frames else None
 
         def update(state):
+            if kept is not None:
+                kept.keep(state)
+            if bar is None:
+                return
             steps = int(state.steps)
             bar.update(steps - seen[0])
             seen[0] = steps
@@ -804,14 +835,16 @@ class Breakage:
         # One host solver for the run (where it has one): a pattern of its pairs, made once.
         with _host_solver(resolved(options, scene)) or contextlib.nullcontext() as solver:
             lane, tangent, t_tangent = prepare(scene, options, u_max, solver)
-            state = load(lane, options, failure_drop, load_axis(scene), progress=update if bar is not None else None,
-                         solver=solver)
-        return path_of(state, lane, tangent, options, u_max_chosen=u_max is not None, t_start=t_start,
+            # Frames are kept from the loop state after every equilibrium (chunks of one).
+            state = load(lane, options, failure_drop, load_axis(scene), solver=solver, chunk=1 if frames else 64,
+                         progress=update if bar is not None or frames else None)
+        path = path_of(state, lane, tangent, options, u_max_chosen=u_max is not None, t_start=t_start,
                        t_tangent=t_tangent)
+        return dataclasses.replace(path, frames=kept)
 
 
 def run(scene, options: QuasiStatic = QuasiStatic(), *, failure=Breakage(), u_max=None, failure_drop=0.5,
-        progress=False, label="", scale=(1.0, 1.0)) -> LoadPath:
+        progress=False, label="", scale=(1.0, 1.0), frames=False) -> LoadPath:
     """Load ``scene`` quasi-statically until it fails (or ``u_max`` / ``max_steps``).
 
     The one load-path driver of both bond models: ``failure`` is the strategy that steps the
@@ -822,13 +855,14 @@ def run(scene, options: QuasiStatic = QuasiStatic(), *, failure=Breakage(), u_ma
     end once the load has fallen well below ``failure_drop`` times the peak. The driver shows the
     progress bar and warns (``warn_incomplete``) about a run that stopped before the sample
     failed, equilibria left above the force tolerance and inexact derivatives. ``scale``: the
-    sample's strain and stress per unit ``u`` and load, for the bar (``LoadBar``).
+    sample's strain and stress per unit ``u`` and load, for the bar (``LoadBar``). ``frames``:
+    also keep the sample at every recorded equilibrium (``LoadPath.frames``).
     """
     t_start = time.perf_counter()
     bar = LoadBar(progress, label, scale)
     try:
         path = failure.load(scene, options, u_max=u_max, failure_drop=failure_drop, bar=bar if progress else None,
-                            label=label)
+                            label=label, frames=frames)
     finally:
         bar.close()
     path.stats["seconds"] = time.perf_counter() - t_start

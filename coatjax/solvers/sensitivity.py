@@ -204,7 +204,7 @@ class Softening:
     contact_factor: float | None = None
     derivatives: bool = True
 
-    def load(self, base, options, *, u_max, failure_drop, bar, label) -> quasistatic.LoadPath:
+    def load(self, base, options, *, u_max, failure_drop, bar, label, frames=False) -> quasistatic.LoadPath:
         contact_factor, derivatives = self.contact_factor, self.derivatives
         theta = jnp.asarray(self.theta, dtype=float)
         n_params = theta.shape[0]
@@ -241,6 +241,7 @@ class Softening:
         stf, width, bonded = float(scene.stf), float(base.width), np.asarray(weights) > 0
         survival = lambda kappa: np.asarray(smooth_lib.survival(np.asarray(kappa), stf, width))
         peak, ended, k = 0.0, False, 0
+        kept = quasistatic.Frames(scene, alive=weights) if frames else None
 
         def solve(u):
             """Equilibrium at ``u`` from the current state's history, extrapolated along its path."""
@@ -292,6 +293,8 @@ class Softening:
             broken = int(np.sum(bonded & (survival(state["kappa"]) <= 0)))
             for key, value in zip(rec, (u, load, counter, du_dtheta, dload, event, broken)):
                 rec[key].append(value)
+            if kept is not None:
+                kept.add(x_new, np.asarray(weights) * survival(state["kappa"]))
             peak = max(peak, load)
 
         def locate_onset(u_lo, u_hi, eps_hi):
@@ -372,4 +375,5 @@ class Softening:
         return quasistatic.LoadPath(
             u=f("u"), load=f("load"), counter=f("counter"), broken=f("broken"), tangent=float(tangent),
             x=np.asarray(scene.x0) + state["x"], alive=np.asarray(weights) * survival(kappa), stats=stats,
-            du=f("du"), dload=f("dload"), event=f("event"), dtangent=dtangent, kappa=kappa, weights=np.asarray(weights))
+            du=f("du"), dload=f("dload"), event=f("event"), dtangent=dtangent, kappa=kappa, weights=np.asarray(weights),
+            frames=kept)
