@@ -660,8 +660,9 @@ def _interval_coverage(res: Results) -> list[str]:
     out.append(table(["parameter", "covered", "right intervals", "median half-width (of the truth)"], rows))
     seconds = [w["seconds"] for w in d["twins"]]
     runs = [w["sample_runs"] for w in d["twins"]]
-    out += ["", f"{d['unconverged']} of {n} fits not converged; per twin a median of {int(statistics.median(runs))} "
-            f"sample-runs and {num(statistics.median(seconds) / 60, 2)} min."]
+    if n:
+        out += ["", f"{d['unconverged']} of {n} fits not converged; per twin a median of "
+                f"{int(statistics.median(runs))} sample-runs and {num(statistics.median(seconds) / 60, 2)} min."]
     return out
 
 

@@ -16,7 +16,7 @@ Prints the counts and writes ``stress_inputs.json`` to ``--out`` (the counts, an
 outcome and message; ``benchmarks/report.py`` counts the messages by kind). The test suite runs a smaller draw of the same
 function (``tests/test_stress.py``).
 
-Usage: ``python benchmarks/stress_inputs.py --sets 240 --out docs/results`` (``--resume`` goes on
+Usage: ``python benchmarks/stress_inputs.py --sets 300 --out docs/results`` (``--resume`` goes on
 from the runs saved there).
 """
 import argparse
@@ -107,7 +107,7 @@ def stress(sets, seed=0, dims=(2, 3), models=("hard", "smooth"), progress=False,
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--sets", type=int, default=240)
+    ap.add_argument("--sets", type=int, default=300)
     ap.add_argument("--seed", type=int, default=0, help="of the draws")
     ap.add_argument("--out", type=Path, default=Path("docs/results"))
     ap.add_argument("--resume", action="store_true", help="keep the runs saved in --out and draw the rest")

@@ -284,6 +284,8 @@ def run_one(test, binder_spec, *, dim, size, pvc, seed, out, rn=1.0, rb=1.0, C=N
 
 
 def _cmd_test(args):
+    if args.vtk and args.solver == "dynamics":
+        fail("argument --vtk: a frame per curve point needs --solver quasistatic (the dynamics solver keeps none)")
     if args.packing is not None:
         given = [f"--{k}" for k in ("size", "dim", "seed", "pvc") if getattr(args, k) is not None]
         if given:
@@ -342,7 +344,8 @@ def _check_sweep_config(path, cfg):
     def check_value(where, key, value):
         if key == "binder":
             if not isinstance(value, str):
-                raise ValueError(f"{path}: {where} must be a Table 1 name such as \"zhu-77\", got {value!r}")
+                raise ValueError(f"{path}: {where} must be a Table 1 name such as \"zhu-77\" or a film's "
+                                 f"\"A=9.4,B=24,stf=2.0\", got {value!r}")
         elif not number(value):
             raise ValueError(f"{path}: {where} must be a number, got {value!r}")
 
@@ -401,15 +404,16 @@ def sweep_config(path) -> dict:
         size = [60, 12]
         pvc = 0.63                    # of the packings (default 0.63)
         seeds = [0]                   # one packing per seed; several seeds multiply the rows
-        [params]                      # scalars or equal-length lists: A, B, stf, rn, rb, pvc
+        [params]                      # scalars or lists of one value per row: binder, A, B, stf, rn, rb, pvc
         rn = 1.0
         [grid]                        # lists whose every combination is a row (with the seeds)
-        binder = ["zhu-38", "zhu-77"] # Table 1 binders (sets A, B, stf), or A/B/stf themselves
+        binder = ["zhu-38", "zhu-77"] # Table 1 names or "A=9.4,B=24,stf=2.0" (set A, B, stf), or A/B/stf themselves
         rn = [0.8, 1.0, 1.2]
         [options]                     # keyword options of cj.tension/cj.bending
         grip = 5.0
 
-    Returns ``dict(test, packing_spec, rows)`` with one dict of inputs per row.
+    A binder and any of A, B, stf in one file is an error (which would set them is ambiguous).
+    Returns ``dict(test, dim, size, pvc, seeds, rows, options)`` with one dict of inputs per row.
     """
     import itertools
     import tomllib
@@ -425,6 +429,9 @@ def sweep_config(path) -> dict:
         if key not in cfg:
             raise ValueError(f"{path}: missing {key!r}")
     _check_sweep_config(path, cfg)
+    given = {k for table in ("grid", "params") for k in cfg.get(table, {})}
+    if "binder" in given and given & {"A", "B", "stf"}:
+        raise ValueError(f"{path}: a binder sets A, B and stf; give either binder or {sorted(given & {'A', 'B', 'stf'})}")
     from coatjax.sweep import SHARED_OPTIONS
 
     allowed = (("grip",) if cfg["test"] == "tension" else ("support", "zone")) + SHARED_OPTIONS
@@ -467,17 +474,17 @@ def sweep_config(path) -> dict:
                 pvc=float(cfg.get("pvc", DEFAULT_PVC)), seeds=seeds, rows=rows, options=dict(cfg.get("options", {})))
 
 
-SWEEP_KEYS = ("seed", "A", "B", "stf", "rn", "rb", "pvc")  # what makes a row of sweep.csv the row it is
+SWEEP_KEYS = ("binder", "size", "seed", "A", "B", "stf", "rn", "rb", "pvc")  # what makes a row of sweep.csv the row it is
 # sweep.csv: the binder's name (where the row named one) and the sample's size, each row's packing
 # by its seed and the PVC it ran at (the row index into the list of packings, ``Table``'s
 # ``packing``, says nothing in a file), then the figures and flags.
-SWEEP_COLUMNS = ("binder", "size") + SWEEP_KEYS + ("modulus", "max_stress", "strain_at_failure", "failed", "valid",
-                                                   "problems", "bonds")
+SWEEP_COLUMNS = SWEEP_KEYS + ("modulus", "max_stress", "strain_at_failure", "failed", "valid", "problems", "bonds")
 SWEEP_CHUNK = 16  # rows run between two writes of sweep.csv: what a killed sweep can lose
 
 
 def _sweep_key(row) -> tuple:
-    return tuple(int(row["seed"]) if k == "seed" else float(row[k]) for k in SWEEP_KEYS)
+    text = {"binder": str, "size": str, "seed": int}
+    return tuple(text.get(k, float)(row[k]) for k in SWEEP_KEYS)
 
 
 def resumable_sweep_rows(path) -> dict:
@@ -490,9 +497,15 @@ def resumable_sweep_rows(path) -> dict:
     figures = ("modulus", "max_stress", "strain_at_failure")
     try:
         with open(path, newline="") as fh:
-            rows = list(csv.DictReader(fh))
+            reader = csv.DictReader(fh)
+            rows = list(reader)
     except (OSError, UnicodeDecodeError, csv.Error) as err:
         warnings.warn(f"{path}: unreadable ({err}); running every row again", RuntimeWarning, stacklevel=2)
+        return {}
+    absent = [k for k in SWEEP_COLUMNS if k not in (reader.fieldnames or [])]
+    if rows and absent:
+        warnings.warn(f"{path}: no column {', '.join(absent)} (another layout); running every row again",
+                      RuntimeWarning, stacklevel=2)
         return {}
     done, bad = {}, []
     for line, row in enumerate(rows, start=2):
@@ -501,7 +514,7 @@ def resumable_sweep_rows(path) -> dict:
                 raise ValueError("cut short")
             key = _sweep_key(row)
             parsed = dict(zip(SWEEP_KEYS, key), **{k: float(row[k]) for k in figures}, bonds=int(row["bonds"]),
-                          problems=row["problems"], binder=row["binder"], size=row["size"])
+                          problems=row["problems"])
             for k in ("failed", "valid"):
                 if row[k] not in ("True", "False"):
                     raise ValueError(f"{k} {row[k]!r}")
@@ -542,8 +555,8 @@ def _cmd_sweep(args):
                          pvc=None if all(r.get("pvc") == cfg["pvc"] for r in part) else column("pvc"),
                          progress=True, **cfg["options"])
         for local, r in enumerate(part):
-            done[_sweep_key(r)] = dict({n: table[n][local] for n in SWEEP_COLUMNS[3:]}, seed=r["seed"], pvc=r["pvc"],
-                                       binder=r["binder"], size=r["size"])
+            done[_sweep_key(r)] = dict({n: table[n][local] for n in SWEEP_COLUMNS[len(SWEEP_KEYS):]},
+                                       **{n: r[n] for n in SWEEP_KEYS})
         # After every chunk: a killed sweep keeps what it has, and --resume takes up the rest.
         with io.atomic(out / "sweep.csv") as tmp, open(tmp, "w", newline="") as fh:
             writer = csv.writer(fh)

@@ -167,6 +167,8 @@ class Job:
         bond_strain, bond_force = _final_bonds(scene, path.x, np.asarray(alive)[real], real)
         frames = ()
         if path.frames is not None:
+            if len(path.frames.positions) != len(strain_curve):
+                raise RuntimeError(f"{len(path.frames.positions)} frames for {len(strain_curve)} curve points")
             frames = tuple(Frame(float(e), float(s), xk, ak[real], *_final_bonds(scene, xk, ak[real], real))
                            for e, s, xk, ak in zip(strain_curve, stress_curve, path.frames.positions, path.frames.alive))
         return TestResult(

@@ -170,7 +170,11 @@ class Packing:
         import zipfile
 
         try:
-            with np.load(path, allow_pickle=False) as data:
+            data = np.load(path, allow_pickle=False)
+            if not isinstance(data, np.lib.npyio.NpzFile):  # a single .npy array
+                raise ValueError(f"{path}: not a saved packing (one array of shape {np.shape(data)}, not an .npz "
+                                 "archive of positions, radii and box)")
+            with data:
                 missing = [k for k in PACKING_ARRAYS if k not in data.files]
                 if missing:
                     raise ValueError(f"{path}: not a saved packing (no {', '.join(missing)}; it holds "
@@ -180,7 +184,7 @@ class Packing:
             raise ValueError(f"{path}: not a saved packing ({type(err).__name__}: {err})") from None
         except ValueError as err:  # np.load takes a file that is no archive for a pickle, and refuses it
             raise ValueError(str(err) if str(err).startswith(str(path)) else
-                             f"{path}: not a saved packing (not a NumPy .npz archive)") from None
+                             f"{path}: not a saved packing (not a NumPy .npz archive of float arrays)") from None
         try:
             return cls(**arrays)
         except ValueError as err:

@@ -10,7 +10,8 @@ import numpy as np
 
 class Frame(NamedTuple):
     """The sample at one point of a test's curve: ``strain`` and ``stress`` there (fraction,
-    MPa), ``positions`` (N, dim), and per bond ``alive`` (its state), ``bond_strain`` and
+    MPa), ``positions`` (N, dim; length, the packing's unit), and per bond ``alive`` (1 intact, 0
+    broken; the smooth model's weight times survival, in [0, 1]), ``bond_strain`` and
     ``bond_force`` (MPa * length^2, positive pulling, 0 once broken)."""
 
     strain: float

@@ -9,6 +9,11 @@ Each frame holds the particles as points (one vertex cell each) and the bonds as
   positive pulling, 0 once broken) and ``broken`` (1 for a broken bond); the particles' vertex
   cells hold NaN there, so a colour map of bonds leaves the particles out.
 
+The series' ``timestep`` is the frame's number: with frames kept, frame k is the curve's point k
+(row k of ``curve.csv``, ``result.strain[k]``). Not the strain itself: the hard model records two
+points at one strain at every breakage (the trial and the end of its cascade), and a time key must
+tell them apart.
+
 The frames are the states a ``TestResult`` keeps: every point of its curve where the test ran
 with ``frames=True`` (``TestResult.frames``), else the packing as loaded (strain 0, every bond
 intact) and the end of the run (its last strain). 2D points get z = 0, so that the files read the
@@ -48,9 +53,9 @@ def frame_mesh(positions, reference, radii, bonds, alive, strain, force):
 
 def write_vtk(result, directory) -> Path:
     """Write ``result``'s frames (the module's docstring) to ``directory`` as ``frame_0000.vtu``,
-    ``frame_0001.vtu``, ... and the series ``sample.pvd`` (its ``timestep`` is the sample
-    strain), each file whole or not at all (``io.atomic``); frames of an earlier, longer series
-    in the folder are removed. Returns the ``.pvd`` path."""
+    ``frame_0001.vtu``, ... and the series ``sample.pvd``, each file whole or not at all
+    (``io.atomic``); frames of an earlier, longer series in the folder are removed. Returns the
+    ``.pvd`` path."""
     if np.size(result.positions) == 0:
         raise ValueError("this result holds no particles (a result under jax.grad keeps figures only)")
     directory = Path(directory)
@@ -58,19 +63,20 @@ def write_vtk(result, directory) -> Path:
         raise ValueError(f"directory {str(directory)!r} is a file, not a folder")
     bonds = np.asarray(result.bonds)
     n_bonds = len(bonds)
-    frames = [(f.strain, f.positions, f.alive, f.bond_strain, f.bond_force) for f in result.frames] or [
-        (0.0, result.reference_positions, np.ones(n_bonds), np.zeros(n_bonds), np.zeros(n_bonds)),
-        (float(result.strain[-1]) if np.size(result.strain) else 0.0, result.positions, result.alive,
-         result.bond_strain, result.bond_force)]
+    frames = [(f.positions, f.alive, f.bond_strain, f.bond_force) for f in result.frames] or [
+        (result.reference_positions, np.ones(n_bonds), np.zeros(n_bonds), np.zeros(n_bonds)),
+        (result.positions, result.alive, result.bond_strain, result.bond_force)]
     entries = []
-    for k, (strain, positions, alive, bond_strain, force) in enumerate(frames):
+    for k, (positions, alive, bond_strain, force) in enumerate(frames):
         name = f"frame_{k:04d}.vtu"
         mesh = frame_mesh(positions, result.reference_positions, result.radii, bonds, alive, bond_strain, force)
         with io.atomic(directory / name) as tmp:
             mesh.write(tmp, file_format="vtu")
-        entries.append(f'    <DataSet timestep="{float(strain)!r}" part="0" file={quoteattr(name)}/>')
-    for stale in sorted(directory.glob("frame_*.vtu"))[len(frames):]:
-        stale.unlink()
+        entries.append(f'    <DataSet timestep="{k}" part="0" file={quoteattr(name)}/>')
+    for stale in directory.glob("frame_*.vtu"):  # of an earlier, longer series
+        number = stale.stem.removeprefix("frame_")
+        if number.isdigit() and int(number) >= len(frames):
+            stale.unlink()
     series = "\n".join(['<?xml version="1.0"?>', '<VTKFile type="Collection" version="0.1">', "  <Collection>",
                         *entries, "  </Collection>", "</VTKFile>", ""])
     return io.write_text(directory / SERIES, series)

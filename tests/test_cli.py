@@ -61,6 +61,7 @@ def test_tension_writes_curve_summary_and_figure(tmp_path, capsys):
     (["tension", "--grip", "30"], "grip"),
     (["tension", "--smooth", "0.7"], "smooth"),
     (["bending", "--smooth", "x"], "--smooth"),
+    (["tension", "--vtk", "--solver", "dynamics"], "--vtk"),
 ])
 def test_bad_input_exits_2_with_one_line(args, names, tmp_path, capsys):
     argv = list(args)
@@ -336,6 +337,7 @@ def test_one_out_folder_holds_one_run_at_a_time(tmp_path, capsys):
     ("", '[grid]\nbinder = ["zhu-99"]\n', "grid.binder 'zhu-99': latex must be one of"),
     ("", '[grid]\nrn = [1.0]\n[options]\ngripp = 5\n', "unknown [options] keys ['gripp']"),
     ("", '[grid]\nrn = [1.0]\n[options]\nsmooth = 0.1\n', "unknown [options] keys ['smooth']"),
+    ("", '[grid]\nbinder = ["zhu-77"]\n[params]\nA = 3\n', "a binder sets A, B and stf; give either binder or ['A']"),
 ])
 def test_a_sweep_config_names_what_is_wrong(tmp_path, top, tables, words):
     config = tmp_path / "sweep.toml"

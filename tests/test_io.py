@@ -78,7 +78,7 @@ def test_vtk_frames_hold_the_particles_and_bonds_meshio_reads_back(tmp_path):
     assert res.failed and res.info["broken"] > 0
     series = res.to_vtk(tmp_path / "vtk")
     entries = ET.parse(series).getroot().find("Collection").findall("DataSet")
-    assert [float(e.get("timestep")) for e in entries] == [0.0, res.strain[-1]]
+    assert [int(e.get("timestep")) for e in entries] == [0, 1]
     first, last = (meshio.read(series.parent / e.get("file")) for e in entries)
     n, m = packing.n, len(res.bonds)
     for mesh, x in ((first, res.reference_positions), (last, res.positions)):
@@ -106,17 +106,21 @@ def test_vtk_frames_hold_the_particles_and_bonds_meshio_reads_back(tmp_path):
         res.to_vtk(series)
 
 
-@pytest.mark.parametrize("smooth", [None, 0.1])
-def test_frames_follow_the_curve_point_by_point(tmp_path, smooth):
-    """``frames=True`` keeps the sample at every point of the curve (hard and smooth drivers):
-    the first as loaded, each bond's state never recovering, the last as the result ends; the
-    figures are those of the run without frames, and to_vtk writes one file per frame."""
+@pytest.mark.parametrize("smooth, solver", [(None, "iterative"), (None, "direct"), (0.1, "auto")])
+def test_frames_follow_the_curve_point_by_point(tmp_path, smooth, solver):
+    """``frames=True`` keeps the sample at every point of the curve (the hard model's compiled
+    and host loops, the smooth model's driver): the first as loaded, each bond's state never
+    recovering, the last as the result ends; the figures are those of the run without frames,
+    and to_vtk writes one file per frame."""
     import xml.etree.ElementTree as ET
+
+    import meshio
 
     packing = cj.pack(2, (20, 6), seed=0)
     binder = cj.binder_from_table("zhu", 58)
-    plain = cj.tension(packing, binder, smooth=smooth)
-    res = cj.tension(packing, binder, smooth=smooth, frames=True)
+    options = dict(smooth=smooth, solver_options=cj.QuasiStatic(linear_solver=solver) if smooth is None else None)
+    plain = cj.tension(packing, binder, **options)
+    res = cj.tension(packing, binder, frames=True, **options)
     assert (res.modulus, res.max_stress, res.strain_at_failure) == (plain.modulus, plain.max_stress,
                                                                     plain.strain_at_failure)
     assert plain.frames == () and len(res.frames) == len(res.strain) > 5
@@ -130,8 +134,12 @@ def test_frames_follow_the_curve_point_by_point(tmp_path, smooth):
         assert [int(np.sum(f.alive == 0)) for f in res.frames][-1] == res.info["broken"]
     series = res.to_vtk(tmp_path / "vtk")
     entries = ET.parse(series).getroot().find("Collection").findall("DataSet")
-    assert [float(e.get("timestep")) for e in entries] == list(res.strain)
+    assert [int(e.get("timestep")) for e in entries] == list(range(len(res.frames)))
     assert len(list((tmp_path / "vtk").glob("frame_*.vtu"))) == len(res.frames)
+    k = len(res.frames) // 2
+    mesh = meshio.read(series.parent / entries[k].get("file"))  # frame k: the curve's point k
+    assert np.array_equal(mesh.points[:, :2], res.frames[k].positions)
+    assert np.array_equal(mesh.point_data["radius"], res.radii)
     plain.to_vtk(tmp_path / "vtk")  # a shorter series into the same folder leaves no stale frames
     assert sorted(p.name for p in (tmp_path / "vtk").iterdir()) == ["frame_0000.vtu", "frame_0001.vtu", "sample.pvd"]
     with pytest.raises(ValueError, match="frames must be True or False"):

@@ -76,12 +76,15 @@ def test_a_file_that_is_no_saved_packing_is_named(tmp_path):
     np.savez(other, positions=np.zeros((2, 2)))
     bad = tmp_path / "bad.npz"
     np.savez(bad, positions=[[1.0, 1.0]], radii=[-1.0], box=[4.0, 4.0])
+    single = tmp_path / "single.npy"
+    np.save(single, np.zeros((3, 2)))
     cut = tmp_path / "cut.npz"
     Packing(**_valid()).save(cut)
     cut.write_bytes(cut.read_bytes()[:100])
     for path, words in ((tmp_path / "missing.npz", "missing.npz: not a saved packing"),
                         (text, "notes.npz: not a saved packing"), (other, "other.npz: not a saved packing (no radii, box"),
-                        (bad, "bad.npz: radii[0]"), (cut, "cut.npz: not a saved packing")):
+                        (bad, "bad.npz: radii[0]"), (cut, "cut.npz: not a saved packing"),
+                        (single, "single.npy: not a saved packing (one array of shape (3, 2)")):
         with pytest.raises(ValueError, match=re.escape(words)):
             Packing.load(path)
 

@@ -150,12 +150,16 @@ class Frames:
         self.alive = [np.asarray(scene.bond_mask if alive is None else alive, np.float64)]
 
     def add(self, displacement, alive):
-        self.positions.append(self.x0 + np.asarray(displacement, np.float64))
-        self.alive.append(np.asarray(alive, np.float64))
+        # Copies: the loop's state is donated to its next step, so no view of it may be kept.
+        self.positions.append(self.x0 + np.array(displacement, np.float64))
+        self.alive.append(np.array(alive, np.float64))
 
     def keep(self, state):
         """Add the loop's last record if it is new: one equilibrium records once at most."""
-        if int(state.n_records) > len(self.positions):
+        n = int(state.n_records)
+        if n > len(self.positions) + 1:
+            raise RuntimeError(f"frames: {n - len(self.positions)} records since the last call; keep needs every one")
+        if n > len(self.positions):
             self.add(state.x_rec, state.alive_rec)
 
 
