@@ -154,7 +154,7 @@ class Job:
                                                       for row in (dmodulus, *dfigures))))
         balance = _balance_error(path)
         missed = _check_overlaps(scene, path, self.contact, fail_strain / setup.strain_per_u if failed else np.inf)
-        problems = _problems(path.stats, balance, missed)
+        problems = _problems(path.stats, balance, missed, stress_curve)
         alive = path.alive
         real = np.asarray(scene.bond_mask) > 0  # the bonds, not the padded slots (``scene.build_scene``)
         n_bonds = int(real.sum())
@@ -270,9 +270,13 @@ def _balance_error(path) -> float:
 BALANCE_TOL = 0.01
 
 
-def _problems(stats, balance, missed) -> tuple:
-    """Why a result cannot be trusted, in words (``TestResult.problems``); empty when it can."""
+def _problems(stats, balance, missed, stress=()) -> tuple:
+    """Why a result cannot be trusted, in words (``TestResult.problems``); empty when it can.
+    ``stress``: the curve's stresses, whose non-finite points mean the load path diverged."""
     problems = []
+    lost = int(np.sum(~np.isfinite(np.asarray(stress, dtype=float))))
+    if lost:
+        problems.append(f"the load path diverged: {lost} of {np.size(stress)} curve points are not finite")
     # The quasi-static hard model counts the equilibria before failure apart; the other paths
     # count them all.
     unconverged = stats.get("unconverged_before_failure", stats.get("unconverged"))

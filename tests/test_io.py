@@ -47,6 +47,8 @@ def test_problems_name_each_reason_a_result_cannot_be_trusted(stats, balance, mi
     problems = loading._problems(stats, balance, missed)
     assert len(problems) == len(words)
     assert all(w in p for w, p in zip(words, problems))
+    diverged = loading._problems(stats, balance, missed, stress=[0.0, 1.0, float("nan"), float("inf")])
+    assert diverged[0] == "the load path diverged: 2 of 4 curve points are not finite" and diverged[1:] == problems
 
 
 def test_a_result_carries_its_validity_to_its_summary(tmp_path):
