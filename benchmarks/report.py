@@ -655,9 +655,13 @@ def _interval_coverage(res: Results) -> list[str]:
            f"`calibrate(..., residuals=\"smooth\")` from the truth on seeds {d['fit_seeds'][0]} to "
            f"{d['fit_seeds'][1] - 1}. *Covered*: |fitted - truth| <= 1.96 sigma. *Right intervals*: the counts "
            f"that correct 95 % intervals give in 95 % of such studies of {n} twins (binomial).", ""]
+    fitted = lambda k: [w["params"][k] for w in d["twins"]]
     rows = [[k, f"{s['covered']} of {s['of']}", f"{s['expected_range'][0]} to {s['expected_range'][1]}",
-             pct(s["median_half_width"], 2)] for k, s in d["summary"].items()]
-    out.append(table(["parameter", "covered", "right intervals", "median half-width (of the truth)"], rows))
+             pct(s["median_half_width"], 2),
+             f"{num(statistics.median(fitted(k)), 3)} ({num(min(fitted(k)), 3)} to {num(max(fitted(k)), 3)})"
+             if d["twins"] else "-", num(t[k], 3)] for k, s in d["summary"].items()]
+    out.append(table(["parameter", "covered", "right intervals", "median half-width (of the truth)",
+                      "fitted: median (range)", "truth"], rows))
     seconds = [w["seconds"] for w in d["twins"]]
     runs = [w["sample_runs"] for w in d["twins"]]
     if n:
