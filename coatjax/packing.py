@@ -171,22 +171,23 @@ class Packing:
 
         try:
             data = np.load(path, allow_pickle=False)
-            if not isinstance(data, np.lib.npyio.NpzFile):  # a single .npy array
-                raise ValueError(f"{path}: not a saved packing (one array of shape {np.shape(data)}, not an .npz "
-                                 "archive of positions, radii and box)")
-            with data:
-                missing = [k for k in PACKING_ARRAYS if k not in data.files]
-                if missing:
-                    raise ValueError(f"{path}: not a saved packing (no {', '.join(missing)}; it holds "
-                                     f"{sorted(data.files)})")
-                arrays = {k: data[k] for k in PACKING_ARRAYS}
+            if isinstance(data, np.lib.npyio.NpzFile):
+                with data:
+                    arrays = {k: data[k] for k in data.files}
+            else:  # a single .npy array
+                arrays = None
+        except ValueError:  # np.load takes a file that is no archive for a pickle, and refuses it
+            raise ValueError(f"{path}: not a saved packing (not a NumPy .npz archive of float arrays)") from None
         except (OSError, EOFError, zipfile.BadZipFile, pickle.UnpicklingError) as err:
             raise ValueError(f"{path}: not a saved packing ({type(err).__name__}: {err})") from None
-        except ValueError as err:  # np.load takes a file that is no archive for a pickle, and refuses it
-            raise ValueError(str(err) if str(err).startswith(str(path)) else
-                             f"{path}: not a saved packing (not a NumPy .npz archive of float arrays)") from None
+        if arrays is None:
+            raise ValueError(f"{path}: not a saved packing (one array of shape {np.shape(data)}, not an .npz archive "
+                             "of positions, radii and box)")
+        missing = [k for k in PACKING_ARRAYS if k not in arrays]
+        if missing:
+            raise ValueError(f"{path}: not a saved packing (no {', '.join(missing)}; it holds {sorted(arrays)})")
         try:
-            return cls(**arrays)
+            return cls(**{k: arrays[k] for k in PACKING_ARRAYS})
         except ValueError as err:
             raise ValueError(f"{path}: {err}") from None
 
