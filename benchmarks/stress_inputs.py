@@ -13,8 +13,8 @@ and the model (hard, or smooth at width 0.1). Every run lands in one of four out
   failure strain, marked valid; or an exception other than ValueError). There must be none.
 
 Prints the counts and writes ``stress_inputs.json`` to ``--out`` (the counts, and each run's draw,
-outcome and message; ``benchmarks/report.py`` counts the messages by kind). The test suite runs a smaller draw of the same
-function (``tests/test_stress.py``).
+outcome and message; ``benchmarks/report.py`` counts the messages by kind). The test suite runs a
+smaller draw of the same function (``tests/test_stress.py``).
 
 Usage: ``python benchmarks/stress_inputs.py --sets 300 --out docs/results`` (``--resume`` goes on
 from the runs saved there).
