@@ -463,6 +463,41 @@ def paper(res: Results) -> str:
     return "\n".join(out).rstrip()
 
 
+def psd_study(res: Results) -> str:
+    """``psd_study.json`` (benchmarks/psd_study.py): the Table 1 binders on equal spheres and on a PSD."""
+    name, command = "psd_study.json", "python benchmarks/psd_study.py --out docs/results"
+    out = ["## Size distribution against equal spheres", ""]
+    if not res.exists(name):
+        return "\n".join(out + [missing([name], command)])
+    d = res.json(name)
+    psd, size = d["psd"], "x".join(f"{v:g}" for v in d["sizes"]["3d"])
+    out += [source(res, [name, "psd_study.csv"], d.get("command", command), "benchmarks/psd_study.py"), "",
+            f"Every Table 1 binder, 3D {size} radii, PVC {d['pvc']:g}, rn = rb = 1, seeds "
+            f"{', '.join(map(str, d['seeds']))}: the PSD's seed-mean figure over the equal spheres' "
+            f"(PSD: lognormal by volume, d50 {psd['d50']:g} radii, gsd {psd['gsd']:g}, tails {psd['tails']:g}; "
+            f"{d['runs']} runs, {d['invalid']} not valid, {num(d['wall_time_s'] / 60, 3)} min).", ""]
+    body = [[e["binder"], e["test"], num(e["modulus_ratio"], 3), num(e["max_stress_ratio"], 3),
+             num(e["max_stress_ratio"] / e["modulus_ratio"], 3), num(e["strain_at_failure_ratio"], 3)]
+            for e in d["ratios"]]
+    out += [table(["binder", "test", "modulus", "max stress", "max stress / modulus", "strain at failure"], body), ""]
+    if res.exists("psd_study.csv"):
+        runs = [r for r in res.csv("psd_study.csv") if r["part"] == "3d"]
+        flagged = {k: sum(1 for r in runs if r["kind"] == k and r["valid"] != "True") for k in ("equal", "psd")}
+        counts = {k: sum(1 for r in runs if r["kind"] == k) for k in ("equal", "psd")}
+        out += [f"Flagged (`valid` false) in 3D: equal spheres {flagged['equal']} of {counts['equal']} runs, PSD "
+                f"{flagged['psd']} of {counts['psd']}; the ratios include them.", ""]
+    rows = []
+    for kind, entry in d["scatter_2d"].items():
+        for box, st in entry["modulus_over_film_E"].items():
+            rows.append([kind, box, st["seeds"], num(st["mean"], 3), f"{num(st['min'], 3)} to {num(st['max'], 3)}",
+                         num(st["cv"], 2) if st["cv"] is not None else "-"])
+    out += [f"2D tension modulus over the film's E, {d['binder_2d']}, seeds "
+            f"{', '.join(map(str, d['seeds_2d']))}:", "",
+            table(["packing", "box", "seeds", "mean", "range", "coefficient of variation"], rows)]
+    out += figure("psd_study.png", f"`{command}`")
+    return "\n".join(out).rstrip()
+
+
 def _fit_label(targets) -> str:
     names = [f"{'T' if t == 'tension' else 'B'} {FIGURE_NAMES[q]}" for t, q in targets]
     return ", ".join(names)
@@ -931,7 +966,8 @@ def others(res: Results) -> str:
                       ", ".join(f"`{n}`" for n in rest) + "."])
 
 
-SECTIONS = (speed_targets, answers, alternate, bench, sweep_throughput, scaling, lammps_peer, specialisation, paper, twins,
+SECTIONS = (speed_targets, answers, alternate, bench, sweep_throughput, scaling, lammps_peer, specialisation, paper,
+            psd_study, twins,
             ensembles, optional_sections)
 
 

@@ -16,9 +16,10 @@ from coatjax.solvers.quasistatic import QuasiStatic  # noqa: E402
 from coatjax.tension import tension  # noqa: E402
 
 from coatjax.packing import Packing, pack, packing_report, with_pvc  # noqa: E402
+from coatjax.psd import PSD  # noqa: E402
 from coatjax.solvers.dynamics import Dynamics  # noqa: E402
 from coatjax.sweep import Table, sweep  # noqa: E402
 
 __all__ = ["Binder", "binder_from_table", "binder_table", "parse_binder", "tension", "bending", "BondModel", "LoadControl", "TestResult",
-           "QuasiStatic", "Dynamics", "Packing", "pack", "packing_report", "with_pvc",
+           "QuasiStatic", "Dynamics", "Packing", "pack", "PSD", "packing_report", "with_pvc",
            "sweep", "Table"]

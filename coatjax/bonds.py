@@ -33,10 +33,32 @@ class BondTable:
         return int(self.i.shape[0])
 
 
+def pair_size(radii, i, j):
+    """(P,) size of each pair ``(i, j)`` in mean radii: ``min(r_i, r_j) / r_mean``.
+
+    The bond criterion and the bridge radius of a pair of unequal particles scale with the
+    smaller particle: a pair is bonded if ``h0 < rn * r_mean * pair_size`` and its bridge has
+    radius ``rb * r_mean * pair_size``. A bridge neck cannot be wider than the smaller particle
+    it holds (the convention of the parallel-bond model, Potyondy & Cundall, Int. J. Rock Mech.
+    Min. Sci. 41 (2004) 1329), and the binder gathered at a contact, which sets how wide a gap
+    it spans, scales with the same surface. For equal particles it is exactly 1, so the
+    equal-sphere model is unchanged bit for bit.
+    """
+    radii = np.asarray(radii, dtype=float)
+    i, j = np.asarray(i, dtype=int), np.asarray(j, dtype=int)
+    if radii.size == 0 or np.ptp(radii) == 0:
+        return np.ones(i.shape)
+    return np.minimum(radii[i], radii[j]) / float(radii.mean())
+
+
 def find_bonds(positions, radii, box, rn: float) -> BondTable:
-    """Bonds: pairs whose initial surface gap ``h0`` is below ``rn`` times the mean radius."""
-    i, j, h0 = neighbours.pairs_within_gap(positions, radii, box, rn * float(np.mean(radii)))
-    return BondTable(i=i, j=j, h0=h0)
+    """Bonds: pairs whose initial surface gap ``h0`` is below ``rn`` times the pair's size,
+    ``r_mean * pair_size`` (the mean radius for equal particles)."""
+    radii = np.asarray(radii, dtype=float)
+    reach = rn * float(np.mean(radii)) * float(radii.max() / radii.mean() if np.ptp(radii) else 1.0)
+    i, j, h0 = neighbours.pairs_within_gap(positions, radii, box, reach)
+    bonded = h0 < rn * float(np.mean(radii)) * pair_size(radii, i, j)
+    return BondTable(i=i[bonded], j=j[bonded], h0=h0[bonded])
 
 
 @jax.custom_jvp

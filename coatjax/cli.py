@@ -83,6 +83,15 @@ def _seed(text: str) -> int:
     return value
 
 
+def _psd(text: str):
+    from coatjax.psd import parse_psd
+
+    try:
+        return parse_psd(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
 def _pvc(text: str) -> float:
     try:
         value = float(text)
@@ -113,6 +122,10 @@ def build_parser() -> argparse.ArgumentParser:
                        help="box lengths in radii, one per dimension: AxB (2D) or AxBxC (3D), e.g. 100x10x10"
                        + (" (or --packing)" if saved else ""))
         p.add_argument("--seed", type=_seed, default=None if saved else 0, help="packing seed (default 0)")
+        p.add_argument("--psd", type=_psd, default=None, metavar="PSD",
+                       help="particle size distribution by volume: lognormal:D50,GSD[,TAILS] or a CSV file of "
+                       "diameter and percent_finer columns (the box is then in the diameters' unit); default equal "
+                       "particles")
         p.add_argument("--pvc", type=_pvc, default=None if saved else pvc_default,
                        help=f"pigment volume concentration (default {pvc_default})" if pvc_default is not None
                        else "pigment volume concentration to thin the packing to (default: as packed)")
@@ -128,8 +141,10 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--binder", required=True, help="Table 1 binder as SOURCE-LATEX, e.g. zhu-77 or najafi-40, "
                        "or the film's own data as A=MPa,B=-,stf=fraction, e.g. A=9.4,B=24,stf=2.0")
         geometry(p, DEFAULT_PVC, saved=True)
-        p.add_argument("--rn", type=_positive, default=1.0, help="bond criterion: max initial gap, mean radii (default 1)")
-        p.add_argument("--rb", type=_positive, default=1.0, help="bridge radius, mean radii (default 1)")
+        p.add_argument("--rn", type=_positive, default=1.0, help="bond criterion: max initial gap, mean radii (unequal particles: "
+                       "radii of the smaller one; default 1)")
+        p.add_argument("--rb", type=_positive, default=1.0, help="bridge radius, mean radii (unequal particles: radii of the smaller one; "
+                       "default 1)")
         p.add_argument("--C", type=_positive, default=None, help="overlap stiffness, MPa*radius^2 (default: library's)")
         if name == "tension":
             p.add_argument("--grip", type=_positive, default=None, help="width of each grip, radii (default: library's, 5)")
@@ -216,11 +231,11 @@ def _check_size(args):
 
 
 def run_one(test, binder_spec, *, dim, size, pvc, seed, out, rn=1.0, rb=1.0, C=None, solver="quasistatic",
-            test_options=None, progress=True, stream=None, packing=None, vtk=False):
+            test_options=None, progress=True, stream=None, packing=None, vtk=False, psd=None):
     """Pack (or load ``packing``, a file ``Packing.save`` wrote, as it is: then ``dim``, ``size``,
     ``pvc`` and ``seed`` are the file's), run one test, write ``out/curve.csv``,
     ``out/summary.json``, ``out/curve.png`` (with ``vtk``, ``out/vtk/``: ``TestResult.to_vtk``);
-    print the figures.
+    print the figures. ``psd``: a ``coatjax.PSD`` for the packing, or None (equal particles).
 
     Raises ValueError (from the library) on bad input. Returns the ``TestResult``.
     """
@@ -234,8 +249,8 @@ def run_one(test, binder_spec, *, dim, size, pvc, seed, out, rn=1.0, rb=1.0, C=N
         raise ValueError(f"argument --binder {binder_spec!r}: {err}") from None
     t0 = time.perf_counter()
     if packing is None:
-        packing = coatjax.pack(dim, size, pvc=pvc, seed=seed, progress=progress)
-        sample = dict(dim=dim, size=list(size), pvc=pvc, seed=seed)
+        packing = coatjax.pack(dim, size, pvc=pvc, seed=seed, psd=psd, progress=progress)
+        sample = dict(dim=dim, size=list(size), pvc=pvc, seed=seed, psd=None if psd is None else psd.label)
     else:
         source = packing
         packing = coatjax.Packing.load(source)
@@ -257,8 +272,8 @@ def run_one(test, binder_spec, *, dim, size, pvc, seed, out, rn=1.0, rb=1.0, C=N
     (out / "summary.json").unlink(missing_ok=True)
     result = run(packing, binder, **kwargs)
     io.write_curve_csv(result, out / "curve.csv")
-    where = (f"seed {seed}, PVC {pvc:g}" if sample.get("packing") is None
-             else f"packing {Path(sample['packing']).name}")
+    where = (f"seed {seed}, PVC {pvc:g}" + ("" if psd is None else f", {psd.label}")
+             if sample.get("packing") is None else f"packing {Path(sample['packing']).name}")
     plots.save_result_figure(result, out / "curve.png", title=f"{test}, binder {binder_spec} (A {binder.A:g} MPa, B "
                              f"{binder.B:g}, stf {binder.stf:g}), {dim}D {'x'.join(f'{v:g}' for v in size)}, {where}")
     files = ["curve.csv", "curve.png"]
@@ -287,7 +302,7 @@ def _cmd_test(args):
     if args.vtk and args.solver == "dynamics":
         fail("argument --vtk: a frame per curve point needs --solver quasistatic (the dynamics solver keeps none)")
     if args.packing is not None:
-        given = [f"--{k}" for k in ("size", "dim", "seed", "pvc") if getattr(args, k) is not None]
+        given = [f"--{k}" for k in ("size", "dim", "seed", "pvc", "psd") if getattr(args, k) is not None]
         if given:
             fail(f"argument --packing: the file gives the sample; leave out {', '.join(given)}")
     else:
@@ -300,7 +315,7 @@ def _cmd_test(args):
     options["smooth"] = args.smooth
     run_one(args.test, args.binder, dim=args.dim, size=args.size, pvc=args.pvc, seed=args.seed, out=args.out,
             rn=args.rn, rb=args.rb, C=args.C, solver=args.solver, test_options=options, packing=args.packing,
-            vtk=args.vtk)
+            vtk=args.vtk, psd=args.psd)
     return 0
 
 
@@ -310,10 +325,10 @@ def _cmd_pack(args):
 
     _check_size(args)
     t0 = time.perf_counter()
-    packing = coatjax.pack(args.dim, args.size, pvc=args.pvc, seed=args.seed, progress=True)
+    packing = coatjax.pack(args.dim, args.size, pvc=args.pvc, seed=args.seed, psd=args.psd, progress=True)
     elapsed = time.perf_counter() - t0
     report = coatjax.packing_report(packing, rn=args.rn)
-    report.update(seed=args.seed, pvc=args.pvc, pack_time=elapsed)
+    report.update(seed=args.seed, pvc=args.pvc, psd=None if args.psd is None else args.psd.label, pack_time=elapsed)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     packing.save(out / "packing.npz")

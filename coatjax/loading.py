@@ -191,7 +191,7 @@ def _final_bonds(scene, x, alive, real):
     disp = np.asarray(x, np.float64) - np.asarray(scene.x0, np.float64)
     _, _, stretch = bonds.pair_stretch(disp, scene.bond_i, scene.bond_j, scene.sep0, scene.d0)
     strain = bonds.bond_strain(stretch, scene.h0, scene.d0, scene.structure.strain)
-    force = bonds.bond_force(strain, scene.A, scene.B, scene.area)
+    force = bonds.bond_force(strain, scene.A, scene.B, scene.bond_area)
     return np.asarray(strain, np.float64)[real], np.asarray(force, np.float64)[real] * alive
 
 

@@ -27,9 +27,10 @@ class BondModel:
 
     Attributes:
       rn: bond criterion: pairs whose initial surface gap is below ``rn`` mean radii are bonded
-        (0 < rn <= 10).
+        (0 < rn <= 10); for unequal particles, ``rn`` radii of the smaller one
+        (``bonds.pair_size``).
       rb: bridge radius in mean radii; a bridge's cross-section is ``pi (rb r_mean)^2``
-        (0 < rb <= 2).
+        (0 < rb <= 2); for unequal particles ``pi (rb min(r_i, r_j))^2``.
       C: overlap stiffness in MPa * length^2, the force at an overlap of one mean radius
         (``bonds.contact_energy``); None (default) follows the binder, ``1e3 A B pi Rb^2``
         (``CONTACT_FACTOR``). With ``compression="literal"``, the paper's ``F = C eps``.

@@ -1,4 +1,5 @@
-"""Dense packings of equal spheres (3D) or discs (2D) that stand for a pigment layer.
+"""Dense packings of spheres (3D) or discs (2D) that stand for a pigment layer: equal ones, or
+sizes drawn from a particle size distribution (``psd=``, ``coatjax.psd``).
 
 A packing is generated at its critical state (the densest random arrangement that the method
 reaches, the "CPVC" state) and may then be thinned to a lower pigment volume concentration by
@@ -35,6 +36,13 @@ wrapped into ``[0, box)``; users of a packing treat it in free space, i.e. the s
 and faces, and pairs that touched across a periodic face are no longer neighbours. Particles are
 numbered in order along the box's longest axis.
 
+Size distributions (``psd``): particles are drawn by number from the volume curve until their
+measure at the drawn sizes fills the nominal fraction (``PSD.draw``; the unit is the diameters'),
+then jammed by the same protocol with relative sizes ``s_i``: a pair touches at
+``D (s_i + s_j) / 2``. The radii are ``r* s_i`` with the largest ``r*`` that leaves every pair
+a gap of at least ``min_gap`` times its smaller radius (``_radius_scale``), so the radii are the
+drawn ones times one common factor (wider distributions jam denser: 3D gsd 1.5 reaches 0.674).
+
 Axes: 0 (x) = sample length (tension axis), 1 (y) = thickness (bending direction), 2 (z) = width.
 """
 from __future__ import annotations
@@ -52,11 +60,15 @@ import numpy as np
 from coatjax import _validate
 from coatjax import neighbours
 from coatjax.bonds import find_bonds
+from coatjax.psd import PSD, volume_stats
 
 __all__ = ["Packing", "pack", "with_pvc", "packing_report", "MIN_PVC", "DEFAULT_CPVC"]
 
 #: Lowest pigment volume concentration accepted by :func:`pack` and :func:`with_pvc`.
 MIN_PVC = 0.05
+#: Most particles :func:`pack` makes with a size distribution (a guard against a box far larger
+#: than the particles; the jamming costs about 0.3 ms per particle and relaxation step).
+MAX_PARTICLES = 1_000_000
 #: CPVC that a pressed 2D monolayer stands for (the area fraction of discs is not a PVC).
 DEFAULT_CPVC = 0.63
 
@@ -294,9 +306,10 @@ def pack(
     *,
     cpvc: float = DEFAULT_CPVC,
     min_gap: float = 0.005,
+    psd: Optional["PSD"] = None,
     progress: bool = False,
 ) -> Packing:
-    """A dense packing of equal particles at its critical state, optionally thinned to ``pvc``.
+    """A dense packing at its critical state, optionally thinned to ``pvc``.
 
     Method: jamming of harmonic soft spheres (3D) or discs (2D) in a box periodic in every
     direction: over-compression, FIRE relaxation, secant decompression toward the jamming
@@ -319,6 +332,11 @@ def pack(
       seed: non-negative int seeding ``numpy.random.default_rng`` for the random start.
       cpvc: 2D only (ignored in 3D): the CPVC that the pressed monolayer stands for, in (0, 1).
       min_gap: surface gap of the closest pair, in units of the radius, in ``(0, 0.5]``.
+      psd: None for equal particles, or a :class:`coatjax.PSD` (``PSD.lognormal(d50, gsd)``,
+        ``PSD.from_table``, ``PSD.from_csv``): the radii follow its volume curve, ``size`` is in
+        the unit of its diameters and must be at least twice its largest diameter on every axis,
+        and ``min_gap`` is relative to the smaller radius of the closest pair. At most
+        ``MAX_PARTICLES`` particles.
       progress: print a progress bar (tqdm) while packing.
 
     Returns:
@@ -328,7 +346,9 @@ def pack(
     """
     _validate.choice("dim", dim, (2, 3))
     dim = int(dim)
-    size = _check_size(size, dim)
+    if psd is not None and not isinstance(psd, PSD):
+        raise ValueError(f"psd must be None (equal particles) or a coatjax.PSD, got {type(psd).__name__}")
+    size = _check_size(size, dim, psd)
     seed = _check_seed(seed)
     min_gap = _scalar("min_gap", min_gap)
     _validate.positive("min_gap", min_gap, upper=0.5)
@@ -338,7 +358,7 @@ def pack(
             _check_pvc(pvc, cpvc, "cpvc")  # fail before the costly generation
     token = _PROGRESS.set(bool(progress))
     try:
-        packing = _generate(dim, size, seed, min_gap)
+        packing = _generate(dim, size, seed, min_gap, psd)
     finally:
         _PROGRESS.reset(token)
     if pvc is None:
@@ -346,17 +366,25 @@ def pack(
     return with_pvc(packing, pvc, cpvc=cpvc if dim == 2 else None)
 
 
-def _check_size(size, dim: int) -> tuple:
+def _check_size(size, dim: int, psd=None) -> tuple:
+    unit = "radii" if psd is None else "the psd's length unit"
     try:
         values = tuple(float(s) for s in size)
     except (TypeError, ValueError):
-        raise ValueError(f"size must be a sequence of {dim} box lengths in radii, got {size!r}") from None
+        raise ValueError(f"size must be a sequence of {dim} box lengths in {unit}, got {size!r}") from None
     if len(values) != dim:
-        raise ValueError(f"size must be a sequence of dim={dim} box lengths in radii, got {size!r}")
+        raise ValueError(f"size must be a sequence of dim={dim} box lengths in {unit}, got {size!r}")
+    # At least two diameters a side (of the largest particle): room for a layer of particles,
+    # each well clear of its own periodic images.
+    shortest = 4.0 if psd is None else 2.0 * psd.diameters[-1]
     for v in values:
-        # At least two diameters a side: room for a layer of particles, each well clear of its
-        # own periodic images.
-        _validate.in_range("size (every box length, in radii)", v, 4.0, math.inf)
+        _validate.in_range(f"size (every box length, in {unit})", v, shortest, math.inf)
+    if psd is not None:
+        expected = psd.expected_count(_PHI_NOMINAL[dim] * math.prod(values), dim)
+        if expected > MAX_PARTICLES:
+            raise ValueError(f"size {values} with psd {psd.label} would hold about {expected:.3g} particles, more "
+                             f"than {MAX_PARTICLES:g}: take a smaller box or coarser particles (a larger d50 or "
+                             "tails)")
     return values
 
 
@@ -377,11 +405,14 @@ def _particle_measure(diameter, dim: int):
     return math.pi / 6.0 * diameter**3 if dim == 3 else math.pi / 4.0 * diameter**2
 
 
-def _diameter_at(phi: float, n: int, box: np.ndarray) -> float:
-    """Diameter D at which n equal particles fill fraction phi of the box."""
+def _diameter_at(phi: float, n: int, box: np.ndarray, sizes: Optional[np.ndarray] = None) -> float:
+    """Diameter D at which n equal particles (or ``sizes``, of diameters ``D s_i``) fill
+    fraction phi of the box."""
     dim = box.shape[0]
     unit = _particle_measure(1.0, dim)
-    return (phi * float(np.prod(box)) / (n * unit)) ** (1.0 / dim)
+    if sizes is None:
+        return (phi * float(np.prod(box)) / (n * unit)) ** (1.0 / dim)
+    return (phi * float(np.prod(box)) / (unit * float(np.sum(sizes**dim)))) ** (1.0 / dim)
 
 
 # Whether the generator shows a progress bar; a context variable rather than an argument so that
@@ -390,20 +421,30 @@ _PROGRESS = contextvars.ContextVar("coatjax_packing_progress", default=False)
 
 
 @functools.lru_cache(maxsize=32)
-def _generate(dim: int, size: tuple, seed: int, min_gap: float) -> Packing:
-    """The unthinned packing, cached on ``(dim, size, seed, min_gap)``."""
+def _generate(dim: int, size: tuple, seed: int, min_gap: float, psd=None) -> Packing:
+    """The unthinned packing, cached on ``(dim, size, seed, min_gap, psd)``."""
     box = np.asarray(size, dtype=np.float64)
     volume = float(np.prod(box))
-    n = max(2, int(round(_PHI_NOMINAL[dim] * volume / _particle_measure(2.0, dim))))
     rng = np.random.default_rng(seed)
-    start = rng.uniform(0.0, 1.0, size=(n, dim)) * box
-    positions, d_min = _jam(start, box, progress=_PROGRESS.get())
-    radius = d_min / (2.0 + min_gap)
+    if psd is None:
+        n = max(2, int(round(_PHI_NOMINAL[dim] * volume / _particle_measure(2.0, dim))))
+        start = rng.uniform(0.0, 1.0, size=(n, dim)) * box
+        positions, d_min = _jam(start, box, progress=_PROGRESS.get())
+        radius = d_min / (2.0 + min_gap)
+    else:
+        # Particles drawn by number until they would fill the nominal fraction at their drawn
+        # sizes; jamming then fixes one common scale, so the radii are the drawn ones times r*.
+        sizes = 0.5 * psd.draw(rng, _PHI_NOMINAL[dim] * volume, dim)
+        n = sizes.size
+        start = rng.uniform(0.0, 1.0, size=(n, dim)) * box
+        positions, d_best = _jam(start, box, progress=_PROGRESS.get(), sizes=sizes)
+        reach = 1.01 * d_best * float(sizes.max()) * (1.0 + min_gap)
+        radius = _radius_scale(positions, box, sizes, min_gap, reach) * sizes
     positions = _wrap(positions, box)
     # Numbered along the longest axis, so that bonded particles have nearby numbers: the direct
     # solver's band is then narrower than reverse Cuthill-McKee finds (``solvers.direct``).
-    positions = positions[np.argsort(positions[:, np.argmax(box)], kind="stable")]
-    return Packing(positions=positions, radii=np.full(n, radius), box=box)
+    order = np.argsort(positions[:, np.argmax(box)], kind="stable")
+    return Packing(positions=positions[order], radii=np.broadcast_to(radius, (n,))[order], box=box)
 
 
 def _wrap(positions, box):
@@ -468,11 +509,13 @@ class _Relaxer:
     (2D 300 x 30): a 2D packing of that size takes tens of seconds.
     """
 
-    def __init__(self, box: np.ndarray, n: int, cutoff: float):
-        self.box, self.n = box, n
+    def __init__(self, box: np.ndarray, n: int, cutoff: float, sizes: Optional[np.ndarray] = None):
+        self.box, self.n, self.sizes = box, n, sizes
         self.shifts = _image_shifts(box, cutoff + _SKIN)
         self.reach = cutoff + _SKIN
-        self.i = self.j = self.reference = None
+        # The largest diameter scale D (the cutoff is the largest pair's contact distance at it).
+        self.largest = None if sizes is None else cutoff / float(np.max(sizes))
+        self.i = self.j = self.reference = self.sigma = None
 
     def min_image(self, d):
         """``d - box round(d / box)``, in place (``d`` is overwritten)."""
@@ -486,6 +529,20 @@ class _Relaxer:
         """List the pairs within reach of ``R``."""
         self.i, self.j = neighbours.periodic_pairs(R, self.box, self.reach)
         self.reference = R.copy()
+        if self.sizes is not None:
+            # The cell list reaches as far as the two largest particles touch; keep the pairs
+            # within their own contact distance (at the largest D) plus the skin, since the
+            # small particles are most of the candidates and few of the contacts.
+            sigma = 0.5 * (self.sizes[self.i] + self.sizes[self.j])
+            d = self.separations(R)
+            near = np.min(np.stack([neighbours.squared_norms(s) for s in d], axis=-1), axis=-1) < (
+                self.largest * sigma + _SKIN) ** 2
+            self.i, self.j, self.sigma = self.i[near], self.j[near], sigma[near]
+
+    def contact(self, diameter):
+        """Each listed pair's contact distance at ``diameter``: ``diameter`` itself for equal
+        particles, ``diameter (s_i + s_j) / 2`` for relative sizes ``s``."""
+        return diameter if self.sigma is None else diameter * self.sigma
 
     def separations(self, R):
         """Each listed pair's separation ``x_i - x_j`` for every image shift."""
@@ -498,6 +555,7 @@ class _Relaxer:
     def force(self, R, diameter):
         """Net pair force on each particle at ``diameter`` (length, unit stiffness)."""
         F = np.zeros_like(R)
+        diameter = self.contact(diameter)
         for d in self.separations(R):
             d2 = neighbours.squared_norms(d)
             touching = (d2 < diameter**2) & (d2 > 0.0)
@@ -508,12 +566,16 @@ class _Relaxer:
         return F
 
     def stats(self, R, diameter):
-        """(rms overlap per particle, mean overlap of overlapping pairs, max overlap, d_min)."""
+        """(rms overlap per particle, mean overlap of overlapping pairs, max overlap, d_min):
+        ``d_min`` the largest diameter without overlap (the smallest centre distance for equal
+        particles, of ``d_ij / sigma_ij`` for sizes)."""
         d = np.stack([np.sqrt(neighbours.squared_norms(s)) for s in self.separations(R)], axis=-1)
-        ov = np.maximum(diameter - d, 0.0)
+        contact = self.contact(diameter)
+        ov = np.maximum((contact if self.sigma is None else contact[:, None]) - d, 0.0)
         mean = np.sum(ov) / max(int(np.sum(ov > 0)), 1)
+        free = d if self.sigma is None else d / self.sigma[:, None]
         return (math.sqrt(np.sum(ov**2) / self.n), float(mean), float(ov.max(initial=0.0)),
-                float(d.min(initial=np.inf)))
+                float(free.min(initial=np.inf)))
 
     def relax(self, R, diameter: float, ftol: float, max_steps: int = _MAX_STEPS):
         """FIRE-relax ``R`` at ``diameter`` until every net force is below ``ftol`` (length), or
@@ -548,8 +610,10 @@ class _Relaxer:
         return R, max_steps
 
 
-def _jam(start: np.ndarray, box: np.ndarray, progress: bool = False):
-    """Jam n equal soft spheres in the periodic box from random centres ``start``.
+def _jam(start: np.ndarray, box: np.ndarray, progress: bool = False, sizes: Optional[np.ndarray] = None):
+    """Jam n soft spheres in the periodic box from random centres ``start``: equal ones, or
+    ``sizes`` (n,) relative radii, where a pair touches at ``D (s_i + s_j) / 2`` and ``D`` is the
+    control variable as for equal ones.
 
     1. Over-compress: relax the random start at the diameter of fraction _PHI_START (jammed).
     2. Decompress toward jamming: near jamming the mean overlap of a jammed state is linear in
@@ -569,14 +633,14 @@ def _jam(start: np.ndarray, box: np.ndarray, progress: bool = False):
     the best ``d_min`` seen is what is returned.
 
     Returns (positions, d_min): centres (in the box) and the exact minimum centre distance over
-    periodic images of that state.
+    periodic images of that state (equal particles), or that state's best ``D`` (sizes).
     """
     n, dim = start.shape
-    d_start = _diameter_at(_PHI_START[dim], n, box)
-    # The cutoff is the largest diameter ever used; rounding keeps the compile cache hit across
-    # seeds (d_start depends only on n and box).
-    cutoff = float(np.round(d_start, 9))
-    relaxer = _Relaxer(box, n, cutoff)
+    d_start = _diameter_at(_PHI_START[dim], n, box, sizes)
+    # The cutoff is the largest contact distance ever used (d_start depends only on n and box
+    # for equal particles; rounded so that it is the same number across seeds).
+    cutoff = float(np.round(d_start * (1.0 if sizes is None else float(np.max(sizes))), 9))
+    relaxer = _Relaxer(box, n, cutoff, sizes)
 
     bar = None
     if progress:
@@ -588,7 +652,7 @@ def _jam(start: np.ndarray, box: np.ndarray, progress: bool = False):
         R, steps = relaxer.relax(R, diameter, ftol, max_steps)
         rms, mean, worst, d_min = relaxer.stats(R, diameter)
         if bar is not None:
-            bar.set_postfix(phi=f"{_phi(d_min, n, box):.4f}", overlap=f"{worst / diameter:.1e}", steps=steps)
+            bar.set_postfix(phi=f"{_phi(d_min, n, box, sizes):.4f}", overlap=f"{worst / diameter:.1e}", steps=steps)
             bar.update(1)
         return R, rms, mean, worst, d_min
 
@@ -647,11 +711,31 @@ def _jam(start: np.ndarray, box: np.ndarray, progress: bool = False):
     if bar is not None:
         bar.close()
     best_R = np.asarray(best_R)
+    if sizes is not None:
+        return best_R, best_d
     return best_R, _min_distance_periodic(best_R, box, best_d * 1.01)
 
 
-def _phi(diameter, n, box):
-    return n * _particle_measure(diameter, box.shape[0]) / float(np.prod(box))
+def _phi(diameter, n, box, sizes=None):
+    dim = box.shape[0]
+    if sizes is None:
+        return n * _particle_measure(diameter, dim) / float(np.prod(box))
+    return float(np.sum(_particle_measure(diameter * sizes, dim))) / float(np.prod(box))
+
+
+def _radius_scale(positions: np.ndarray, box: np.ndarray, sizes: np.ndarray, min_gap: float, reach: float) -> float:
+    """The largest ``r*`` at which radii ``r* sizes`` leave every pair (over periodic images) a
+    surface gap of at least ``min_gap`` times the smaller radius of the pair:
+    ``r* = min d_ij / (s_i + s_j + min_gap min(s_i, s_j))`` (exact; candidates closer than
+    ``reach``, which must exceed the closest pair's distance)."""
+    i, j = neighbours.periodic_pairs(positions, box, reach)
+    d = positions[i] - positions[j]
+    d -= box * np.round(d / box)
+    dist = np.sqrt(neighbours.squared_norms(d))
+    si, sj = sizes[i], sizes[j]
+    scale = dist / (si + sj + min_gap * np.minimum(si, sj))
+    own_image = float(box.min()) / ((2.0 + min_gap) * float(sizes.max()))
+    return float(min(scale.min(initial=np.inf), own_image))
 
 
 def _min_distance_periodic(positions: np.ndarray, box: np.ndarray, reach: float) -> float:
@@ -678,10 +762,12 @@ def packing_report(packing: Packing, rn: float = 1.0, bins: int = 20) -> dict:
 
     Near pairs and bonds are taken in free space (the sample's cut ends and faces), with
     :func:`coatjax.bonds.find_bonds`: a bond joins two particles whose surface gap
-    ``h = |x_i - x_j| - r_i - r_j`` is below ``rn * mean_radius``.
+    ``h = |x_i - x_j| - r_i - r_j`` is below ``rn * min(r_i, r_j)`` (``rn * mean_radius`` for
+    equal particles; ``bonds.pair_size``).
 
     Returns a dict with: ``n``, ``dim``, ``box``, ``volume_fraction`` (2D: the area fraction, also
-    under ``area_fraction``), ``mean_radius``, ``gap`` (statistics of the near-pair gaps, length:
+    under ``area_fraction``), ``mean_radius``, ``size`` (the volume-weighted ``d10``, ``d50``,
+    ``d90`` and ``gsd`` of the diameters, and ``size_ratio``, ``psd.volume_stats``), ``gap`` (statistics of the near-pair gaps, length:
     ``count``, ``n_overlapping`` (h < 0), ``min``, ``p01``, ``p05``, ``p50``, ``max_gap``, and
     ``histogram`` with ``counts`` and ``edges`` over ``[0, rn * mean_radius]``; statistics are None
     if there is no near pair), ``rn``, ``bonds``, ``bonds_per_particle`` = 2 M / N and
@@ -693,7 +779,8 @@ def packing_report(packing: Packing, rn: float = 1.0, bins: int = 20) -> dict:
     _validate.positive("rn", rn)
     if isinstance(bins, bool) or not isinstance(bins, (int, np.integer)) or bins < 1:
         raise ValueError(f"bins must be a positive int, got {bins!r}")
-    max_gap = float(rn) * packing.mean_radius
+    # The widest gap a bond can span: rn times the largest pair size.
+    max_gap = float(rn) * (float(packing.radii.max()) if np.ptp(packing.radii) else packing.mean_radius)
     bonds = find_bonds(packing.positions, packing.radii, packing.box, float(rn))
     h = np.asarray(bonds.h0, dtype=float)
     counts, edges = np.histogram(h, bins=int(bins), range=(0.0, max_gap))
@@ -715,6 +802,7 @@ def packing_report(packing: Packing, rn: float = 1.0, bins: int = 20) -> dict:
         "box": [float(b) for b in packing.box],
         "volume_fraction": packing.volume_fraction,
         "mean_radius": packing.mean_radius,
+        "size": volume_stats(packing.radii),
         "gap": gap,
         "rn": float(rn),
         "bonds": bonds.count,

@@ -70,6 +70,9 @@ class Scene:
         sep0: (M, dim) their reference separation ``x0[j] - x0[i]``. ``M`` is the capacity: the
         real bonds first, then padding.
       bond_mask: (M,) 1.0 for a real bond, 0.0 for a padded slot.
+      bond_size: (M,) each bond's pair size ``min(r_i, r_j) / r_mean`` (``bonds.pair_size``;
+        1 for equal particles and in padded slots): its bridge's cross-section is
+        ``area * bond_size^2`` and its bond criterion ``rn r_mean bond_size``.
       contact_i, contact_j: (K,) candidate pairs for overlap repulsion (empty without contact);
         the bond slots come first (``contact_i[:M] == bond_i``, padding included), so a solver
         can hold one Hessian block per pair. contact_mask: (K,) as ``bond_mask``. contact_sep0,
@@ -94,6 +97,7 @@ class Scene:
     d0: jax.Array
     sep0: jax.Array
     bond_mask: jax.Array
+    bond_size: jax.Array
     contact_i: jax.Array
     contact_j: jax.Array
     contact_mask: jax.Array
@@ -122,6 +126,11 @@ class Scene:
     def n_bonds(self) -> int:
         """Number of real (unpadded) bonds (a host value: not for use under ``jit``)."""
         return int(np.sum(np.asarray(self.bond_mask) > 0))
+
+    @property
+    def bond_area(self):
+        """(M,) each bridge's cross-section ``pi (rb r_mean bond_size)^2`` (length^2)."""
+        return self.area * self.bond_size**2
 
     @property
     def rest_length(self):
@@ -200,12 +209,15 @@ def build_scene(packing, binder, *, rn, rb, C, prescribed, drive, support, struc
     r_mean = float(radii.mean())
     # One neighbour search serves both lists: bonds are the near pairs within rn.
     reach = rn * (1.0 + width) if structure.smooth else rn
-    i, j, h = neighbours.pairs_within_gap(x0, radii, packing.box, max(reach, contact_skin if structure.contact else 0) * r_mean)
+    largest = float(radii.max()) / r_mean if np.ptp(radii) else 1.0  # the largest pair size
+    i, j, h = neighbours.pairs_within_gap(x0, radii, packing.box,
+                                          max(reach * largest, contact_skin if structure.contact else 0) * r_mean)
     if h.size and h.min() <= 0:
         k = int(np.argmin(h))
         raise ValueError(f"packing particles {i[k]} and {j[k]} overlap (surface gap {h[k]:.3g}); every initial "
                          "gap must be > 0, since a bridge's strain is measured on it")
-    bonded = h < reach * r_mean
+    size = bonds_lib.pair_size(radii, i, j)
+    bonded = h < reach * r_mean * size
     table = bonds_lib.BondTable(i=i[bonded], j=j[bonded], h0=h[bonded])
     m = table.count
     if capacity is None:
@@ -215,22 +227,32 @@ def build_scene(packing, binder, *, rn, rb, C, prescribed, drive, support, struc
             raise ValueError(f"capacity must be an integer >= the number of bonds, {m} (rn={rn}), got {capacity!r}")
         capacity, below = int(capacity), 0
     bond_mask = _padded(np.ones(m), capacity, 0.0)
+    bond_size = _padded(size[bonded], capacity, 1.0)
     bi, bj = _padded(table.i, capacity, 0), _padded(table.j, capacity, 0)
     sep0 = np.concatenate([x0[table.j] - x0[table.i], np.zeros((capacity - m, x0.shape[1]))])
     d0 = np.linalg.norm(sep0[:m], axis=1)
     h0, d0 = _padded(table.h0, capacity, r_mean), _padded(d0, capacity, r_mean)
     if structure.contact:
         # Bond slots first: the candidate list then starts with the bond list (see ``Scene``).
-        other_i, other_j = i[~bonded], j[~bonded]
-        # Non-bonded candidates exist only if the skin reaches past the bonds; there are fewer
-        # than (all pairs within the skin) - (bonds), and there are more than ``below`` bonds: a
-        # bound that is the same for every rn of this bucket, so the contact list keeps its length.
-        bound = h.size - below if contact_skin * r_mean > reach * r_mean else 0
+        in_skin = h < contact_skin * r_mean
+        other = ~bonded & in_skin
+        other_i, other_j = i[other], j[other]
+        # A bound on the non-bonded candidates that is the same for every rn of this bucket, so
+        # the contact list keeps its length: none if every pair within the skin is bonded; if
+        # every bond lies within the skin, fewer than (pairs within the skin) - (bonds), and
+        # there are more than ``below`` bonds; else (unequal particles) the pairs within the skin.
+        smallest = float(radii.min()) / r_mean if np.ptp(radii) else 1.0
+        if contact_skin * r_mean <= reach * r_mean * smallest:
+            bound = 0
+        elif contact_skin * r_mean > reach * r_mean * largest:
+            bound = int(in_skin.sum()) - below
+        else:
+            bound = int(in_skin.sum())
         extra, _ = bucket(bound)
         ci = np.concatenate([bi, _padded(other_i, extra, 0)])
         cj = np.concatenate([bj, _padded(other_j, extra, 0)])
         contact_mask = np.concatenate([bond_mask, _padded(np.ones(other_i.size), extra, 0.0)])
-        contact_h0 = np.concatenate([h0, _padded(h[~bonded], extra, r_mean)])
+        contact_h0 = np.concatenate([h0, _padded(h[other], extra, r_mean)])
     else:
         ci, cj, contact_mask, contact_h0 = np.zeros(0, dtype=int), np.zeros(0, dtype=int), np.zeros(0), np.zeros(0)
     real = contact_mask > 0
@@ -241,7 +263,7 @@ def build_scene(packing, binder, *, rn, rb, C, prescribed, drive, support, struc
     f = jnp.asarray
     return Scene(
         x0=f(x0), radii=f(radii), bond_i=f(bi), bond_j=f(bj), h0=f(h0), d0=f(d0), sep0=f(sep0),
-        bond_mask=f(bond_mask), contact_i=f(ci), contact_j=f(cj), contact_mask=f(contact_mask),
+        bond_mask=f(bond_mask), bond_size=f(bond_size), contact_i=f(ci), contact_j=f(cj), contact_mask=f(contact_mask),
         contact_sep0=f(contact_sep0), contact_d0=f(contact_d0), contact_h0=f(contact_h0),
         prescribed=f(prescribed), drive=f(drive),
         support=f(support),
@@ -273,14 +295,14 @@ def bond_pair_energy(s, alive, scene: Scene):
     L0 = scene.rest_length
     if scene.structure.smooth:
         return scene.bond_mask * alive * smooth_lib.damage_energy(eps, scene.kappa, L0, scene.A, scene.B, scene.stf,
-                                                                  scene.area, scene.width)
+                                                                  scene.bond_area, scene.width)
     if scene.structure.compression == "literal":
         # The paper's F = C eps applies to every neighbour pair closer than its initial gap,
         # broken or not; only the tensile branch belongs to the (breakable) bridge.
         stretched = eps > 0
-        tension = bonds_lib.bond_energy(jnp.where(stretched, eps, 0.0), L0, scene.A, scene.B, scene.area)
+        tension = bonds_lib.bond_energy(jnp.where(stretched, eps, 0.0), L0, scene.A, scene.B, scene.bond_area)
         return scene.bond_mask * (alive * tension + 0.5 * scene.C * L0 * jnp.where(stretched, 0.0, eps) ** 2)
-    return scene.bond_mask * alive * bonds_lib.bond_energy(eps, L0, scene.A, scene.B, scene.area)
+    return scene.bond_mask * alive * bonds_lib.bond_energy(eps, L0, scene.A, scene.B, scene.bond_area)
 
 
 def contact_pair_energy(s, scene: Scene):
@@ -352,7 +374,7 @@ def bond_stiffness_bound(scene: Scene):
     k = jnp.zeros((), scene.x0.dtype)
     if scene.bond_i.shape[0]:
         real = scene.bond_mask > 0
-        k = jnp.max(jnp.where(real, scene.A * scene.B * scene.area / scene.rest_length, 0.0))
+        k = jnp.max(jnp.where(real, scene.A * scene.B * scene.bond_area / scene.rest_length, 0.0))
         if scene.structure.compression == "literal":
             k = jnp.maximum(k, jnp.max(jnp.where(real, scene.C / scene.rest_length, 0.0)))
     if scene.structure.contact:

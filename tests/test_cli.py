@@ -107,6 +107,31 @@ def test_pack_command(tmp_path, capsys):
     assert data["positions"].shape == (report["n"], 2)
 
 
+def test_pack_with_a_size_distribution_from_a_csv(tmp_path, capsys):
+    curve = tmp_path / "sedigraph.csv"
+    curve.write_text("diameter,percent_finer\n1.2,0\n2,45\n3.2,100\n")
+    out = tmp_path / "pack"
+    assert cli.main(["pack", "--size", "30x10", "--psd", str(curve), "--out", str(out)]) == 0
+    report = json.loads((out / "packing.json").read_text())
+    assert report["psd"] == "sedigraph.csv" and report["box"] == [30.0, 10.0]
+    assert 1.2 * 0.9 < report["size"]["d10"] < report["size"]["d50"] < report["size"]["d90"] < 3.2 * 1.1
+    radii = np.load(out / "packing.npz")["radii"]
+    assert np.ptp(radii) > 0 and radii.size == report["n"]
+
+
+@pytest.mark.parametrize("extra, words", [
+    (["--size", "30x10", "--psd", "lognormal:2"], "argument --psd: psd 'lognormal:D50,GSD[,TAILS]' needs two or three"),
+    (["--size", "30x10", "--psd", "lognormal:2,0.5"], "gsd must be a number in (1, 4]"),
+    (["--size", "30x5", "--psd", "lognormal:2,1.3"], "size (every box length, in the psd's length unit)"),
+    (["--size", "30x10", "--psd", "nofile.csv"], "psd file nofile.csv does not exist"),
+])
+def test_a_bad_psd_exits_2_naming_it(extra, words, tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["pack", *extra, "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and words in err and "Traceback" not in err
+
+
 def test_a_test_runs_on_a_saved_packing_as_on_the_packed_one(tmp_path, capsys):
     """``--packing FILE`` runs what ``coatjax pack`` wrote, and gives the figures of the same
     sample packed in place; ``--binder`` takes a film's own data."""
@@ -129,6 +154,7 @@ def test_a_test_runs_on_a_saved_packing_as_on_the_packed_one(tmp_path, capsys):
 
 @pytest.mark.parametrize("extra, words", [
     (["--size", SIZE_2D], "leave out --size"), (["--seed", "1", "--pvc", "0.5"], "leave out --seed, --pvc"),
+    (["--psd", "lognormal:2,1.3"], "leave out --psd"),
     ([], "not a saved packing"),
 ])
 def test_a_bad_saved_packing_run_exits_2_naming_why(extra, words, tmp_path, capsys):

@@ -194,7 +194,8 @@ def _pair_stiffness_bound(scene):
     block) of every pair touching it, (N,) NumPy, MPa * length."""
     n = scene.n
     radii = np.asarray(scene.radii)
-    A, B, area, C = (float(np.asarray(a)) for a in (scene.A, scene.B, scene.area, scene.C))
+    A, B, C = (float(np.asarray(a)) for a in (scene.A, scene.B, scene.C))
+    area = np.asarray(scene.bond_area)
     total = np.zeros(n)
     # Padded slots (mask 0) add nothing: their self-pair has no stiffness at all.
     bi, bj = np.asarray(scene.bond_i), np.asarray(scene.bond_j)

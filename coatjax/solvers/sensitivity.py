@@ -79,7 +79,7 @@ def scene_at(base, theta, contact_factor):
 def bond_weights(base, theta):
     """(M,) smooth bond criterion of every listed pair at ``rn = theta[3]`` (0, with zero
     derivative, in padded slots)."""
-    return base.bond_mask * smooth_lib.bond_weight(base.h0, theta[3] * base.r_mean, base.width)
+    return base.bond_mask * smooth_lib.bond_weight(base.h0, theta[3] * base.r_mean * base.bond_size, base.width)
 
 
 def load_step(theta, rate, step):
