@@ -38,11 +38,11 @@ def pair_size(radii, i, j):
 
     The bond criterion and the bridge radius of a pair of unequal particles scale with the
     smaller particle: a pair is bonded if ``h0 < rn * r_mean * pair_size`` and its bridge has
-    radius ``rb * r_mean * pair_size``. A bridge neck cannot be wider than the smaller particle
-    it holds (the convention of the parallel-bond model, Potyondy & Cundall, Int. J. Rock Mech.
-    Min. Sci. 41 (2004) 1329), and the binder gathered at a contact, which sets how wide a gap
-    it spans, scales with the same surface. For equal particles it is exactly 1, so the
-    equal-sphere model is unchanged bit for bit.
+    radius ``rb * r_mean * pair_size``. A bridge neck scales with the smaller particle it holds
+    (the convention of the parallel-bond model, Potyondy & Cundall, Int. J. Rock Mech. Min. Sci.
+    41 (2004) 1329, ``Rb = lambda min(R_A, R_B)``), and the binder gathered at a contact, which
+    sets how wide a gap it spans, scales with the same surface. For equal particles it is
+    exactly 1, so the model reduces exactly (bit for bit) to the equal-sphere one.
     """
     radii = np.asarray(radii, dtype=float)
     i, j = np.asarray(i, dtype=int), np.asarray(j, dtype=int)

@@ -250,8 +250,12 @@ def prepare(name, make_setup, packing, binder, model: BondModel, control: LoadCo
 
 
 def _smallest_gap(x, radii, box):
-    _, _, h = neighbours.pairs_within_gap(x, radii, box, 4.0 * float(radii.max()))
-    return float(h.min()) if h.size else float("inf")
+    """The smallest initial gap over the pair's size ``bonds.pair_size`` (times the mean
+    radius): the rn below which nothing is bonded."""
+    from coatjax import bonds
+
+    i, j, h = neighbours.pairs_within_gap(x, radii, box, 4.0 * float(radii.max()))
+    return float(np.min(h / bonds.pair_size(radii, i, j))) if h.size else float("inf")
 
 
 def _balance_error(path) -> float:

@@ -473,9 +473,20 @@ _MAX_TRIALS = 40
 _HANDOVER = 3e-4
 _UNJAM = 3e-5
 _UNJAM_STEPS = 6000
-# Verlet-list skin (length): pairs within cutoff + skin are listed, and the list is rebuilt (on
-# the host) once some particle has moved skin / 2 since the last build.
+# Verlet-list skin (length, of equal particles of radius ~1): pairs within cutoff + skin are
+# listed, and the list is rebuilt (on the host) once some particle has moved skin / 2 since the
+# last build. With sizes it scales with their volume-median radius (``_skin``).
 _SKIN = 0.3
+
+
+def _skin(sizes) -> float:
+    """The Verlet skin for relative radii ``sizes`` (None: equal particles): ``_SKIN`` times
+    their volume-weighted median radius rounded to a power of two, so that a packing's cost does
+    not depend on its length unit and a multiple of the default unit keeps the skin exact."""
+    if sizes is None:
+        return _SKIN
+    median = volume_stats(sizes)["d50"] / 2.0
+    return _SKIN * 2.0 ** round(math.log2(median))
 
 
 def _image_shifts(box: np.ndarray, reach: float) -> np.ndarray:
@@ -489,14 +500,16 @@ def _image_shifts(box: np.ndarray, reach: float) -> np.ndarray:
 
 
 class _Relaxer:
-    """FIRE relaxation and overlap statistics for ``n`` equal soft spheres in a periodic box.
+    """FIRE relaxation and overlap statistics for ``n`` soft spheres in a periodic box, equal
+    or of relative radii ``sizes`` (a pair then touches at ``D sigma_ij``, ``sigma_ij = (s_i +
+    s_j) / 2``, and ``D`` below stands for ``D sigma_ij``).
 
     Pair force on i from j (repulsive, along the line of centres, unit stiffness):
 
         F_ij = max(D - d_ij, 0) (x_i - x_j) / d_ij = max(D / d_ij - 1, 0) (x_i - x_j)   [length]
 
-    over a Verlet list of the pairs within ``cutoff + _SKIN`` (``cutoff`` the largest diameter
-    used), rebuilt once some particle has moved half the skin.
+    over a Verlet list of the pairs within ``cutoff + skin`` (``cutoff`` the largest contact
+    distance used; ``_skin``), rebuilt once some particle has moved half the skin.
 
     Written in NumPy, not JAX, so that a seed gives the same packing on every CPU. Jamming is
     chaotic in the last bit of the forces, and XLA compiles for the host's instruction set:
@@ -511,8 +524,9 @@ class _Relaxer:
 
     def __init__(self, box: np.ndarray, n: int, cutoff: float, sizes: Optional[np.ndarray] = None):
         self.box, self.n, self.sizes = box, n, sizes
-        self.shifts = _image_shifts(box, cutoff + _SKIN)
-        self.reach = cutoff + _SKIN
+        self.skin = _skin(sizes)
+        self.shifts = _image_shifts(box, cutoff + self.skin)
+        self.reach = cutoff + self.skin
         # The largest diameter scale D (the cutoff is the largest pair's contact distance at it).
         self.largest = None if sizes is None else cutoff / float(np.max(sizes))
         self.i = self.j = self.reference = self.sigma = None
@@ -536,7 +550,7 @@ class _Relaxer:
             sigma = 0.5 * (self.sizes[self.i] + self.sizes[self.j])
             d = self.separations(R)
             near = np.min(np.stack([neighbours.squared_norms(s) for s in d], axis=-1), axis=-1) < (
-                self.largest * sigma + _SKIN) ** 2
+                self.largest * sigma + self.skin) ** 2
             self.i, self.j, self.sigma = self.i[near], self.j[near], sigma[near]
 
     def contact(self, diameter):
@@ -581,7 +595,7 @@ class _Relaxer:
         """FIRE-relax ``R`` at ``diameter`` until every net force is below ``ftol`` (length), or
         for ``max_steps`` steps (velocity Verlet, then FIRE's velocity mixing). Returns
         ``(R, steps)``."""
-        p, half_skin_sq = _FIRE, (0.5 * _SKIN) ** 2
+        p, half_skin_sq = _FIRE, (0.5 * self.skin) ** 2
         self.build(R)
         V, F = np.zeros_like(R), self.force(R, diameter)
         dt, alpha, n_pos = p["dt_start"], p["alpha_start"], 0
@@ -769,7 +783,7 @@ def packing_report(packing: Packing, rn: float = 1.0, bins: int = 20) -> dict:
     under ``area_fraction``), ``mean_radius``, ``size`` (the volume-weighted ``d10``, ``d50``,
     ``d90`` and ``gsd`` of the diameters, and ``size_ratio``, ``psd.volume_stats``), ``gap`` (statistics of the near-pair gaps, length:
     ``count``, ``n_overlapping`` (h < 0), ``min``, ``p01``, ``p05``, ``p50``, ``max_gap``, and
-    ``histogram`` with ``counts`` and ``edges`` over ``[0, rn * mean_radius]``; statistics are None
+    ``histogram`` with ``counts`` and ``edges`` over ``[0, rn * largest radius]``; statistics are None
     if there is no near pair), ``rn``, ``bonds``, ``bonds_per_particle`` = 2 M / N and
     ``isolated_fraction`` (particles with no bond).
     """

@@ -54,8 +54,11 @@ class PSD:
     label: str = "table"
 
     def __post_init__(self):
-        d = np.asarray(self.diameters, dtype=float)
-        f = np.asarray(self.finer, dtype=float)
+        try:
+            d = np.asarray(self.diameters, dtype=float)
+            f = np.asarray(self.finer, dtype=float)
+        except (TypeError, ValueError):
+            raise ValueError("diameters and finer must be sequences of numbers") from None
         if d.ndim != 1 or d.shape != f.shape or d.size < 2:
             raise ValueError(f"diameters and finer must be two 1D sequences of the same length >= 2, got shapes "
                              f"{d.shape} and {f.shape}")
@@ -93,7 +96,7 @@ class PSD:
         z = np.linspace(special.ndtri(tails), -special.ndtri(tails), _LOGNORMAL_POINTS)
         finer = (special.ndtr(z) - tails) / (1.0 - 2.0 * tails)
         finer[0], finer[-1] = 0.0, 1.0
-        return cls(tuple(d50 * np.exp(sigma * z)), tuple(finer), label=f"lognormal d50={d50:g} gsd={gsd:g}")
+        return cls(tuple(d50 * np.exp(sigma * z)), tuple(finer), label=f"lognormal d50={d50:g} gsd={gsd:g} tails={tails:g}")
 
     @classmethod
     def from_table(cls, diameters, percent_finer) -> "PSD":
@@ -102,14 +105,19 @@ class PSD:
         first point, where it must read 0 %, to its last, where it must read 100 % (a curve that
         does not reach them leaves the size range of the rest open: add the end points)."""
         try:
-            d = np.asarray(diameters, dtype=float).ravel()
-            p = np.asarray(percent_finer, dtype=float).ravel()
+            d = np.asarray(diameters, dtype=float)
+            p = np.asarray(percent_finer, dtype=float)
         except (TypeError, ValueError):
             raise ValueError("diameters and percent_finer must be sequences of numbers") from None
+        if d.ndim != 1 or p.ndim != 1:
+            raise ValueError(f"diameters and percent_finer must be 1D sequences, got shapes {d.shape} and {p.shape}")
         if d.shape != p.shape:
             raise ValueError(f"diameters and percent_finer must have the same length, got {d.size} and {p.size}")
         if np.any(~np.isfinite(p)) or np.any((p < 0) | (p > 100)):
             raise ValueError(f"percent_finer must lie in [0, 100], got {p.tolist()}")
+        if p.size and (p.min() != 0 or p.max() != 100):
+            raise ValueError(f"percent_finer must run from 0 at the smallest diameter to 100 at the largest, got "
+                             f"{p.min():g} to {p.max():g}")
         order = np.argsort(d, kind="stable")
         return cls(tuple(d[order]), tuple(p[order] / 100.0), label="table")
 
@@ -119,7 +127,7 @@ class PSD:
         ``percent_finer`` column (other columns are ignored), e.g. a Sedigraph export."""
         path = Path(path)
         try:
-            with open(path, newline="") as fh:
+            with open(path, newline="", encoding="utf-8-sig") as fh:  # -sig: Excel's byte-order mark
                 rows = list(csv.DictReader(fh))
         except (OSError, UnicodeDecodeError) as err:
             raise ValueError(f"{path}: cannot read a size distribution ({type(err).__name__}: {err})") from None

@@ -183,17 +183,18 @@ def build_scene(packing, binder, *, rn, rb, C, prescribed, drive, support, struc
                 contact_skin: float = 0.5, width: float = 0.0, capacity: int | None = None) -> Scene:
     """Find the bonds (and contact candidates) of ``packing`` and assemble a ``Scene``.
 
-    ``rn``, ``rb`` and ``contact_skin`` are multiples of the mean radius as simulated. With
-    ``structure.smooth`` the bond list reaches out to ``rn (1 + width)``, the end of the smooth
-    criterion's ramp (``smooth.bond_weight`` then weighs each bond). Contact
-    candidates are the pairs with gap below ``max(rn, contact_skin)`` mean radii at set-up: a
-    fixed list, valid while no particle moves more than about half the skin relative to its
-    neighbours (solvers check this and warn).
+    ``rn``, ``rb`` and ``contact_skin`` are multiples of the mean radius as simulated (``rn`` and
+    ``rb`` of the pair's size ``bonds.pair_size``). With ``structure.smooth`` the bond list
+    reaches out to ``rn (1 + width)``, the end of the smooth criterion's ramp
+    (``smooth.bond_weight`` then weighs each bond). Contact candidates are the bonds and the
+    other pairs with gap below ``contact_skin`` mean radii at set-up: a fixed list, valid while
+    no particle moves more than about half the skin relative to its neighbours (solvers check
+    this and warn).
 
     ``capacity``: length of the bond arrays, >= the number of bonds ``M``; None picks
     ``bucket(M)`` (at most 25 % padding; nearby ``rn`` share it, and with it every compiled
-    program). The contact list holds the bond slots first, then the other candidates (gaps in
-    ``[reach, skin)``), padded to ``capacity + bucket(bound)`` with ``bound`` a count of those
+    program). The contact list holds the bond slots first, then the other candidates (not
+    bonded, gaps below the skin), padded to ``capacity + bucket(bound)`` with ``bound`` a count of those
     that does not depend on ``rn`` within one bucket (see below).
 
     A padded slot is the self-pair ``(0, 0)`` with mask 0, not a copy of a real pair: a copy's
@@ -238,16 +239,16 @@ def build_scene(packing, binder, *, rn, rb, C, prescribed, drive, support, struc
         other = ~bonded & in_skin
         other_i, other_j = i[other], j[other]
         # A bound on the non-bonded candidates that is the same for every rn of this bucket, so
-        # the contact list keeps its length: none if every pair within the skin is bonded; if
-        # every bond lies within the skin, fewer than (pairs within the skin) - (bonds), and
-        # there are more than ``below`` bonds; else (unequal particles) the pairs within the skin.
-        smallest = float(radii.min()) / r_mean if np.ptp(radii) else 1.0
-        if contact_skin * r_mean <= reach * r_mean * smallest:
-            bound = 0
-        elif contact_skin * r_mean > reach * r_mean * largest:
+        # the contact list keeps its length. Equal particles: none if the skin does not reach
+        # past the bonds, else fewer than (pairs within the skin) - (bonds), and there are more
+        # than ``below`` bonds. Unequal ones: the pairs within the skin (a bond criterion that
+        # varies per pair puts some bonds outside the skin and some non-bonded pairs inside).
+        if np.ptp(radii):  # unequal: the pairs within the skin, whatever rn
+            bound = int(in_skin.sum())
+        elif contact_skin * r_mean > reach * r_mean:
             bound = int(in_skin.sum()) - below
         else:
-            bound = int(in_skin.sum())
+            bound = 0
         extra, _ = bucket(bound)
         ci = np.concatenate([bi, _padded(other_i, extra, 0)])
         cj = np.concatenate([bj, _padded(other_j, extra, 0)])

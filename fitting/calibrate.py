@@ -327,12 +327,29 @@ def _levenberg_marquardt_step(z, r, Jz, state, run, secant=False):
     return z, r, Jz, None, False
 
 
+def gauss_newton_covariance(J, rcond: float = 1e-12) -> np.ndarray:
+    """``(J^T J)^-1`` of a residual Jacobian ``J`` (targets x parameters, residuals in sigmas), in
+    its eigenvectors: directions whose eigenvalue is at most ``rcond`` times the largest are not
+    determined by the targets, and a parameter with a component in one has infinite variance
+    (a pseudo-inverse would give such a direction zero variance: an interval of zero width
+    around a parameter the targets do not see). Off-diagonal entries are over the determined
+    directions only."""
+    J = np.asarray(J, dtype=float)
+    w, V = np.linalg.eigh(J.T @ J)
+    determined = w > rcond * max(float(w.max(initial=0.0)), 1e-300)
+    covariance = (V[:, determined] / w[determined]) @ V[:, determined].T
+    # A parameter touched by an undetermined direction (beyond round-off of the eigenvectors).
+    unseen = np.any(np.abs(V[:, ~determined]) > 1e-8, axis=1)
+    covariance[np.diag_indices_from(covariance)] = np.where(unseen, np.inf, np.diag(covariance))
+    return covariance
+
+
 def _summarise(space, z, r, Jz, state, free) -> Fit:
     fit = free > 0
     scale = space.jacobian(z)
     J = Jz[:, fit] / scale[None, fit]  # back to the parameters, fitted ones only
     covariance = np.zeros((z.size, z.size))
-    covariance[np.ix_(fit, fit)] = np.linalg.pinv(J.T @ J, rcond=1e-12)
+    covariance[np.ix_(fit, fit)] = gauss_newton_covariance(J)
     std = np.sqrt(np.maximum(np.diag(covariance), 0.0))
     eig = np.linalg.eigvalsh(Jz[:, fit].T @ Jz[:, fit])
     conditioned = eig.min() > 1e-8 * max(eig.max(), 1e-300)

@@ -410,3 +410,19 @@ def test_a_fit_says_when_it_did_not_converge(monkeypatch):
     for steps in (0, -1, 2.5, True):
         with pytest.raises(ValueError, match="steps must be a whole number"):
             calibrate(targets, packing, stf=stf, init=truth, steps=steps, progress=False)
+
+
+def test_a_parameter_the_targets_do_not_see_has_infinite_uncertainty():
+    from fitting.calibrate import gauss_newton_covariance
+
+    rng = np.random.default_rng(0)
+    J = rng.standard_normal((4, 3))
+    np.testing.assert_allclose(gauss_newton_covariance(J), np.linalg.inv(J.T @ J), rtol=1e-10)
+    blind = J.copy()
+    blind[:, 2] = 0.0  # no target moves with the third parameter
+    cov = gauss_newton_covariance(blind)
+    assert np.isinf(cov[2, 2]) and np.all(np.isfinite(np.diag(cov)[:2]))
+    np.testing.assert_allclose(cov[:2, :2], np.linalg.inv(blind[:, :2].T @ blind[:, :2]), rtol=1e-10)
+    tied = J.copy()
+    tied[:, 1] = 2.0 * tied[:, 0]  # only the combination p0 + 2 p1 is seen
+    assert np.all(np.isinf(np.diag(gauss_newton_covariance(tied))[:2]))

@@ -38,7 +38,7 @@ def test_a_table_is_sorted_and_read_log_linearly(tmp_path):
     assert psd.quantile(0.4) == pytest.approx(2.0)
     assert psd.d50 == pytest.approx(2.0 * 2.0 ** (0.1 / 0.6))
     path = tmp_path / "sedigraph.csv"
-    path.write_text("diameter,percent_finer,comment\n1,0,a\n2,40,b\n4,100,c\n")
+    path.write_text("\ufeffdiameter,percent_finer,comment\n1,0,a\n2,40,b\n4,100,c\n", encoding="utf-8")
     read = PSD.from_csv(path)
     assert (read.diameters, read.finer, read.label) == (psd.diameters, psd.finer, "sedigraph.csv")
     assert parse_psd(str(path)).diameters == psd.diameters
@@ -51,8 +51,10 @@ def test_a_table_is_sorted_and_read_log_linearly(tmp_path):
     (lambda: PSD.lognormal(-2.0, 1.5), "d50 must be a finite number > 0"),
     (lambda: PSD.lognormal(2.0, 1.5, tails=0.3), "tails must be a number in (0, 0.2]"),
     (lambda: PSD.lognormal("2", 1.5), "d50 must be a single number"),
-    (lambda: PSD.from_table([1, 2, 4], [0, 50, 90]), "from 0 at the smallest diameter to 1 at the largest"),
-    (lambda: PSD.from_table([1, 2, 4], [0, 60, 50]), "must not decrease"),
+    (lambda: PSD.from_table([1, 2, 4], [0, 50, 90]), "percent_finer must run from 0 at the smallest diameter to 100"),
+    (lambda: PSD.from_table([[1, 2], [3, 4]], [[0, 20], [60, 100]]), "must be 1D sequences"),
+    (lambda: PSD(("a", "b"), (0, 1)), "diameters and finer must be sequences of numbers"),
+    (lambda: PSD.from_table([1, 2, 3, 4], [0, 60, 50, 100]), "must not decrease"),
     (lambda: PSD.from_table([1, 2], [0, 50, 100]), "same length"),
     (lambda: PSD.from_table([1, 1, 4], [0, 50, 100]), "increase strictly"),
     (lambda: PSD.from_table([0, 1, 4], [0, 50, 100]), "finite and > 0"),
