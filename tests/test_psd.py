@@ -211,11 +211,12 @@ def test_figures_do_not_depend_on_the_length_unit():
 
 
 def test_smooth_gradients_in_rn_and_rb_on_unequal_particles_match_finite_differences():
-    p = cj.pack(2, (40.0, 12.0), seed=1, psd=NARROW)
+    p = cj.pack(2, (24.0, 8.0), seed=1, psd=NARROW)
     b = cj.parse_binder("zhu-58")
 
     def modulus(rn, rb):
-        return cj.tension(p, b, rn=rn, rb=rb, smooth=0.05, grip=4.0).modulus
+        # The modulus is the initial tangent: loading just past the first steps is enough.
+        return cj.tension(p, b, rn=rn, rb=rb, smooth=0.05, grip=4.0, max_strain=2e-4).modulus
 
     g = jax.grad(modulus, argnums=(0, 1))(1.0, 1.0)
     h = 1e-4
