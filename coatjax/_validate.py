@@ -60,6 +60,17 @@ def number(name: str, value) -> float:
         raise ValueError(f"{name} must be a number, got {value!r}") from None
 
 
+def scalar(name: str, value) -> float:
+    """``value`` as a float, or a ValueError naming the parameter (before any range check):
+    one number, not a bool, an array or text."""
+    if isinstance(value, (bool, np.bool_, str, bytes)) or np.ndim(value) != 0:
+        raise ValueError(f"{name} must be a single number, got {value!r}")
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a single number, got {value!r}") from None
+
+
 def choice(name: str, value, allowed):
     if value not in allowed:
         raise ValueError(f"{name} must be one of {sorted(allowed)!r}, got {value!r}")

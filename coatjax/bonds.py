@@ -51,11 +51,18 @@ def pair_size(radii, i, j):
     return np.minimum(radii[i], radii[j]) / float(radii.mean())
 
 
+def largest_pair_size(radii) -> float:
+    """The largest ``pair_size`` any pair can have: the largest radius over the mean (exactly 1
+    for equal particles). ``rn`` times it (and the mean radius) is the widest gap a bond spans."""
+    radii = np.asarray(radii, dtype=float)
+    return float(radii.max() / radii.mean()) if np.ptp(radii) else 1.0
+
+
 def find_bonds(positions, radii, box, rn: float) -> BondTable:
     """Bonds: pairs whose initial surface gap ``h0`` is below ``rn`` times the pair's size,
     ``r_mean * pair_size`` (the mean radius for equal particles)."""
     radii = np.asarray(radii, dtype=float)
-    reach = rn * float(np.mean(radii)) * float(radii.max() / radii.mean() if np.ptp(radii) else 1.0)
+    reach = rn * float(np.mean(radii)) * largest_pair_size(radii)
     i, j, h0 = neighbours.pairs_within_gap(positions, radii, box, reach)
     bonded = h0 < rn * float(np.mean(radii)) * pair_size(radii, i, j)
     return BondTable(i=i[bonded], j=j[bonded], h0=h0[bonded])

@@ -59,7 +59,7 @@ import numpy as np
 
 from coatjax import _validate
 from coatjax import neighbours
-from coatjax.bonds import find_bonds
+from coatjax.bonds import find_bonds, largest_pair_size
 from coatjax.psd import PSD, volume_stats
 
 __all__ = ["Packing", "pack", "with_pvc", "packing_report", "MIN_PVC", "DEFAULT_CPVC"]
@@ -216,16 +216,6 @@ def _as_float_array(name, value) -> np.ndarray:
         raise ValueError(f"{name} must be an array of numbers, got {type(value).__name__}: {err}") from None
 
 
-def _scalar(name: str, value) -> float:
-    """``value`` as a float, or a ValueError naming the parameter (before any range check)."""
-    if isinstance(value, bool) or np.ndim(value) != 0:
-        raise ValueError(f"{name} must be a single number, got {value!r}")
-    try:
-        return float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a single number, got {value!r}") from None
-
-
 def _solid_measure(radii, dim: int) -> float:
     """Total particle volume (3D, ``4/3 pi r^3``) or area (2D, ``pi r^2``)."""
     radii = np.asarray(radii, dtype=float)
@@ -274,7 +264,7 @@ def with_pvc(packing: Packing, pvc: float, cpvc: Optional[float] = None) -> Pack
 
 def _check_pvc(pvc, upper: float, what: str) -> float:
     """``pvc`` in ``[MIN_PVC, upper]``: thinning can only lower the fraction of a packing."""
-    pvc = _scalar("pvc", pvc)
+    pvc = _validate.scalar("pvc", pvc)
     if upper < MIN_PVC:
         raise ValueError(f"pvc cannot be set: the upper bound ({what}) {upper:g} is below {MIN_PVC:g}")
     try:
@@ -288,7 +278,7 @@ def _check_pvc(pvc, upper: float, what: str) -> float:
 
 
 def _check_cpvc(cpvc) -> float:
-    cpvc = _scalar("cpvc", cpvc)
+    cpvc = _validate.scalar("cpvc", cpvc)
     _validate.positive("cpvc", cpvc, upper=1.0, inclusive_upper=False)
     return cpvc
 
@@ -350,7 +340,7 @@ def pack(
         raise ValueError(f"psd must be None (equal particles) or a coatjax.PSD, got {type(psd).__name__}")
     size = _check_size(size, dim, psd)
     seed = _check_seed(seed)
-    min_gap = _scalar("min_gap", min_gap)
+    min_gap = _validate.scalar("min_gap", min_gap)
     _validate.positive("min_gap", min_gap, upper=0.5)
     if dim == 2:
         cpvc = _check_cpvc(cpvc)
@@ -789,12 +779,11 @@ def packing_report(packing: Packing, rn: float = 1.0, bins: int = 20) -> dict:
     """
     if not isinstance(packing, Packing):
         raise ValueError(f"packing must be a Packing, got {type(packing).__name__}")
-    rn = _scalar("rn", rn)
+    rn = _validate.scalar("rn", rn)
     _validate.positive("rn", rn)
     if isinstance(bins, bool) or not isinstance(bins, (int, np.integer)) or bins < 1:
         raise ValueError(f"bins must be a positive int, got {bins!r}")
-    # The widest gap a bond can span: rn times the largest pair size.
-    max_gap = float(rn) * (float(packing.radii.max()) if np.ptp(packing.radii) else packing.mean_radius)
+    max_gap = float(rn) * packing.mean_radius * largest_pair_size(packing.radii)  # the widest a bond spans
     bonds = find_bonds(packing.positions, packing.radii, packing.box, float(rn))
     h = np.asarray(bonds.h0, dtype=float)
     counts, edges = np.histogram(h, bins=int(bins), range=(0.0, max_gap))

@@ -31,6 +31,8 @@ from pathlib import Path
 import numpy as np
 from scipy import special  # a dependency of jax
 
+from coatjax import _validate
+
 __all__ = ["PSD", "parse_psd", "volume_stats"]
 
 # Points of the table a lognormal is tabulated on; the log-linear reading between them is then
@@ -83,9 +85,9 @@ class PSD:
         """The volume-weighted lognormal of median ``d50`` (length) and geometric standard
         deviation ``gsd`` (in (1, 4]), without its finest and coarsest ``tails`` of the volume
         (each in (0, 0.2]; default 1 %)."""
-        d50 = _number("d50", d50)
-        gsd = _number("gsd", gsd)
-        tails = _number("tails", tails)
+        d50 = _validate.scalar("d50", d50)
+        gsd = _validate.scalar("gsd", gsd)
+        tails = _validate.scalar("tails", tails)
         if not (d50 > 0 and math.isfinite(d50)):
             raise ValueError(f"d50 must be a finite number > 0 (a diameter), got {d50!r}")
         if not 1.0 < gsd <= 4.0:
@@ -228,15 +230,6 @@ def volume_stats(radii) -> dict:
     sd_log = float(np.sqrt(np.sum(w * (np.log(d) - mean_log) ** 2)))
     return {"d10": q(0.1), "d50": q(0.5), "d90": q(0.9), "gsd": math.exp(sd_log),
             "size_ratio": float(d[-1] / d[0])}
-
-
-def _number(name, value) -> float:
-    if isinstance(value, (bool, str, bytes)) or np.ndim(value) != 0:
-        raise ValueError(f"{name} must be a single number, got {value!r}")
-    try:
-        return float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a single number, got {value!r}") from None
 
 
 def parse_psd(spec) -> PSD | None:

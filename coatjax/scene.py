@@ -210,7 +210,7 @@ def build_scene(packing, binder, *, rn, rb, C, prescribed, drive, support, struc
     r_mean = float(radii.mean())
     # One neighbour search serves both lists: bonds are the near pairs within rn.
     reach = rn * (1.0 + width) if structure.smooth else rn
-    largest = float(radii.max()) / r_mean if np.ptp(radii) else 1.0  # the largest pair size
+    largest = bonds_lib.largest_pair_size(radii)
     i, j, h = neighbours.pairs_within_gap(x0, radii, packing.box,
                                           max(reach * largest, contact_skin if structure.contact else 0) * r_mean)
     if h.size and h.min() <= 0:

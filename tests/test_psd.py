@@ -195,19 +195,19 @@ def test_a_bridge_between_unequal_particles_is_sized_by_the_smaller_one():
     assert _pair_scene(radii, gap, rn=0.39).n_bonds == 0
 
 
-def test_figures_do_not_depend_on_the_length_unit():
-    """A PSD packing in other units (every length times 2.5) gives the same stresses and strains:
-    a bridge's force and the sample's cross-section both scale as length^2."""
+@pytest.mark.parametrize("c", [4.0, 0.25])
+def test_figures_do_not_depend_on_the_length_unit(c):
+    """A PSD packing in other units gives the same stresses and strains: a bridge's force and
+    the sample's cross-section both scale as length^2, and every length the model derives
+    (tolerances, skins, steps) scales with the lengths. A power-of-two factor scales every
+    floating-point operation exactly, so the figures are equal to the last bit (a factor such as
+    2.5 rounds, and the failure cascade then moves by about 1e-5)."""
     p = cj.pack(2, (40.0, 12.0), seed=1, psd=NARROW)
-    c = 2.5
     q = cj.Packing(positions=p.positions * c, radii=p.radii * c, box=p.box * c)
     b = cj.parse_binder("zhu-58")
     r1, r2 = cj.tension(p, b, grip=4.0), cj.tension(q, b, grip=4.0 * c)
-    assert r1.info["bonds"] == r2.info["bonds"]
-    # The modulus is an exact slope and the peak an equilibrium; the failure strain is located
-    # by the solver's tolerances, which are relative to the binder's force scale (also ~length^2).
-    for f, rel in (("modulus", 1e-9), ("max_stress", 1e-6), ("strain_at_failure", 1e-4)):
-        assert getattr(r2, f) == pytest.approx(getattr(r1, f), rel=rel), f
+    assert r1.info["bonds"] == r2.info["bonds"] and r1.info["broken"] > 0
+    assert (r2.modulus, r2.max_stress, r2.strain_at_failure) == (r1.modulus, r1.max_stress, r1.strain_at_failure)
 
 
 def test_smooth_gradients_in_rn_and_rb_on_unequal_particles_match_finite_differences():
@@ -222,4 +222,5 @@ def test_smooth_gradients_in_rn_and_rb_on_unequal_particles_match_finite_differe
     h = 1e-4
     fd = [(modulus(1 + h, 1.0) - modulus(1 - h, 1.0)) / (2 * h), (modulus(1.0, 1 + h) - modulus(1.0, 1 - h)) / (2 * h)]
     assert abs(float(g[0])) > 0 and abs(float(g[1])) > 0
-    np.testing.assert_allclose([float(g[0]), float(g[1])], fd, rtol=2e-3)
+    # Central differences at h = 1e-4 agree to a few 1e-6 (the criterion ramp's curvature).
+    np.testing.assert_allclose([float(g[0]), float(g[1])], fd, rtol=2e-5)
