@@ -81,6 +81,9 @@ def run_test(name, make_setup, packing, binder, model: BondModel, control: LoadC
             return run_test(name, make_setup, packing, b, concrete, control, extra_options=extra_options,
                             progress=progress, derivatives=derivatives)
 
+        # The set-up is checked here, on concrete values: inside the traced run's host callback a
+        # bad packing or geometry would surface as a JAX runtime error around the ValueError.
+        make_setup(*check_packing(packing))
         return gradients.traced_result(name, rerun, binder, model.rn, model.rb)
     job = prepare(name, make_setup, packing, binder, model, control, extra_options=extra_options,
                   derivatives=derivatives)

@@ -128,27 +128,32 @@ def damage_energy(eps, kappa, L0, A, B, stf, area, width):
 FIGURE_SOFTNESS = 1.0 / 20.0  # temperature of the soft summary figures, in units of width * peak
 
 
-def soft_max(values, width):
+def soft_max(values, width, mask=None):
     """Softmax-weighted mean of ``values`` with temperature ``T = width * max|values| / 20``:
     below the maximum by at most ``T log N`` for ``N`` points (in practice by about ``T``, since
-    few points lie near the peak), and the maximum as ``width -> 0``. A curve of zeros gives 0."""
-    top = jnp.max(jnp.abs(values))
+    few points lie near the peak), and the maximum as ``width -> 0``. A curve of zeros gives 0.
+    ``mask``: which points belong to the curve (None: all); the others get no weight."""
+    top = jnp.max(jnp.abs(values) if mask is None else jnp.where(mask, jnp.abs(values), 0.0))
     scale = FIGURE_SOFTNESS * width * jnp.where(top > 0, top, 1.0)
-    p = jax.nn.softmax(values / scale)
-    return jnp.sum(p * values)
+    if mask is None:
+        return jnp.sum(jax.nn.softmax(values / scale) * values)
+    p = jax.nn.softmax(jnp.where(mask, values / scale, -jnp.inf))
+    return jnp.sum(jnp.where(mask, p * values, 0.0))
 
 
-def soft_failure_strain(strain, stress, drop, width):
+def soft_failure_strain(strain, stress, drop, width, mask=None):
     """``sum_k chi_k (strain_{k+1} - strain_k)`` with ``chi_k = 1 - prod_{j >= k} (1 - S_j)`` and
     ``S_j = sigmoid((stress_j - drop * peak) / (width * peak / 20))``: the soft version of "the
     first point after the last one above ``drop * peak``", which on a curve that falls through
-    ``drop * peak`` once after its peak is ``summary.strain_at_failure``."""
-    peak = soft_max(stress, width)
+    ``drop * peak`` once after its peak is ``summary.strain_at_failure``. ``mask``: which points
+    belong to the curve (the others, at its end and at its last strain, add nothing)."""
+    peak = soft_max(stress, width, mask)
     scale = FIGURE_SOFTNESS * width * jnp.where(peak > 0, peak, 1.0)  # a curve that never pulls: no NaN
     t = (stress - drop * peak) / scale
     # prod_{j >= k} (1 - S_j) in log space (log(1 - sigmoid(t)) = log_sigmoid(-t), stable),
     # accumulated from the end of the curve.
-    log_none_later = jnp.cumsum(jax.nn.log_sigmoid(-t)[::-1])[::-1]
+    log_none = jax.nn.log_sigmoid(-t) if mask is None else jnp.where(mask, jax.nn.log_sigmoid(-t), 0.0)
+    log_none_later = jnp.cumsum(log_none[::-1])[::-1]
     chi = -jnp.expm1(log_none_later)
     return jnp.sum(chi[:-1] * jnp.diff(strain))
 

@@ -7,6 +7,8 @@ one linear solve (``solvers.newton.linear_response``), and that is the modulus.
 """
 from __future__ import annotations
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 
@@ -40,17 +42,29 @@ def smooth_figures(strain, stress, dstrain, dstress, width, failure_drop=0.5):
 
     ``dstrain``, ``dstress``: (K, P) derivatives of the curve's points to ``P`` parameters.
     Returns ``((max_stress, strain_at_failure), (2, P) derivatives)``.
-    """
-    import jax
-    import jax.numpy as jnp
 
+    The curve is padded at its end to a length that nearby ``K`` share (``scene.bucket``), its
+    last point repeated and masked out, and evaluated by one compiled program per padded length:
+    every run of a fit ends at a curve length of its own, and a program per exact length would
+    be compiled anew for nearly every run.
+    """
+    from coatjax.scene import bucket
+
+    k = len(strain)
+    pad = bucket(k)[0] - k
+    edge = lambda a: np.pad(np.asarray(a, dtype=float), [(0, pad)] + [(0, 0)] * (np.ndim(a) - 1), mode="edge")
+    value, derivative = _smooth_figures(edge(strain), edge(stress), edge(dstrain), edge(dstress),
+                                        np.arange(k + pad) < k, float(width), float(failure_drop))
+    return (float(value[0]), float(value[1])), np.asarray(derivative)
+
+
+@jax.jit
+def _smooth_figures(e, s, de, ds, mask, width, failure_drop):
+    """Figures and their (2, P) derivatives of a padded curve (``smooth_figures``)."""
     from coatjax import smooth
 
     def figures(e, s):
-        return jnp.stack([smooth.soft_max(s, width), smooth.soft_failure_strain(e, s, failure_drop, width)])
+        return jnp.stack([smooth.soft_max(s, width, mask), smooth.soft_failure_strain(e, s, failure_drop, width, mask)])
 
-    e, s = jnp.asarray(strain, dtype=float), jnp.asarray(stress, dtype=float)
-    jvp = lambda de, ds: jax.jvp(figures, (e, s), (de, ds))[1]
-    derivative = jax.vmap(jvp, in_axes=1, out_axes=1)(jnp.asarray(dstrain, dtype=float), jnp.asarray(dstress, dtype=float))
-    value = figures(e, s)
-    return (float(value[0]), float(value[1])), np.asarray(derivative)
+    jvp = lambda de_, ds_: jax.jvp(figures, (e, s), (de_, ds_))[1]
+    return figures(e, s), jax.vmap(jvp, in_axes=1, out_axes=1)(de, ds)

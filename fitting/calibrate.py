@@ -60,7 +60,7 @@ class Fit:
       residuals: weighted residuals at the optimum. params_history: parameters per step.
       labels: the fitted coordinates, ``("A", "B", "rn")`` or ``("A[blend]", "B[blend]", ..., "rn")``.
       converged: whether the fit ended on a minimum that meets the targets: stopped by its
-        tolerance or the model's floor with every residual within ``FIT_WITHIN`` (combined)
+        tolerance, a settled loss or the model's floor with every residual within ``FIT_WITHIN`` (combined)
         sigmas. False (with a RuntimeWarning) where the steps ran out or the loss stayed far
         above the targets' noise.
       reason: why the fit stopped, in words.
@@ -91,6 +91,13 @@ class Fit:
 # A fit has met its targets when every residual is within this many sigmas (the measurement's
 # and the ensemble's together): a larger one is a misfit no noise explains.
 FIT_WITHIN = 3.0
+
+# The loss has settled when two accepted steps in a row each lower it by less than this. Near a
+# minimum the loss rises by (d / sigma)^2 / 2 at d from it, so a Gauss-Newton step that gains
+# less than 0.01 leaves the fit within about 0.14 standard deviations along every direction the
+# targets see; on an ensemble's slightly rough loss such steps can otherwise go on for many
+# steps (and, with residuals="hard", many smooth runs) without moving the answer.
+SETTLED = 0.01
 
 
 def _state_problem(saved, fresh, n_targets):
@@ -139,9 +146,11 @@ def calibrate(targets, packing, *, stf, init, steps=20, optimizer=None, smooth=0
       progress: show loss and parameters while it runs.
       save: a JSON file to write the state to after every step; with ``resume`` the fit goes on
         from what that file holds.
-      tol: stop when an accepted step lowers the loss by less than this fraction, once every
-        residual is below 1 % of its sigma (further agreement means nothing against the data), or
-        when no damping finds a lower loss (the model's floor).
+      tol: stop when an accepted step lowers the loss by less than this fraction of it. The fit
+        also stops once every residual is below 1 % of its sigma (further agreement means nothing
+        against the data), when two accepted steps in a row each lower the loss by less than
+        ``SETTLED`` (0.01, where one standard deviation is 1/2), or when no damping finds a lower
+        loss (the model's floor).
       executor: None runs an ensemble's packings here, one after another; with a
         ``dask.distributed.Client`` or a ``concurrent.futures`` executor they run here or as one
         task each, whichever the first evaluations measure to be faster (``loss.Schedule``; the
@@ -224,6 +233,7 @@ def calibrate(targets, packing, *, stf, init, steps=20, optimizer=None, smooth=0
         state["params"].append(space.to_params(z))
     opt, opt_state = (None, None) if optimizer is None else (optimizer, optimizer.init(z))
     reason = f"stopped after {steps} steps (steps={steps}) before the loss settled"
+    small = 0  # accepted steps in a row that lowered the loss by less than SETTLED
     for step in range(steps + 1):
         if np.abs(r).max() < 1e-2:  # every residual within 1 % of its sigma: nothing left to fit
             reason = "every residual within 1 % of its sigma"
@@ -258,6 +268,10 @@ def calibrate(targets, packing, *, stf, init, steps=20, optimizer=None, smooth=0
         decrease = current - state["loss"][-1]
         if accepted and 0 <= decrease <= tol * max(current, 1e-300):
             reason = f"the last step lowered the loss by less than tol={tol:g} of it"
+            break
+        small = small + 1 if accepted and 0 <= decrease < SETTLED else 0
+        if small == 2:
+            reason = f"the loss settled: two steps in a row each lowered it by less than {SETTLED:g}"
             break
         if not accepted:  # no damping found a lower loss: the (slightly noisy) model's floor
             reason = "no damped step lowered the loss (the model's floor)"

@@ -412,6 +412,34 @@ def test_a_fit_says_when_it_did_not_converge(monkeypatch):
             calibrate(targets, packing, stf=stf, init=truth, steps=steps, progress=False)
 
 
+def test_a_fit_stops_once_its_loss_has_settled(monkeypatch):
+    """Two accepted steps in a row that each lower the loss by less than ``SETTLED`` end the fit
+    (converged where the residuals meet the targets); steps that lower it by more do not."""
+    import importlib
+
+    from fitting import loss
+
+    calibrate_lib = importlib.import_module("fitting.calibrate")  # the module, not the function
+    monkeypatch.setattr(loss, "simulate", _stand_in)
+    packing = cj.pack(2, (24, 8), seed=0)
+    stf, truth = 0.4, dict(A=2.0, B=5.0, rn=1.2)
+    value = _stand_in("tension", None, truth, stf=stf)[0]
+    targets = [Target("tension", q, v, 0.01 * v) for q, v in zip(QUANTITIES, value)]
+    init = dict(A=2.2, B=4.6, rn=1.15)
+    full = calibrate(targets, packing, stf=stf, init=init, steps=30, progress=False)
+    decreases = -np.diff(full.loss_history)
+    assert "settled" not in full.reason and len(full.loss_history) > 3
+    # With the threshold above every decrease the fit makes, it stops after its first two steps.
+    monkeypatch.setattr(calibrate_lib, "SETTLED", 1.01 * decreases.max())
+    settled = calibrate(targets, packing, stf=stf, init=init, steps=30, progress=False)
+    assert len(settled.loss_history) == 3 and "the loss settled" in settled.reason
+    assert settled.loss_history == full.loss_history[:3]
+    # Just below the second step's decrease, the count restarts there and the fit goes on.
+    monkeypatch.setattr(calibrate_lib, "SETTLED", 0.99 * decreases[1])
+    later = calibrate(targets, packing, stf=stf, init=init, steps=30, progress=False)
+    assert len(later.loss_history) > 3
+
+
 def test_a_parameter_the_targets_do_not_see_has_infinite_uncertainty():
     from fitting.calibrate import gauss_newton_covariance
 

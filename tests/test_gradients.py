@@ -47,6 +47,35 @@ def test_surrogates_become_the_hard_model():
     assert abs(float(smooth.soft_failure_strain(strain, stress, 0.5, 1e-3)) - hard) < 1e-9
 
 
+def test_padded_curve_figures_equal_the_curve_own_and_share_one_program():
+    """``summary.smooth_figures`` pads a curve to its bucket's length and masks the padding: the
+    figures and their derivatives are those of the curve itself, and curves of lengths in one
+    bucket run one compiled program."""
+    rng = np.random.default_rng(1)
+
+    def curve(k):
+        strain = np.cumsum(rng.uniform(1e-4, 2e-4, k))
+        stress = 10 * np.sin(np.linspace(0.1, 2.8, k)) + 0.1 * rng.standard_normal(k)
+        return strain, stress, rng.standard_normal((k, 3)), rng.standard_normal((k, 3))
+
+    def own(strain, stress, dstrain, dstress, width=0.1):
+        f = lambda e, s: jnp.stack([smooth.soft_max(s, width), smooth.soft_failure_strain(e, s, 0.5, width)])
+        jvp = lambda de, ds: jax.jvp(f, (jnp.asarray(strain), jnp.asarray(stress)), (de, ds))[1]
+        return np.asarray(f(jnp.asarray(strain), jnp.asarray(stress))), np.asarray(jax.vmap(jvp, 1, 1)(dstrain, dstress))
+
+    k1, k2 = 83, 90
+    assert scene_lib.bucket(k1)[0] == scene_lib.bucket(k2)[0] > k2  # both padded, to one length
+    for k in (k1, k2):
+        c = curve(k)
+        (peak, fail), derivative = summary.smooth_figures(*c, 0.1)
+        value, expected = own(*c)
+        np.testing.assert_allclose([peak, fail], value, rtol=1e-13)
+        np.testing.assert_allclose(derivative, expected, rtol=1e-12, atol=1e-12 * np.abs(expected).max())
+        if k == k1:
+            programs = summary._smooth_figures._cache_size()
+    assert summary._smooth_figures._cache_size() == programs
+
+
 def test_survival_is_the_failed_area_of_a_parabolic_strain_profile():
     """Monte Carlo over the bridge's cross-section: the failed area fraction where the local
     strain eps (1 + w - 2 w rho^2) exceeds stf."""
@@ -208,8 +237,8 @@ def test_failure_strain_gradient_through_a_late_snap(tiny, binder):
                           solver_options=TIGHT).strain_at_failure
 
     args = (jnp.float64(binder.A), jnp.float64(1.0), jnp.float64(1.0))
-    grad = [float(g) for g in jax.jacfwd(failure_strain, argnums=(0, 1, 2))(*args)]
-    value = float(failure_strain(*args))
+    jac, value = jax.jacfwd(lambda *a: (failure_strain(*a),) * 2, argnums=(0, 1, 2), has_aux=True)(*args)
+    grad, value = [float(g) for g in jac], float(value)
     h = 1e-3
     fd_rn = (float(failure_strain(args[0], 1.0 + h, 1.0)) - float(failure_strain(args[0], 1.0 - h, 1.0))) / (2 * h)
     assert abs(fd_rn) > 1e-3 * value  # rn moves the failure
@@ -232,6 +261,15 @@ def test_hard_model_refuses_tracers(tiny, binder):
 def test_smooth_width_is_checked(tiny, binder, bad):
     with pytest.raises(ValueError, match="smooth"):
         cj.tension(tiny, binder, smooth=bad)
+
+
+def test_a_bad_set_up_under_a_gradient_is_a_value_error(tiny, binder):
+    """A geometry the packing cannot take is refused by name under ``jax.grad`` too, before the
+    traced run (whose host callback would wrap the error in a JAX runtime error)."""
+    for run, option, match in ((cj.bending, dict(zone=20.0), "zone must be"), (cj.tension, dict(grip=30.0), "grip")):
+        with pytest.raises(ValueError, match=match):
+            jax.grad(lambda A: run(tiny, cj.Binder(A, binder.B, binder.stf), smooth=0.1, **option).max_stress)(
+                jnp.float64(binder.A))
 
 
 def test_jit_and_vmap_through_tension(tiny, binder):
@@ -269,11 +307,10 @@ def test_gradients_finite_on_extreme_cases(tiny, case):
 @pytest.mark.slow
 def test_gradient_finite_after_a_3d_bending_sample_comes_apart():
     """A narrow surrogate (w = 0.01) on a small 3D bending sample, loaded until it comes apart:
-    loose fragments drift off, and the tangent solve on them used to give NaN derivatives. A
-    sample that has come apart carries no load near these parameters, so its points' load
-    derivatives are 0, and the peak's A derivative is the peak over A (every force scales with A).
-    (Until a zero-length step's velocity was fixed, the network snapped apart at 29 MPa; it now
-    follows the hard model to about 47 MPa.)"""
+    loose fragments drift off, and a tangent solve on them can give NaN derivatives if they are not
+    treated. A sample that has come apart carries no load near these parameters, so its points'
+    load derivatives are 0, and the peak's A derivative is the peak over A (every force scales
+    with A)."""
     packing = cj.pack(3, (20, 5, 5), seed=0)
 
     def max_stress(A):

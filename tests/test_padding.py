@@ -202,8 +202,10 @@ def test_a_new_rn_in_the_same_bucket_compiles_nothing(packing, smooth):
     assert _scene(packing, rn=1.0).n_bonds != _scene(packing, rn=1.02).n_bonds
     if smooth is None:
         run = lambda rn: cj.tension(packing, BINDER, rn=rn)
-    else:  # the gradient: a run with sensitivities (every jitted function of the smooth solver)
-        run = lambda rn: jax.grad(lambda r: cj.tension(packing, BINDER, rn=r, smooth=smooth).max_stress)(rn)
+    else:  # the gradient: a run with sensitivities (every jitted function of the smooth solver), to
+        # a third of the failure strain: the programs are those of the whole run, in less time
+        run = lambda rn: jax.grad(lambda r: cj.tension(packing, BINDER, rn=r, smooth=smooth,
+                                                       max_strain=0.004).max_stress)(rn)
     first = run(1.0)
     caches = [f._cache_size() for f in SOLVER_JITS]
     second = []
