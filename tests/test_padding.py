@@ -213,8 +213,8 @@ def test_a_new_rn_in_the_same_bucket_compiles_nothing(packing, smooth):
     assert [f._cache_size() for f in SOLVER_JITS] == caches
     if smooth is None:
         assert compiles == 0
-    # (The smooth figures are eager operations on the curve, whose length changes with rn: those
-    # compile again, the solver does not.)
+    # (The smooth run is held to the solver's programs only: its summary figures, padded to their
+    # curve length's bucket, compile again where a new rn moves the curve into another bucket.)
     if smooth is None:
         assert second[0].info["bonds"] != first.info["bonds"]
     else:
