@@ -71,6 +71,15 @@ def scalar(name: str, value) -> float:
         raise ValueError(f"{name} must be a single number, got {value!r}") from None
 
 
+def float_array(name: str, value) -> np.ndarray:
+    """``value`` as a new float64 array, or a ValueError naming the parameter. A copy, so that
+    freezing it (read-only flag) never touches the caller's array."""
+    try:
+        return np.array(value, dtype=np.float64, copy=True)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{name} must be an array of numbers, got {type(value).__name__}: {err}") from None
+
+
 def choice(name: str, value, allowed):
     if value not in allowed:
         raise ValueError(f"{name} must be one of {sorted(allowed)!r}, got {value!r}")

@@ -58,6 +58,15 @@ def largest_pair_size(radii) -> float:
     return float(radii.max() / radii.mean()) if np.ptp(radii) else 1.0
 
 
+def smallest_gap(positions, radii, box) -> float:
+    """The smallest initial surface gap of any pair over its ``r_mean * pair_size`` (mean
+    radii for equal particles): the ``rn`` below which no pair is bonded. Pairs farther apart
+    than four largest radii are not searched; inf if there is none closer."""
+    radii = np.asarray(radii, dtype=float)
+    i, j, h = neighbours.pairs_within_gap(positions, radii, box, 4.0 * float(radii.max()))
+    return float(np.min(h / pair_size(radii, i, j))) / float(radii.mean()) if h.size else float("inf")
+
+
 def find_bonds(positions, radii, box, rn: float) -> BondTable:
     """Bonds: pairs whose initial surface gap ``h0`` is below ``rn`` times the pair's size,
     ``r_mean * pair_size`` (the mean radius for equal particles)."""

@@ -13,6 +13,7 @@ import warnings
 import numpy as np
 
 from coatjax import _validate
+from coatjax import bonds
 from coatjax import gradients
 from coatjax import neighbours
 from coatjax import scene as scene_lib
@@ -189,8 +190,6 @@ def _final_bonds(scene, x, alive, real):
     (``bonds.bond_strain``) and eq. (1)'s force (``bonds.bond_force``) times its state ``alive``.
     Evaluated over every slot of the scene's bond arrays, padding included, and then selected: their
     length is the scene's capacity, so runs that share a capacity share these programs too."""
-    from coatjax import bonds
-
     disp = np.asarray(x, np.float64) - np.asarray(scene.x0, np.float64)
     _, _, stretch = bonds.pair_stretch(disp, scene.bond_i, scene.bond_j, scene.sep0, scene.d0)
     strain = bonds.bond_strain(stretch, scene.h0, scene.d0, scene.structure.strain)
@@ -228,7 +227,7 @@ def prepare(name, make_setup, packing, binder, model: BondModel, control: LoadCo
                                   capacity=capacity)
     if not np.any(np.asarray(scene.bond_mask) > 0):
         raise ValueError(f"rn={rn} bonds no pair of this packing; rn must exceed the smallest gap "
-                         f"({_smallest_gap(x, radii, box) / r_mean:.3g} mean radii)")
+                         f"({bonds.smallest_gap(x, radii, box):.3g} mean radii)")
     options = control.solver_options
     if width is not None:
         options = options or quasistatic.SMOOTH
@@ -250,15 +249,6 @@ def prepare(name, make_setup, packing, binder, model: BondModel, control: LoadCo
                solver=control.solver, u_max=u_max, failure_drop=control.failure_drop, contact=bool(model.contact),
                contact_factor=contact_factor, derivatives=derivatives, frames=control.frames, used=used, x=x,
                radii=radii)
-
-
-def _smallest_gap(x, radii, box):
-    """The smallest initial gap over the pair's size ``bonds.pair_size`` (times the mean
-    radius): the rn below which nothing is bonded."""
-    from coatjax import bonds
-
-    i, j, h = neighbours.pairs_within_gap(x, radii, box, 4.0 * float(radii.max()))
-    return float(np.min(h / bonds.pair_size(radii, i, j))) if h.size else float("inf")
 
 
 def _balance_error(path) -> float:

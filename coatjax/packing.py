@@ -107,9 +107,9 @@ class Packing:
     box: np.ndarray
 
     def __post_init__(self):
-        positions = _as_float_array("positions", self.positions)
-        radii = _as_float_array("radii", self.radii)
-        box = _as_float_array("box", self.box)
+        positions = _validate.float_array("positions", self.positions)
+        radii = _validate.float_array("radii", self.radii)
+        box = _validate.float_array("box", self.box)
         if positions.ndim != 2 or positions.shape[1] not in (2, 3):
             raise ValueError(
                 f"positions must have shape (N, dim) with dim 2 or 3, got shape {positions.shape}"
@@ -206,14 +206,6 @@ class Packing:
 
 # The arrays of a saved packing (``Packing.save``), in the order the constructor takes them.
 PACKING_ARRAYS = ("positions", "radii", "box")
-
-
-def _as_float_array(name, value) -> np.ndarray:
-    try:
-        # A copy, so that freezing it (read-only flag) never touches the caller's array.
-        return np.array(value, dtype=np.float64, copy=True)
-    except (TypeError, ValueError) as err:
-        raise ValueError(f"{name} must be an array of numbers, got {type(value).__name__}: {err}") from None
 
 
 def _solid_measure(radii, dim: int) -> float:

@@ -56,11 +56,7 @@ class PSD:
     label: str = "table"
 
     def __post_init__(self):
-        try:
-            d = np.asarray(self.diameters, dtype=float)
-            f = np.asarray(self.finer, dtype=float)
-        except (TypeError, ValueError):
-            raise ValueError("diameters and finer must be sequences of numbers") from None
+        d, f = _validate.float_array("diameters", self.diameters), _validate.float_array("finer", self.finer)
         if d.ndim != 1 or d.shape != f.shape or d.size < 2:
             raise ValueError(f"diameters and finer must be two 1D sequences of the same length >= 2, got shapes "
                              f"{d.shape} and {f.shape}")
@@ -106,11 +102,7 @@ class PSD:
         ``diameters[k]`` (length). Points are sorted by diameter; the curve is taken from its
         first point, where it must read 0 %, to its last, where it must read 100 % (a curve that
         does not reach them leaves the size range of the rest open: add the end points)."""
-        try:
-            d = np.asarray(diameters, dtype=float)
-            p = np.asarray(percent_finer, dtype=float)
-        except (TypeError, ValueError):
-            raise ValueError("diameters and percent_finer must be sequences of numbers") from None
+        d, p = _validate.float_array("diameters", diameters), _validate.float_array("percent_finer", percent_finer)
         if d.ndim != 1 or p.ndim != 1:
             raise ValueError(f"diameters and percent_finer must be 1D sequences, got shapes {d.shape} and {p.shape}")
         if d.shape != p.shape:

@@ -11,6 +11,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from coatjax import smooth
+from coatjax.scene import bucket
+
 
 def max_stress(stress) -> float:
     """The peak of the curve (MPa); the curve's points are equilibria just before each break."""
@@ -48,8 +51,6 @@ def smooth_figures(strain, stress, dstrain, dstress, width, failure_drop=0.5):
     every run of a fit ends at a curve length of its own, and a program per exact length would
     be compiled anew for nearly every run.
     """
-    from coatjax.scene import bucket
-
     k = len(strain)
     pad = bucket(k)[0] - k
     edge = lambda a: np.pad(np.asarray(a, dtype=float), [(0, pad)] + [(0, 0)] * (np.ndim(a) - 1), mode="edge")
@@ -61,8 +62,6 @@ def smooth_figures(strain, stress, dstrain, dstress, width, failure_drop=0.5):
 @jax.jit
 def _smooth_figures(e, s, de, ds, mask, width, failure_drop):
     """Figures and their (2, P) derivatives of a padded curve (``smooth_figures``)."""
-    from coatjax import smooth
-
     def figures(e, s):
         return jnp.stack([smooth.soft_max(s, width, mask), smooth.soft_failure_strain(e, s, failure_drop, width, mask)])
 

@@ -110,12 +110,10 @@ def rn_range(packing, upper: float = 2.0) -> tuple[float, float]:
     """The range of ``rn`` a fit may explore on ``packing``: from twice its smallest surface gap
     in units of the pair's size (``bonds.pair_size``: the mean radius for equal particles, so
     that at its lower end some pairs are still bonded) to ``upper``."""
-    from coatjax import bonds, neighbours
+    from coatjax import bonds
 
-    x, r, box = (np.asarray(a, dtype=float) for a in (packing.positions, packing.radii, packing.box))
-    i, j, h = neighbours.pairs_within_gap(x, r, box, 0.5 * float(r.mean()))
-    if not h.size:
+    smallest = bonds.smallest_gap(packing.positions, packing.radii, packing.box)
+    if not smallest < 0.5:
         raise ValueError("no two particles of the packing are within half a mean radius of each other: "
                          "nothing can be bonded")
-    smallest = float(np.min(h / bonds.pair_size(r, i, j))) / float(r.mean())
     return (max(2.0 * smallest, 0.02), float(upper))

@@ -53,7 +53,7 @@ def test_a_table_is_sorted_and_read_log_linearly(tmp_path):
     (lambda: PSD.lognormal("2", 1.5), "d50 must be a single number"),
     (lambda: PSD.from_table([1, 2, 4], [0, 50, 90]), "percent_finer must run from 0 at the smallest diameter to 100"),
     (lambda: PSD.from_table([[1, 2], [3, 4]], [[0, 20], [60, 100]]), "must be 1D sequences"),
-    (lambda: PSD(("a", "b"), (0, 1)), "diameters and finer must be sequences of numbers"),
+    (lambda: PSD(("a", "b"), (0, 1)), "diameters must be an array of numbers"),
     (lambda: PSD.from_table([1, 2, 3, 4], [0, 60, 50, 100]), "must not decrease"),
     (lambda: PSD.from_table([1, 2], [0, 50, 100]), "same length"),
     (lambda: PSD.from_table([1, 1, 4], [0, 50, 100]), "increase strictly"),
