@@ -1,16 +1,21 @@
 """How often the truth lies inside ``calibrate``'s 95 % intervals: repeated noisy twins on ensembles.
 
-The truth is the smooth model's ensemble mean (width ``--smooth``) of the tension and bending
-modulus and peak of ``--binder`` at rn ``--rn``, over packings of seeds ``--truth-seeds``. Each of
-``--replicates`` twins draws its targets as ``truth * (1 + sigma * N(0, 1))`` (sigma ``--sigma``
-relative, a fresh draw per twin) and fits A, B and rn with ``residuals="smooth"`` on packings of
-other seeds (``--fit-seeds``), so that the fit's ensemble mean differs from the truth's by its own
-sampling error, which ``calibrate`` adds to the sigmas (``Fit.spread``). Each fit starts from the
-truth, so what is checked is the interval at the optimum, not the way there. A parameter is
-covered when ``|fitted - truth| <= 1.96 * uncertainty``; the count of twins that cover it, the
-binomial 95 % range of that count for intervals that are right (so a count outside it says the
-intervals are too narrow or too wide), the median relative half-width and the fits that did not
-converge are printed and written to ``interval_coverage.json`` in ``--out``.
+The truth is the ensemble mean of the tension and bending modulus and peak of ``--binder`` at rn
+``--rn`` over packings of seeds ``--truth-seeds``, made by the model the fits take their residuals
+from (``--residuals``: the hard model, as recommended for peaks, or the smooth one of width
+``--smooth``). Each of ``--replicates`` twins draws its targets as ``truth * (1 + sigma * N(0,
+1))`` (sigma ``--sigma`` relative, a fresh draw per twin) and fits A, B and rn on an ensemble of
+its own: ``--ensemble`` packings drawn at random, without repeats, from the pool of seeds
+``--fit-pool``. So the sampling error of the fit's ensemble mean, which ``calibrate`` adds to the
+sigmas (``Fit.spread``), is drawn again in every twin, as the noise is; a pool (rather than new
+packings per twin) keeps the compiled programs of its packings (each new packing compiles its
+own), at the cost of some overlap between twins' ensembles. The truth's own ensemble is finite
+too: its standard error is added to each target's sigma, as a measurement's would be. Each fit
+starts from the truth, so what is checked is the interval at the optimum, not the way there. A
+parameter is covered when ``|fitted - truth| <= 1.96 * uncertainty``; the count of twins that
+cover it, the binomial 95 % range of that count for intervals that are right (so a count outside
+it says the intervals are too narrow or too wide), the median relative half-width and the fits
+that did not converge are printed and written to ``interval_coverage.json`` in ``--out``.
 
 The file is rewritten after every twin; ``--resume`` keeps the twins it holds and fits the rest.
 
@@ -40,8 +45,10 @@ def main(argv=None):
     ap.add_argument("--size", default="40x8")
     ap.add_argument("--binder", default="zhu-58")
     ap.add_argument("--rn", type=float, default=1.1)
-    ap.add_argument("--truth-seeds", type=int, nargs=2, default=[100, 108], help="range of the truth's seeds")
-    ap.add_argument("--fit-seeds", type=int, nargs=2, default=[0, 4], help="range of the fit's seeds")
+    ap.add_argument("--truth-seeds", type=int, nargs=2, default=[100, 116], help="range of the truth's seeds")
+    ap.add_argument("--fit-pool", type=int, nargs=2, default=[0, 16], help="range of the seeds the fits draw from")
+    ap.add_argument("--ensemble", type=int, default=4, help="packings per fit, drawn from the pool")
+    ap.add_argument("--residuals", choices=["hard", "smooth"], default="hard")
     ap.add_argument("--sigma", type=float, default=0.05)
     ap.add_argument("--smooth", type=float, default=0.1)
     ap.add_argument("--replicates", type=int, default=20)
@@ -56,16 +63,22 @@ def main(argv=None):
     dim = len(size)
     t0 = time.perf_counter()
     truth_packings = [cj.pack(dim, size, seed=s) for s in range(*args.truth_seeds)]
-    fit_packings = [cj.pack(dim, size, seed=s) for s in range(*args.fit_seeds)]
+    pool = {s: cj.pack(dim, size, seed=s) for s in range(*args.fit_pool)}
     pack_seconds = time.perf_counter() - t0
+    if set(range(*args.truth_seeds)) & set(pool):
+        raise SystemExit(f"--fit-pool {args.fit_pool} and --truth-seeds {args.truth_seeds} overlap")
+    if not 2 <= args.ensemble <= len(pool):
+        raise SystemExit(f"--ensemble must be in [2, {len(pool)}] (the pool's size), got {args.ensemble}")
+    truth_width = None if args.residuals == "hard" else args.smooth
     t0 = time.perf_counter()
-    mean = {test: ensemble_figures(test, truth_packings, truth, stf=binder.stf, smooth=args.smooth)[0]
+    mean = {test: ensemble_figures(test, truth_packings, truth, stf=binder.stf, smooth=truth_width)
             for test in ("tension", "bending")}
     truth_seconds = time.perf_counter() - t0
-    truth_values = np.array([mean[test][FIGURES.index(q)] for test, q in TARGETS])
+    truth_values = np.array([mean[test][0][FIGURES.index(q)] for test, q in TARGETS])
+    truth_error = np.array([mean[test][2][FIGURES.index(q)] for test, q in TARGETS])
     rng = np.random.default_rng(args.seed)
-    setup = dict(size=args.size, binder=args.binder, truth=truth, truth_seeds=args.truth_seeds,
-                 fit_seeds=args.fit_seeds, sigma=args.sigma, smooth=args.smooth, steps=args.steps,
+    setup = dict(size=args.size, binder=args.binder, truth=truth, truth_seeds=args.truth_seeds, fit_pool=args.fit_pool,
+                 ensemble=args.ensemble, residuals=args.residuals, sigma=args.sigma, smooth=args.smooth, steps=args.steps,
                  noise_seed=args.seed, targets=[test + " " + q for test, q in TARGETS])
     path = args.out / "interval_coverage.json"
     twins = []
@@ -79,26 +92,28 @@ def main(argv=None):
     def save():
         record = dict(command=" ".join(["python", *(a for a in sys.argv if a != "--resume")]), **setup,
                       replicates=args.replicates, truth_values=truth_values.tolist(), pack_seconds=pack_seconds,
-                      truth_seconds=truth_seconds, unconverged=sum(not t["converged"] for t in twins),
+                      truth_seconds=truth_seconds, truth_standard_error=truth_error.tolist(),
+                      unconverged=sum(not t["converged"] for t in twins),
                       summary=coverage(twins, truth), twins=twins)
         io.write_json(record, path)  # after every twin: a stopped run keeps what it fitted
         return record
 
     for k in range(args.replicates):
         values = truth_values * (1 + args.sigma * rng.standard_normal(truth_values.size))
+        seeds = sorted(int(s) for s in rng.choice(list(pool), size=args.ensemble, replace=False))
         if k < len(twins):  # the noise is a fixed sequence: a kept twin's draw is skipped
             continue
-        targets = [Target(test, q, float(v), args.sigma * float(t), source=f"twin {k}")
-                   for (test, q), v, t in zip(TARGETS, values, truth_values)]
+        targets = [Target(test, q, float(v), float(np.hypot(args.sigma * t, e)), source=f"twin {k}")
+                   for (test, q), v, t, e in zip(TARGETS, values, truth_values, truth_error)]
         t1 = time.perf_counter()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
-            fit = calibrate(targets, fit_packings, stf=binder.stf, init=truth, steps=args.steps, smooth=args.smooth,
-                            residuals="smooth", progress=False)
+            fit = calibrate(targets, [pool[s] for s in seeds], stf=binder.stf, init=truth, steps=args.steps,
+                            smooth=args.smooth, residuals=args.residuals, progress=False)
         seconds = time.perf_counter() - t1
         covered = {n: bool(abs(fit.params[n] - truth[n]) <= 1.96 * fit.uncertainty[n]) for n in truth}
-        twins.append(dict(params=fit.params, uncertainty=fit.uncertainty, covered=covered, converged=fit.converged,
-                          reason=fit.reason, sample_runs=fit.simulations, seconds=seconds))
+        twins.append(dict(fit_seeds=seeds, params=fit.params, uncertainty=fit.uncertainty, covered=covered,
+                          converged=fit.converged, reason=fit.reason, sample_runs=fit.simulations, seconds=seconds))
         save()
         print(f"twin {k + 1}/{args.replicates}: " + ", ".join(
             f"{n} {fit.params[n]:.4g} +- {1.96 * fit.uncertainty[n]:.3g} ({'in' if covered[n] else 'OUT'})" for n in truth)

@@ -682,14 +682,23 @@ def _interval_coverage(res: Results) -> list[str]:
     size = f"{d['size'].count('x') + 1}D {d['size']}"
     n = len(d["twins"])
     stopped = "" if n == d.get("replicates", n) else f" (of {d['replicates']}: stopped)"
+    model = ("the hard model's" if d.get("residuals", "smooth") == "hard"
+             else f"the smooth model's (w = {num(d['smooth'], 2)})")
+    if "fit_pool" in d:
+        ensembles = (f"on {d['ensemble']} packings drawn at random from the seeds {d['fit_pool'][0]} to "
+                     f"{d['fit_pool'][1] - 1}, a fresh draw per twin")
+        truth_error = (", with the standard error of the truth's own mean added to each sigma"
+                       if "truth_standard_error" in d else "")
+    else:
+        ensembles, truth_error = f"on the seeds {d['fit_seeds'][0]} to {d['fit_seeds'][1] - 1}", ""
     out = [source(res, [name], d.get("command", command), "benchmarks/interval_coverage.py"), "",
-           f"{n} twins{stopped}. Each draws the targets ({', '.join(d['targets'])}) as the smooth model's "
-           f"(w = {num(d['smooth'], 2)}) mean over {size} packings of seeds {d['truth_seeds'][0]} to "
-           f"{d['truth_seeds'][1] - 1} at {d['binder']} (A = {num(t['A'], 4)} MPa, B = {num(t['B'], 4)}), rn = "
-           f"{num(t['rn'], 3)}, times 1 + {num(d['sigma'], 2)} N(0, 1), and fits A, B and rn with "
-           f"`calibrate(..., residuals=\"smooth\")` from the truth on seeds {d['fit_seeds'][0]} to "
-           f"{d['fit_seeds'][1] - 1}. *Covered*: |fitted - truth| <= 1.96 sigma. *Right intervals*: the counts "
-           f"that correct 95 % intervals give in 95 % of such studies of {n} twins (binomial).", ""]
+           f"{n} twins{stopped}. Each draws the targets ({', '.join(d['targets'])}) as {model} mean over {size} "
+           f"packings of seeds {d['truth_seeds'][0]} to {d['truth_seeds'][1] - 1} at {d['binder']} (A = "
+           f"{num(t['A'], 4)} MPa, B = {num(t['B'], 4)}), rn = {num(t['rn'], 3)}, times 1 + {num(d['sigma'], 2)} "
+           f"N(0, 1){truth_error}, and fits A, B and rn with `calibrate(..., residuals=\"{d.get('residuals', 'smooth')}\", "
+           f"smooth={num(d['smooth'], 2)})` from the truth {ensembles}. *Covered*: |fitted - truth| <= 1.96 sigma. "
+           f"*Right intervals*: the counts that correct 95 % intervals give in 95 % of such studies of {n} twins "
+           "(binomial).", ""]
     fitted = lambda k: [w["params"][k] for w in d["twins"]]
     rows = [[k, f"{s['covered']} of {s['of']}", f"{s['expected_range'][0]} to {s['expected_range'][1]}",
              pct(s["median_half_width"], 2),
@@ -773,6 +782,11 @@ def _twin_ensemble(res: Results, name) -> list[str]:
         out += ["", f"*{method}*: its best point so far was within {tol} of the truth in A, B and rn "
                 + (f"after {w['sample_runs']} sample-runs and {num(w['seconds'] / 60, 2)} min"
                    if w else f"at none of its {m['evaluations']} evaluations") + "."]
+        if m.get("fitted_point"):
+            f = m["fitted_point"]
+            out[-1] += (f" It first evaluated the point it returns after {f['sample_runs']} sample-runs and "
+                        f"{num(f['seconds'] / 60, 2)} min; the rest of its {num(m['seconds'] / 60, 2)} min is the "
+                        "smooth run there that gives the uncertainty.")
     return out
 
 

@@ -2,24 +2,30 @@
 
 The truth is the hard model's ensemble mean over packings of seeds ``--truth-seeds`` (tension
 and bending ``--quantities`` of ``--binder`` at ``--rn``, by default modulus and peak, sigma
-``--sigma`` relative); the fit
-runs on other seeds (``--fit-seeds``), so what it can recover is the ensemble mean, not a
-realisation. ``fitting.calibrate`` starts ``--start-factor`` off in A and B (A times it, B divided
-by it) and ``--rn-offset`` off in rn, with ``residuals="hard"`` (hard residuals, smooth Jacobian
-of width ``--smooth``). Prints the errors, the sample-runs (every packing run counts) and the
-wall time, and writes ``NAME.json`` to ``--out`` (``--name``, default ``twin_ensemble``). The same targets are also fitted, from the same
-start and on the same packings, by ``fitting.profile_rn`` (A and B fitted to the tension modulus
-and peak at each rn Brent's search tries in ``--bounds``) and by scipy's Nelder-Mead on the same
-loss (``--methods`` picks which), so that the three can be compared in sample-runs and time.
+``--sigma`` relative); the fit runs on other seeds (``--fit-seeds``), so what it can recover is
+the ensemble mean, not a realisation. ``fitting.calibrate`` starts ``--start-factor`` off in A
+and B (A times it, B divided by it) and ``--rn-offset`` off in rn, with ``residuals="hard"``
+(hard residuals, smooth Jacobian of width ``--smooth``). Prints the errors, the sample-runs
+(every packing run counts) and the wall time, and writes ``NAME.json`` to ``--out`` (``--name``,
+default ``twin_ensemble``). The same targets are also fitted, from the same start and on the
+same packings, by ``fitting.profile_rn`` (A and B fitted to the tension modulus and peak at each
+rn Brent's search tries in ``--bounds``) and by scipy's Nelder-Mead on the same loss
+(``--methods`` picks which), so that the three can be compared in sample-runs and time. For the
+gradient fit and Nelder-Mead the file also holds their paths: after every evaluation
+(Nelder-Mead) or at every accepted step (the gradient fit), the sample-runs and seconds so far
+and the point a user who stopped there would get, and the first of them within
+``--tolerance`` of the truth in every parameter.
 
 Usage: ``python benchmarks/twin_ensemble.py --out docs/results``; in 3D, for example
 ``python benchmarks/twin_ensemble.py --size 40x6x6 --truth-seeds 100 108 --name twin_ensemble_3d``.
 """
 import argparse
+import contextlib
 import json
 import sys
 import time
 from pathlib import Path
+from unittest import mock
 
 import numpy as np
 
@@ -71,6 +77,33 @@ def nelder_mead(targets, packings, init, *, stf, maxfev, on_eval=None):
     return params, runs[0], float(res.fun), trajectory
 
 
+@contextlib.contextmanager
+def timed_evaluations(evaluations):
+    """Within the block, every ``fitting.loss.predict`` call (one evaluation of an ensemble)
+    appends ``{"sample_runs", "seconds", "params"}`` to ``evaluations``: the sample-runs and
+    seconds so far and the point it evaluated."""
+    predict, t0, runs = loss_lib.predict, time.perf_counter(), [0]
+
+    def recorded(targets, packing, space, z, **options):
+        out = predict(targets, packing, space, z, **options)
+        runs[0] += out[-1]
+        evaluations.append(dict(sample_runs=runs[0], seconds=time.perf_counter() - t0, params=space.to_params(z)))
+        return out
+
+    with mock.patch.object(loss_lib, "predict", recorded):
+        yield evaluations
+
+
+def accepted_trajectory(evaluations, params_history):
+    """A fit's path as a user who stopped it would see it: for each point it accepted
+    (``params_history``), the sample-runs and seconds at its first evaluation."""
+    first = {}
+    for entry in evaluations:
+        first.setdefault(json.dumps(entry["params"], sort_keys=True), entry)
+    return [dict(first[key], params=params) for params in params_history
+            if (key := json.dumps(params, sort_keys=True)) in first]
+
+
 def first_within(trajectory, truth, tolerance):
     """The first entry of a trajectory whose best point is within ``tolerance`` (relative) of the
     truth in every parameter, as ``{"sample_runs", "seconds"}``; None where none is."""
@@ -99,7 +132,7 @@ def main(argv=None):
     ap.add_argument("--bounds", type=float, nargs=2, default=[0.8, 1.4], help="profile_rn's bracket of rn")
     ap.add_argument("--maxfev", type=int, default=200, help="Nelder-Mead's evaluations at most")
     ap.add_argument("--tolerance", type=float, default=0.05,
-                    help="relative error in every parameter at which Nelder-Mead's path counts as arrived")
+                    help="relative error in every parameter at which a method's path counts as arrived")
     ap.add_argument("--out", type=Path, default=Path("docs/results"))
     ap.add_argument("--name", default="twin_ensemble", help="the result file's name, without .json")
     args = ap.parse_args(argv)
@@ -132,12 +165,17 @@ def main(argv=None):
     for method in args.methods:
         t1 = time.perf_counter()
         if method == "gradient":
-            fit = calibrate(targets, fitted_on, stf=binder.stf, init=init, smooth=args.smooth, residuals="hard",
-                            steps=args.steps, progress=False)
+            with timed_evaluations([]) as evaluations:
+                fit = calibrate(targets, fitted_on, stf=binder.stf, init=init, smooth=args.smooth, residuals="hard",
+                                steps=args.steps, progress=False)
             params, runs, loss = fit.params, fit.simulations, fit.loss_history[-1]
+            trajectory = accepted_trajectory(evaluations, fit.params_history)
             extra = dict(uncertainty=fit.uncertainty, identifiable=fit.identifiable, converged=fit.converged,
-                         reason=fit.reason, loss_history=fit.loss_history, params_history=fit.params_history, residuals=np.asarray(fit.residuals).tolist(),
-                         spread=np.asarray(fit.spread).tolist())
+                         reason=fit.reason, loss_history=fit.loss_history, params_history=fit.params_history,
+                         residuals=np.asarray(fit.residuals).tolist(), spread=np.asarray(fit.spread).tolist(),
+                         evaluations=len(evaluations), trajectory=trajectory,
+                         within=first_within(trajectory, truth, args.tolerance), tolerance=args.tolerance,
+                         fitted_point=trajectory[-1] if trajectory else None)
         elif method == "profile":
             prof = profile_rn(targets, fitted_on, stf=binder.stf, init=dict(A=init["A"], B=init["B"]),
                               inner=[t for t in targets if t.test == "tension" and t.quantity in ("modulus", "max_stress")], bounds=tuple(args.bounds), xtol=0.02, residuals="hard",
