@@ -785,8 +785,9 @@ def _twin_ensemble(res: Results, name) -> list[str]:
         if m.get("fitted_point"):
             f = m["fitted_point"]
             out[-1] += (f" It first evaluated the point it returns after {f['sample_runs']} sample-runs and "
-                        f"{num(f['seconds'] / 60, 2)} min; the rest of its {num(m['seconds'] / 60, 2)} min is the "
-                        "smooth run there that gives the uncertainty.")
+                        f"{num(f['seconds'] / 60, 2)} min; the other {m['sample_runs'] - f['sample_runs']} sample-runs "
+                        f"and {num((m['seconds'] - f['seconds']) / 60, 2)} min came after it, the smooth run there "
+                        "that gives the uncertainty among them.")
     return out
 
 
