@@ -30,6 +30,7 @@ from unittest import mock
 import numpy as np
 
 import coatjax as cj
+from coatjax import io
 from fitting import Space, Target, calibrate, profile_rn
 from fitting import loss as loss_lib
 from fitting.calibrate import ensemble_rn_range
@@ -157,11 +158,7 @@ def main(argv=None):
     print(f"truth {truth}, start {init}")
 
     def save(out):
-        args.out.mkdir(parents=True, exist_ok=True)
-        path = args.out / f"{args.name}.json"
-        tmp = path.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(out, indent=1))
-        tmp.replace(path)
+        io.write_json(out, args.out / f"{args.name}.json")  # whole or not at all
     for method in args.methods:
         t1 = time.perf_counter()
         if method == "gradient":
