@@ -11,11 +11,15 @@ sigmas (``Fit.spread``), is drawn again in every twin, as the noise is; a pool (
 packings per twin) keeps the compiled programs of its packings (each new packing compiles its
 own), at the cost of some overlap between twins' ensembles. The truth's own ensemble is finite
 too: its standard error is added to each target's sigma, as a measurement's would be. Each fit
-starts from the truth, so what is checked is the interval at the optimum, not the way there. A
-parameter is covered when ``|fitted - truth| <= 1.96 * uncertainty``; the count of twins that
-cover it, the binomial 95 % range of that count for intervals that are right (so a count outside
-it says the intervals are too narrow or too wide), the median relative half-width and the fits
-that did not converge are printed and written to ``interval_coverage.json`` in ``--out``.
+starts from the truth, so what is checked is the interval at the optimum, not the way there.
+
+A's and B's intervals are ``calibrate``'s linear ones, ``fitted -+ 1.96 * uncertainty``; rn's is
+``rn_interval``'s, from the profile of the loss by the model the residuals come from, and the
+linear one is counted beside it (``rn (linear)``). Per parameter, the count of twins whose
+interval holds the truth, the binomial 95 % range of that count for intervals that are right (so
+a count outside it says the intervals are too narrow or too wide), the median relative
+half-width and the fits that did not converge are printed and written to
+``interval_coverage.json`` in ``--out``.
 
 The file is rewritten after every twin; ``--resume`` keeps the twins it holds and fits the rest.
 
@@ -33,7 +37,7 @@ from scipy import stats
 
 import coatjax as cj
 from coatjax import io
-from fitting import Target, calibrate
+from fitting import Target, calibrate, rn_interval
 from fitting.loss import ensemble_figures
 from fitting.targets import QUANTITIES as FIGURES
 
@@ -79,7 +83,7 @@ def main(argv=None):
     rng = np.random.default_rng(args.seed)
     setup = dict(size=args.size, binder=args.binder, truth=truth, truth_seeds=args.truth_seeds, fit_pool=args.fit_pool,
                  ensemble=args.ensemble, residuals=args.residuals, sigma=args.sigma, smooth=args.smooth, steps=args.steps,
-                 noise_seed=args.seed, targets=[test + " " + q for test, q in TARGETS])
+                 noise_seed=args.seed, targets=[test + " " + q for test, q in TARGETS], rn_interval="profile")
     path = args.out / "interval_coverage.json"
     twins = []
     if args.resume and path.exists():
@@ -111,14 +115,24 @@ def main(argv=None):
             fit = calibrate(targets, [pool[s] for s in seeds], stf=binder.stf, init=truth, steps=args.steps,
                             smooth=args.smooth, residuals=args.residuals, progress=False)
         seconds = time.perf_counter() - t1
-        covered = {n: bool(abs(fit.params[n] - truth[n]) <= 1.96 * fit.uncertainty[n]) for n in truth}
-        twins.append(dict(fit_seeds=seeds, params=fit.params, uncertainty=fit.uncertainty, covered=covered,
-                          converged=fit.converged, reason=fit.reason, sample_runs=fit.simulations, seconds=seconds))
+        t1 = time.perf_counter()
+        profile = rn_interval(fit, targets, [pool[s] for s in seeds], stf=binder.stf,
+                              smooth=None if args.residuals == "hard" else args.smooth)
+        interval_seconds = time.perf_counter() - t1
+        intervals = {n: [fit.params[n] - 1.96 * fit.uncertainty[n], fit.params[n] + 1.96 * fit.uncertainty[n]]
+                     for n in truth}
+        intervals["rn (linear)"], intervals["rn"] = intervals["rn"], [profile.lo, profile.hi]
+        covered = {n: bool(lo <= truth[n.split()[0]] <= hi) for n, (lo, hi) in intervals.items()}
+        twins.append(dict(fit_seeds=seeds, params=fit.params, uncertainty=fit.uncertainty, intervals=intervals,
+                          rn_open=list(profile.open), covered=covered, converged=fit.converged, reason=fit.reason,
+                          sample_runs=fit.simulations, seconds=seconds, interval_sample_runs=profile.simulations,
+                          interval_seconds=interval_seconds))
         save()
         print(f"twin {k + 1}/{args.replicates}: " + ", ".join(
-            f"{n} {fit.params[n]:.4g} +- {1.96 * fit.uncertainty[n]:.3g} ({'in' if covered[n] else 'OUT'})" for n in truth)
-              + f"; {fit.simulations} sample-runs, {seconds:.0f} s{'' if fit.converged else ', not converged'}",
-              flush=True)
+            f"{n} {fit.params[n.split()[0]]:.4g} in [{lo:.4g}, {hi:.4g}] ({'in' if covered[n] else 'OUT'})"
+            for n, (lo, hi) in intervals.items())
+              + f"; {fit.simulations} sample-runs, {seconds:.0f} s{'' if fit.converged else ', not converged'}; "
+                f"rn's interval {profile.simulations} sample-runs, {interval_seconds:.0f} s", flush=True)
     record = save()
     for name, s in record["summary"].items():
         print(f"{name}: truth inside the 95 % interval in {s['covered']} of {s['of']} twins (right intervals: "
@@ -129,13 +143,15 @@ def main(argv=None):
 
 def coverage(twins, truth) -> dict:
     """Per parameter: the twins whose 95 % interval holds the truth, the range of that count that
-    right intervals give in 95 % of such studies (binomial), and the median relative half-width."""
+    right intervals give in 95 % of such studies (binomial), and the median relative half-width
+    (``twins``' ``intervals``, keyed ``"A"``, ``"B"``, ``"rn"`` and ``"rn (linear)"``)."""
     n = len(twins)
     expected = [int(stats.binom.ppf(0.025, n, 0.95)), int(stats.binom.ppf(0.975, n, 0.95))]
+    names = list(twins[0]["intervals"]) if twins else []
     return {name: dict(covered=sum(t["covered"][name] for t in twins), of=n, expected_range=expected,
-                       median_half_width=float(np.median([1.96 * t["uncertainty"][name] / truth[name]
-                                                          for t in twins])))
-            for name in truth}
+                       median_half_width=float(np.median([(t["intervals"][name][1] - t["intervals"][name][0])
+                                                          / (2 * truth[name.split()[0]]) for t in twins])))
+            for name in names}
 
 if __name__ == "__main__":
     main()

@@ -696,21 +696,28 @@ def _interval_coverage(res: Results) -> list[str]:
            f"packings of seeds {d['truth_seeds'][0]} to {d['truth_seeds'][1] - 1} at {d['binder']} (A = "
            f"{num(t['A'], 4)} MPa, B = {num(t['B'], 4)}), rn = {num(t['rn'], 3)}, times 1 + {num(d['sigma'], 2)} "
            f"N(0, 1){truth_error}, and fits A, B and rn with `calibrate(..., residuals=\"{d.get('residuals', 'smooth')}\", "
-           f"smooth={num(d['smooth'], 2)})` from the truth {ensembles}. *Covered*: |fitted - truth| <= 1.96 sigma. "
+           f"smooth={num(d['smooth'], 2)})` from the truth {ensembles}. *Covered*: the truth lies inside the "
+           "95 % interval: fitted -+ 1.96 sigma from `Fit.uncertainty` for A and B, and for rn "
+           + ("`rn_interval`'s from the loss's profile (the linear one beside it, *rn (linear)*). "
+              if "rn (linear)" in d["summary"] else "the same linear one. ") +
            f"*Right intervals*: the counts that correct 95 % intervals give in 95 % of such studies of {n} twins "
            "(binomial).", ""]
-    fitted = lambda k: [w["params"][k] for w in d["twins"]]
+    fitted = lambda k: [w["params"][k.split()[0]] for w in d["twins"]]
     rows = [[k, f"{s['covered']} of {s['of']}", f"{s['expected_range'][0]} to {s['expected_range'][1]}",
              pct(s["median_half_width"], 2),
              f"{num(statistics.median(fitted(k)), 3)} ({num(min(fitted(k)), 3)} to {num(max(fitted(k)), 3)})"
-             if d["twins"] else "-", num(t[k], 3)] for k, s in d["summary"].items()]
+             if d["twins"] else "-", num(t[k.split()[0]], 3)] for k, s in d["summary"].items()]
     out.append(table(["parameter", "covered", "right intervals", "median half-width (of the truth)",
                       "fitted: median (range)", "truth"], rows))
     seconds = [w["seconds"] for w in d["twins"]]
     runs = [w["sample_runs"] for w in d["twins"]]
     if n:
         out += ["", f"{d['unconverged']} of {n} fits not converged; per twin a median of "
-                f"{int(statistics.median(runs))} sample-runs and {num(statistics.median(seconds) / 60, 2)} min."]
+                f"{int(statistics.median(runs))} sample-runs and {num(statistics.median(seconds) / 60, 2)} min"
+                + (f"; rn's interval a median of {int(statistics.median(w['interval_sample_runs'] for w in d['twins']))} "
+                   f"sample-runs and {num(statistics.median(w['interval_seconds'] for w in d['twins']) / 60, 2)} min, "
+                   f"open at an end of rn's range in {sum(any(w['rn_open']) for w in d['twins'])} twins"
+                   if "interval_seconds" in d["twins"][0] else "") + "."]
     return out
 
 

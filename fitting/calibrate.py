@@ -67,6 +67,8 @@ class Fit:
       ensemble: the number of packings each prediction averages.
       spread: (T,) the ensemble's standard error of each target's prediction, added to its
         sigma in the residuals (zeros for one packing), in the targets' units.
+      jacobian: (T, len(labels)) the weighted residuals' Jacobian to the parameters at the optimum
+        (the surrogate's, the one the covariance is from; zero columns for fixed parameters).
       schedule: with an executor, per kind of evaluation (``"tension, smooth 0.1"``,
         ``"bending, hard model"``, ...), where its members ran (``"here"`` or ``"executor"``) and the measured
         seconds of one evaluation in each place (``loss.Schedule``).
@@ -85,6 +87,7 @@ class Fit:
     reason: str = ""
     ensemble: int = 1
     spread: np.ndarray | None = None
+    jacobian: np.ndarray | None = None
     schedule: dict = dataclasses.field(default_factory=dict)
 
 
@@ -383,4 +386,4 @@ def _summarise(space, z, r, Jz, state, free) -> Fit:
     return Fit(params=space.to_params(z), loss_history=list(state["loss"]),
                uncertainty=space.nest(map(float, std)), covariance=covariance, identifiable=identifiable,
                simulations=int(state["simulations"]), residuals=np.asarray(r), params_history=list(state["params"]),
-               labels=space.labels)
+               labels=space.labels, jacobian=Jz / scale[None, :])

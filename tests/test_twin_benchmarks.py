@@ -51,9 +51,13 @@ def test_accepted_trajectory_times_each_accepted_point_at_its_first_evaluation()
 
 def test_coverage_counts_and_the_binomial_range_of_right_intervals():
     truth = dict(A=10.0, rn=1.0)
-    twins = [dict(covered=dict(A=k < 17, rn=True), uncertainty=dict(A=1.0, rn=0.1)) for k in range(20)]
+    twins = [dict(covered={"A": k < 17, "rn": True, "rn (linear)": k < 3},
+                  intervals={"A": [8.04, 11.96], "rn": [0.8, 1.2], "rn (linear)": [0.9, 1.0]}) for k in range(20)]
     summary = intervals.coverage(twins, truth)
     assert summary["A"]["covered"] == 17 and summary["rn"]["covered"] == 20 and summary["A"]["of"] == 20
+    assert summary["rn (linear)"]["covered"] == 3
+    np.testing.assert_allclose([summary["rn"]["median_half_width"], summary["rn (linear)"]["median_half_width"]],
+                               [0.2, 0.05])
     low, high = summary["A"]["expected_range"]
     assert low <= 19 <= high and high == 20 and low > 10  # 95 % of 20 is 19, and the range brackets it
     np.testing.assert_allclose(summary["A"]["median_half_width"], 0.196)
