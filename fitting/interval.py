@@ -20,7 +20,12 @@ Jacobian holds each figure's elasticities to A and B at the fit (from ``Fit.jaco
 scales them by the figure's current value. The lowest loss is kept. From the fit's rn
 the search goes out on each side, first to the end of the linear interval, then in steps that
 double, until the loss rises past the threshold or rn's range ends (the interval is then open on
-that side); each crossing is bisected ``refine`` times and placed by linear interpolation.
+that side); each crossing is bisected ``refine`` times and placed by linear interpolation. A run
+whose loss is not finite (a sample with no figures) counts as outside.
+
+The crossings are bisected against the lowest loss found so far. Where the second side's search
+finds a lower loss, the first side's end is placed against it by interpolation between the points
+already run, without further bisection, so it is known to the width of that bracket only.
 """
 from __future__ import annotations
 
@@ -28,6 +33,7 @@ import dataclasses
 
 import numpy as np
 
+from coatjax import _validate
 from fitting import loss as loss_lib
 from fitting.calibrate import Fit, _per_blend, ensemble_rn_range
 from fitting.parameters import Space
@@ -85,8 +91,8 @@ def rn_interval(fit, targets, packing, *, stf, level=0.95, smooth=None, step=0.0
     """The ``level`` confidence interval of rn from the loss's profile (module docstring).
 
     Args:
-      fit: the ``Fit`` that ``calibrate`` (or ``profile_rn``) returned for these targets and this
-        packing: its ``params`` are the start, its ``jacobian`` gives the A, B directions and its
+      fit: the ``Fit`` that ``calibrate`` (or ``profile_rn`` without ``inner=``) returned for these
+        targets and this packing: its ``params`` are the start, its ``jacobian`` gives the A, B directions and its
         ``spread`` the ensemble's part of the sigmas.
       targets, packing, stf: as given to ``calibrate`` (``packing`` one or a list: an ensemble).
       level: the confidence level, in (0, 1).
@@ -106,32 +112,47 @@ def rn_interval(fit, targets, packing, *, stf, level=0.95, smooth=None, step=0.0
 
     if not isinstance(fit, Fit):
         raise ValueError(f"fit must be the Fit that calibrate returned, got {type(fit).__name__}")
-    if not 0.0 < level < 1.0:
+    if not 0.0 < _validate.scalar("level", level) < 1.0:
         raise ValueError(f"level must be a confidence level in (0, 1), got {level!r}")
-    if not step > 0:
+    if not _validate.scalar("step", step) > 0:
         raise ValueError(f"step must be > 0 (mean radii), got {step!r}")
+    if smooth is not None and not 0.0 < _validate.scalar("smooth", smooth) <= 0.5:
+        raise ValueError(f"smooth must be None (the hard model) or a surrogate width in (0, 0.5], got {smooth!r}")
     for name, value in (("refine", refine), ("ab_steps", ab_steps)):
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not 0 <= value <= 50:
             raise ValueError(f"{name} must be a whole number in [0, 50], got {value!r}")
-    if fit.jacobian is None or fit.jacobian.shape != (len(targets), len(fit.labels)):
-        raise ValueError(f"fit.jacobian must be ({len(targets)}, {len(fit.labels)}): the fit must be of these targets")
+    if fit.jacobian is None:
+        raise ValueError("fit.jacobian is None: pass the Fit that calibrate returned")
+    if fit.jacobian.shape != (len(targets), len(fit.labels)):
+        raise ValueError(f"fit.jacobian is {fit.jacobian.shape}, {len(targets)} targets need ({len(targets)}, "
+                         f"{len(fit.labels)}): the fit must be of these targets")
     packing = loss_lib.ensemble(packing)
     executor = loss_lib.schedule(executor)
     blends = tuple(dict.fromkeys(t.blend for t in targets))
+    if rn_range is not None:
+        bounds = tuple(rn_range)
+        if len(bounds) != 2 or not 0.0 < _validate.scalar("rn_range[0]", bounds[0]) < _validate.scalar(
+                "rn_range[1]", bounds[1]):
+            raise ValueError(f"rn_range must be (lo, hi) with 0 < lo < hi (mean radii), got {rn_range!r}")
     space = Space(tuple(map(float, rn_range)) if rn_range is not None else ensemble_rn_range(packing), blends)
     if space.labels != tuple(fit.labels):
         raise ValueError(f"the targets' blends give the labels {space.labels}, the fit's are {tuple(fit.labels)}")
     stf = _per_blend("stf", stf, blends)
     lo_range, hi_range = space.rn_range
-    z0 = space.to_z(fit.params)
+    inside_margin = 1e-9 * (hi_range - lo_range)  # rn strictly inside its range (its logit is finite)
+    ends = (lo_range + inside_margin, hi_range - inside_margin)
+    if not lo_range <= fit.params["rn"] <= hi_range:
+        raise ValueError(f"the fit's rn = {fit.params['rn']:.4g} lies outside rn_range ({lo_range:.4g}, {hi_range:.4g})")
+    # A fit at an end of the range starts just inside it.
+    z0 = space.to_z(dict(fit.params, rn=float(np.clip(fit.params["rn"], *ends))))
     rn0 = space.blend_params(z0, blends[0])["rn"]
     # The fit's elasticities d log F / d log A (and B) of each figure: A dr/dA at the fit over its
     # figure there. They are taken to hold at every rn, so the Jacobian at another point is each
     # figure's own value times them (the modulus, for one, is close to proportional to A).
     ab = [k for k, n in enumerate(space.names()) if n != "rn" and np.any(fit.jacobian[:, k] != 0)]
     scale = loss_lib.sigmas(targets, fit.spread)
-    value = np.array([t.value for t in targets], dtype=float)
-    figure = lambda r: np.maximum(np.abs(value + r * scale), 1e-300)
+    measured = np.array([t.value for t in targets], dtype=float)
+    figure = lambda r: np.maximum(np.abs(measured + r * scale), 1e-300)
     elasticity = None
     threshold = 0.5 * float(stats.chi2.ppf(level, 1))
     points = {}  # rn -> (loss, z)
@@ -142,7 +163,8 @@ def rn_interval(fit, targets, packing, *, stf, level=0.95, smooth=None, step=0.0
         r, _, n = loss_lib.residuals(targets, packing, space, z, stf=stf, smooth=smooth, spread=fit.spread,
                                      executor=executor, **options)
         runs += n
-        return 0.5 * float(r @ r), r
+        loss = 0.5 * float(r @ r)
+        return (loss, r) if np.isfinite(loss) else (np.inf, r)  # a run with no figures lies outside
 
     def evaluate(rn, z_from):
         """The lowest loss at ``rn`` from the A, B of ``z_from``, with Gauss-Newton steps in A, B."""
@@ -152,7 +174,7 @@ def rn_interval(fit, targets, packing, *, stf, level=0.95, smooth=None, step=0.0
         z[-1] = space.to_z(dict(space.to_params(z), rn=rn))[-1]
         best, r = loss_at(z)
         best_z = z
-        for _ in range(ab_steps if ab else 0):
+        for _ in range(ab_steps if ab and np.isfinite(best) else 0):
             J_ab = elasticity * (figure(r) / scale)[:, None]
             dz = np.linalg.lstsq(J_ab, -r, rcond=None)[0]
             dz *= min(1.0, 1.0 / max(np.abs(dz).max(), 1e-300))  # a factor e in A or B at most
@@ -170,18 +192,19 @@ def rn_interval(fit, targets, packing, *, stf, level=0.95, smooth=None, step=0.0
     def rise(rn):
         return points[rn][0] - min(p[0] for p in points.values())
 
-    inside_margin = 1e-9 * (hi_range - lo_range)  # rn strictly inside its range (its logit is finite)
-    r0 = loss_at(z0)[1]
+    loss0, r0 = loss_at(z0)
+    if not np.isfinite(loss0):
+        raise ValueError(f"the loss at the fit ({fit.params}) is not finite: no interval around it")
     elasticity = fit.jacobian[:, ab] * np.exp(z0[ab])[None, :] * (scale / figure(r0))[:, None]
     evaluate(rn0, z0)
     linear = 1.96 * float(fit.uncertainty["rn"]) if np.isfinite(fit.uncertainty["rn"]) else 0.0
-    for sign, end in ((-1.0, lo_range + inside_margin), (1.0, hi_range - inside_margin)):
+    for sign, end in zip((-1.0, 1.0), ends):
         inside, outside = rn0, None
         offset = min(max(linear, step), abs(end - rn0))
-        while outside is None and inside != end:
+        while outside is None and sign * (end - inside) > 0:
             rn = float(np.clip(rn0 + sign * offset, min(end, rn0), max(end, rn0)))
             evaluate(rn, points[inside][1])
-            if rise(rn) > threshold:
+            if not rise(rn) <= threshold:
                 outside = rn
             else:
                 inside = rn
@@ -189,8 +212,8 @@ def rn_interval(fit, targets, packing, *, stf, level=0.95, smooth=None, step=0.0
         for _ in range(refine if outside is not None else 0):
             mid = 0.5 * (inside + outside)
             evaluate(mid, points[inside][1])
-            inside, outside = (inside, mid) if rise(mid) > threshold else (mid, outside)
-    lo, hi, is_open = _edges(points, threshold, (lo_range + inside_margin, hi_range - inside_margin))
+            inside, outside = (inside, mid) if not rise(mid) <= threshold else (mid, outside)
+    lo, hi, is_open = _edges(points, threshold, ends)
     order = list(points)
     best = min(order, key=lambda x: points[x][0])
     return Interval(lo=lo, hi=hi, open=is_open, best=best, level=float(level), threshold=threshold, rn=order,
@@ -215,3 +238,4 @@ def _edges(points, threshold, ends) -> tuple[float, float, tuple]:
         edges.append(float(rn[k] + t * (rn[beyond] - rn[k])))
         is_open.append(False)
     return edges[0], edges[1], tuple(is_open)
+

@@ -43,7 +43,7 @@ def test_the_interval_is_the_profile_loss_crossing_its_threshold(stand_in):
         assert interval.open == (False, False) and interval.covers(TRUTH["rn"]) and not interval.covers(exact[1] + half)
         assert interval.threshold == pytest.approx(1.920729, rel=1e-6)
         # One packing, one test: a run per loss, up to 1 + ab_steps losses per rn.
-        assert len(interval.rn) <= interval.simulations <= 3 * len(interval.rn) <= 3 * 30
+        assert len(interval.rn) < interval.simulations <= 1 + 3 * len(interval.rn) <= 1 + 3 * 30
         # At every rn A and B were moved onto the valley floor: the modulus and peak met there.
         for params in interval.params:
             value = _stand_in("tension", None, params, stf=STF)[0]
@@ -75,3 +75,25 @@ def test_rn_interval_refuses_bad_input(stand_in):
         rn_interval(fit, stand_in[:2], packing, stf=STF)
     with pytest.raises(ValueError, match="fit must be the Fit"):
         rn_interval(fit.params, stand_in, packing, stf=STF)
+    for kwargs, message in ((dict(rn_range=(1.9, 0.5)), "rn_range must be"), (dict(rn_range=(0.5, 1.1)), "outside"),
+                            (dict(smooth=0.7), "smooth must be None"), (dict(level="0.9"), "level must be a single")):
+        with pytest.raises(ValueError, match=message):
+            rn_interval(fit, stand_in, packing, stf=STF, **kwargs)
+
+
+def test_runs_without_figures_lie_outside_and_a_fit_at_the_range_end_is_bounded(monkeypatch, stand_in):
+    """Below rn = 1 the stand-in returns NaN figures (a sample with nothing bonded): the interval
+    ends above 1 without a crash. A fit whose rn sits at the top of rn's range starts just inside
+    it and ends there, open."""
+    from fitting import loss
+
+    monkeypatch.setattr(loss, "simulate", lambda test, packing, params, **o: (
+        np.full(3, np.nan), None, False) if params["rn"] < 1.0 else _stand_in(test, packing, params, **o))
+    packing = cj.pack(2, (24, 8), seed=0)
+    targets = stand_in[:2]  # rn unseen: the loss is flat wherever it is finite
+    fit = calibrate(targets, packing, stf=STF, init=TRUTH, fixed=("rn",), steps=5, progress=False)
+    interval = rn_interval(fit, targets, packing, stf=STF, rn_range=(0.5, 1.9))
+    assert 1.0 <= interval.lo < 1.05 and interval.open == (False, True) and np.isinf(max(interval.loss))
+    at_end = dataclasses.replace(fit, params=dict(fit.params, rn=1.9))
+    interval = rn_interval(at_end, targets, packing, stf=STF, rn_range=(0.5, 1.9))
+    assert interval.hi == pytest.approx(1.9, abs=1e-6) and interval.open[1] and interval.lo < 1.9
