@@ -340,6 +340,37 @@ def scaling(res: Results) -> str:
     return "\n".join(out)
 
 
+def solver_scaling(res: Results) -> str:
+    files = ["solver_scaling.csv", "solver_scaling.json"]
+    command = "python benchmarks/solver_scaling.py --out docs/results"
+    out = ["## Host linear solvers against sample size", ""]
+    if not res.exists(files[1]):
+        return "\n".join(out + [missing(files[1:], command)])
+    data = res.json(files[1])
+    res.exists(files[0]), res.exists("solver_scaling.png")  # rendered from the JSON; the CSV is for pandas
+    out += [source(res, files, command, "benchmarks/solver_scaling.py"), "",
+            "One Newton direction (`H_ff p = -g_f`) of a 3D jittered cubic lattice at rn = 1 with "
+            f"{num(100 * data['meta']['broken'], 2)} % of its bonds broken, in tension: *cube* s x s x s particles, "
+            "*bar* L x 10 x 10 (a coating sample's shape). *Set-up*: assembly and factor (band Cholesky, or "
+            "SuperLU where the band is too wide) or multigrid hierarchy; *solve*: CG to the Newton steps' "
+            f"relative residual {data['meta']['cg_rtol']:g} with it, median of 3; *to 1e-6*: CG iterations to a "
+            "relative residual of 1e-6; *peak*: the process's resident memory. Each run in its own process.", ""]
+    body = []
+    for r in data["results"]:
+        if r.get("skipped") or r.get("failed"):
+            why = r.get("skipped") or f"did not finish (exit {r.get('rc')}, {num(r.get('wall_s'), 3)} s)"
+            body.append([r["family"], r["side"], "", r["preconditioner"], why, "", "", "", "", "", ""])
+            continue
+        body.append([r["family"], "x".join(map(str, r["shape"])), r["particles"], r["preconditioner"],
+                     r["uses"], r["bandwidth"], f"{r['iterations']} ({r['iterations_tight']})",
+                     num(r["setup_s"], 3) + " s", num(1e3 * r["solve_s"], 3) + " ms",
+                     num(r["solve_us_per_particle"], 3), num(r["rss_peak_mb"] / 1024, 2) + " GB"])
+    out.append(table(["sample", "shape", "particles", "preconditioner", "uses", "band (components)",
+                      "CG iterations (to 1e-6)", "set-up", "solve", "solve (us / particle)", "peak memory"], body))
+    out += figure("results/solver_scaling.png", "the `solver_scaling.png` of the same command")
+    return "\n".join(out)
+
+
 def lammps_peer(res: Results) -> str:
     files, command = ["lammps_peer.json"], "python benchmarks/lammps_peer.py --out docs/results"
     out = ["## Peer check against LAMMPS", ""]
@@ -988,7 +1019,7 @@ def others(res: Results) -> str:
                       ", ".join(f"`{n}`" for n in rest) + "."])
 
 
-SECTIONS = (speed_targets, answers, alternate, bench, sweep_throughput, scaling, lammps_peer, specialisation, paper,
+SECTIONS = (speed_targets, answers, alternate, bench, sweep_throughput, scaling, solver_scaling, lammps_peer, specialisation, paper,
             psd_study, twins,
             ensembles, optional_sections)
 

@@ -230,28 +230,35 @@ def child(n_target, search, repeat_base, equilibrium_upto):
     return out
 
 
+def run_child(script, arguments, timeout):
+    """Run ``script`` with ``arguments`` in a fresh Python process that writes one JSON result to the
+    path passed after them: ``(result or None, exit code or "timeout", stderr's tail, seconds)``."""
+    with tempfile.NamedTemporaryFile(suffix=".json", delete=False) as f:
+        path = f.name
+    t0 = time.perf_counter()
+    try:
+        proc = subprocess.run([sys.executable, script, *arguments, path], timeout=timeout, capture_output=True,
+                              text=True)
+        rc, tail = proc.returncode, (proc.stderr or "")[-1500:]
+    except subprocess.TimeoutExpired:
+        rc, tail = "timeout", f"over {timeout} s"
+    wall = time.perf_counter() - t0
+    result = json.loads(Path(path).read_text()) if rc == 0 else None
+    os.unlink(path)
+    return result, rc, tail, wall
+
+
 def run_size(n_target, args):
     """One size in a fresh subprocess (retried with the k-d tree search if the first try fails)."""
     searches = [args.search] + (["kdtree"] if args.search == "jaxmd" else [])
     failures = []
     for search in searches:
-        with tempfile.NamedTemporaryFile(suffix=".json", delete=False) as f:
-            path = f.name
-        cmd = [sys.executable, __file__, "--child", str(n_target), "--child-json", path, "--search", search,
-               "--repeat", str(args.repeat), "--equilibrium-upto", str(args.equilibrium_upto)]
-        t0 = time.perf_counter()
-        try:
-            proc = subprocess.run(cmd, timeout=args.timeout, capture_output=True, text=True)
-            rc, tail = proc.returncode, (proc.stderr or "")[-1500:]
-        except subprocess.TimeoutExpired:
-            rc, tail = "timeout", f"over {args.timeout} s"
-        wall = time.perf_counter() - t0
-        if rc == 0:
-            res = json.loads(Path(path).read_text())
-            os.unlink(path)
+        res, rc, tail, wall = run_child(__file__, ["--child", str(n_target), "--search", search, "--repeat",
+                                                   str(args.repeat), "--equilibrium-upto",
+                                                   str(args.equilibrium_upto), "--child-json"], args.timeout)
+        if res is not None:
             res["child_wall_s"], res["failures"] = wall, failures
             return res
-        os.unlink(path)
         failures.append(dict(search=search, rc=rc, wall_s=wall, tail=tail))
         print(f"  N~{n_target:g} with search={search} failed (rc={rc}, {wall:.0f} s): {tail[-400:]}", flush=True)
     return dict(target=n_target, failed=True, failures=failures)

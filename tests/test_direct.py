@@ -162,31 +162,34 @@ def test_a_run_on_the_direct_solver_keeps_no_host_state(small_2d, monkeypatch):
     assert all(ref() is None for ref in made)
 
 
-def test_direct_and_iterative_runs_agree(small_2d):
+def test_direct_multigrid_and_iterative_runs_agree(small_2d):
     binder = cj.binder_from_table("zhu", 58)
     # At a force tolerance well below the default's, so that the linear solvers, not where each
     # Newton iteration happens to stop, decide the agreement.
     runs = {solver: cj.tension(small_2d, binder, rn=1.0,
                                solver_options=quasistatic.QuasiStatic(linear_solver=solver, force_tol=1e-6))
-            for solver in ("direct", "iterative")}
-    a, b = runs["direct"], runs["iterative"]
+            for solver in ("direct", "amg", "iterative")}
+    a = runs["direct"]
     assert a.info["broken"] > 0
-    assert a.info["solver_stats"]["cg_steps"] < b.info["solver_stats"]["cg_steps"]
-    for name in ("modulus", "max_stress", "strain_at_failure"):
-        assert getattr(a, name) == pytest.approx(getattr(b, name), rel=1e-6), name
+    assert a.info["solver_stats"]["cg_steps"] < runs["iterative"].info["solver_stats"]["cg_steps"]
+    for other in ("amg", "iterative"):
+        assert runs[other].options["solver_options"]["linear_solver"] == other
+        for name in ("modulus", "max_stress", "strain_at_failure"):
+            assert getattr(a, name) == pytest.approx(getattr(runs[other], name), rel=1e-6), (other, name)
 
 
 def test_auto_picks_direct_only_for_large_single_runs_on_the_cpu(small_2d, monkeypatch):
     auto = lambda scene, batched=False: quasistatic.resolved(quasistatic.QuasiStatic(), scene, batched).linear_solver
     scene = _scene(small_2d, False, "bridge")
     assert scene.x0.size < quasistatic.DIRECT_FROM and auto(scene) == "iterative"
-    hard, smooth = types.SimpleNamespace(smooth=False), types.SimpleNamespace(smooth=True)
-    large = types.SimpleNamespace(x0=np.zeros((quasistatic.DIRECT_FROM // 2, 2)), structure=hard)
-    batch = types.SimpleNamespace(x0=np.zeros((3, quasistatic.DIRECT_FROM, 2)), structure=hard)
+    hard, smooth = (types.SimpleNamespace(smooth=s, contact=False) for s in (False, True))
+    near = dict(bond_i=np.arange(4), bond_j=np.arange(4) + 1)  # neighbours in the packing's order: a narrow band
+    large = types.SimpleNamespace(x0=np.zeros((quasistatic.DIRECT_FROM // 2, 2)), structure=hard, **near)
+    batch = types.SimpleNamespace(x0=np.zeros((3, quasistatic.DIRECT_FROM, 2)), structure=hard, **near)
     # The smooth model's tight tolerances make the direct solver pay from smaller samples.
     assert quasistatic.DIRECT_FROM_SMOOTH < quasistatic.DIRECT_FROM
     mid = np.zeros((-(-quasistatic.DIRECT_FROM_SMOOTH // 2), 2))  # just over the smooth threshold
-    mid_hard, mid_smooth = (types.SimpleNamespace(x0=mid, structure=s) for s in (hard, smooth))
+    mid_hard, mid_smooth = (types.SimpleNamespace(x0=mid, structure=s, **near) for s in (hard, smooth))
     for backend, solver in (("cpu", "direct"), ("gpu", "iterative"), ("tpu", "iterative")):
         monkeypatch.setattr(quasistatic.jax, "default_backend", lambda: backend)
         assert auto(large) == solver, backend
@@ -194,7 +197,115 @@ def test_auto_picks_direct_only_for_large_single_runs_on_the_cpu(small_2d, monke
         assert auto(batch, batched=True) == "iterative", backend  # a host loop runs one run at a time
     explicit = quasistatic.QuasiStatic(linear_solver="iterative")
     assert quasistatic.resolved(explicit, batch, batched=True) is explicit
-    with pytest.raises(ValueError, match="linear_solver='direct'.*vmapped batch"):
-        quasistatic.resolved(quasistatic.QuasiStatic(linear_solver="direct"), batch, batched=True)
+    for host in ("direct", "amg"):
+        with pytest.raises(ValueError, match=f"linear_solver='{host}'.*vmapped batch"):
+            quasistatic.resolved(quasistatic.QuasiStatic(linear_solver=host), batch, batched=True)
+    # A band past AMG_FROM_BAND (a pair from the first particle to the last) takes multigrid.
+    monkeypatch.setattr(quasistatic.jax, "default_backend", lambda: "cpu")
+    n = large.x0.shape[0]
+    assert quasistatic.band_entries(large) == 2 * 2 * n * 2
+    wide = types.SimpleNamespace(x0=large.x0, structure=hard, bond_i=np.array([0, 0]), bond_j=np.array([1, n - 1]))
+    assert quasistatic.band_entries(wide) == 2 * n * n * 2
+    monkeypatch.setattr(quasistatic, "AMG_FROM_BAND", quasistatic.band_entries(wide) - 1)
+    assert auto(wide) == "amg" and auto(large) == "direct"
+    assert auto(types.SimpleNamespace(x0=np.zeros((3, n, 2)), structure=hard, bond_i=wide.bond_i,
+                                      bond_j=wide.bond_j), batched=True) == "iterative"
     with pytest.raises(ValueError, match="linear_solver"):
         quasistatic.QuasiStatic(linear_solver="lu")
+
+
+def _lattice_system(side, seed=0):
+    """A jittered simple cubic lattice (spacing 2.05, unit spheres) bonded to its face and edge
+    neighbours, stiffness ``1 / gap`` along each bond, the first layer held: the matrix
+    ``assemble`` makes for it, the free mask, the positions and a right-hand side."""
+    from scipy.spatial import cKDTree
+
+    g = np.arange(side) * 2.05
+    x = np.stack(np.meshgrid(g, g, g, indexing="ij"), axis=-1).reshape(-1, 3)
+    x += np.random.default_rng(seed).uniform(-0.01, 0.01, x.shape)
+    pairs = cKDTree(x).query_pairs(2.05 * 1.5, output_type="ndarray")
+    i, j = pairs.min(axis=1), pairs.max(axis=1)
+    d = x[j] - x[i]
+    dist = np.linalg.norm(d, axis=1)
+    free = np.ones(x.shape)
+    free[x[:, 0] < 1.0] = 0.0
+    matrix = direct.assemble(i, j, d / dist[:, None], 1.0 / (dist - 2.0), np.zeros(i.size), free)
+    b = np.random.default_rng(seed + 1).standard_normal(x.size) * free.reshape(-1)
+    return matrix, free, x, b
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_rigid_modes_span_the_null_space_of_an_unloaded_network(dim, small_2d, small_3d):
+    """Unloaded (no bridge force), the pair blocks are ``k n n^T``: every rigid translation and
+    rotation leaves each pair's length unchanged, so it is in the null space of the free
+    Hessian, up to the matrix's 1e-10 diagonal shift."""
+    scene = _scene(small_2d if dim == 2 else small_3d, False, "bridge")
+    hessian = newton.pair_hessian(jnp.zeros_like(scene.x0), jnp.ones(scene.bond_i.shape), scene)
+    matrix = direct.assemble(hessian.i, hessian.j, hessian.n, hessian.k, hessian.f_over_d, np.ones(scene.x0.shape))
+    modes = direct.rigid_modes(scene.x0)
+    assert modes.shape == (scene.x0.size, dim * (dim + 1) // 2)
+    assert np.linalg.matrix_rank(modes) == modes.shape[1]
+    scale = abs(matrix).max()
+    residual = np.abs(matrix @ modes).max(axis=0) / np.abs(modes).max(axis=0)
+    assert residual.max() < 1e-8 * scale
+    # A displacement that is not rigid is not in it.
+    bend = np.zeros(scene.x0.shape)
+    bend[:, 1] = (np.asarray(scene.x0)[:, 0] - float(scene.x0[:, 0].mean())) ** 2
+    assert np.abs(matrix @ bend.reshape(-1)).max() > 1e-3 * scale * np.abs(bend).max() / float(scene.x0[:, 0].ptp())
+
+
+def test_multigrid_preconditions_cg_to_the_factors_answer():
+    matrix, free, x, b = _lattice_system(6)
+    pattern_free = free.reshape(-1)
+    exact = direct.sparse_linalg.spsolve(matrix.tocsc(), b)
+    amg = direct.AlgebraicMultigrid(matrix, direct.rigid_modes(x))
+    # One V-cycle is symmetric (CG needs it) and near the inverse on the smooth modes.
+    u, v = (np.random.default_rng(s).standard_normal(b.size) * pattern_free for s in (5, 6))
+    assert u @ amg.solve(v) == pytest.approx(v @ amg.solve(u), rel=1e-10)
+    p, its = newton.pcg(lambda q: matrix @ q, b, amg.solve, 1e-10, 200, xp=np, while_loop=newton.host_while)
+    np.testing.assert_allclose(p, exact, rtol=0, atol=1e-8 * np.abs(exact).max())
+    assert 1 < int(its) < 40
+
+
+def test_multigrid_iterations_do_not_grow_with_size():
+    """The reason for multigrid: CG's iterations to a fixed relative residual stay nearly flat as
+    the lattice grows 13-fold, where Jacobi-preconditioned CG's grow with its side."""
+    counts = {}
+    for side in (6, 14):
+        matrix, free, x, b = _lattice_system(side)
+        amg = direct.AlgebraicMultigrid(matrix, direct.rigid_modes(x))
+        jacobi = 1.0 / matrix.diagonal()
+        solve = lambda pre: int(newton.pcg(lambda q: matrix @ q, b, pre, 1e-6, 2000, xp=np,
+                                           while_loop=newton.host_while)[1])
+        counts[side] = solve(amg.solve), solve(lambda r: jacobi * r)
+    (amg_small, jacobi_small), (amg_large, jacobi_large) = counts[6], counts[14]
+    assert amg_large <= amg_small + 4, counts
+    assert jacobi_large > 1.5 * jacobi_small, counts
+
+
+def test_host_solver_with_multigrid_solves_and_renews(small_3d, monkeypatch):
+    scene = _scene(small_3d, False, "bridge")
+    x = scene.x0 * 0.001
+    hessian = newton.pair_hessian(x, jnp.ones(scene.bond_i.shape), scene)
+    free = jnp.ones(scene.x0.shape).at[:6].set(0.0)
+    b = jnp.asarray(np.random.default_rng(4).standard_normal(scene.x0.shape)) * free
+    solver = direct.HostSolver("amg", positions=scene.x0)
+    p, its = solver.solve(hessian, free, b, 1e-10, 500)
+    assert isinstance(solver.factor, direct.AlgebraicMultigrid) and solver.factorisations == 1 and its > 1
+    hvp, _ = newton._masked_system(hessian, free, scene)
+    np.testing.assert_allclose(np.asarray(hvp(jnp.asarray(p))), np.asarray(b), atol=1e-8 * float(jnp.abs(b).max()))
+    # Past RENEW_AMG_AFTER iterations the hierarchy is rebuilt at the next solve, not before.
+    assert solver.renew_after == direct.RENEW_AMG_AFTER and solver.stale == (its > direct.RENEW_AMG_AFTER)
+    solver.stale, solver.renew_after = False, its
+    solver.solve(hessian, free, b, 1e-10, 500)
+    assert solver.factorisations == 1 and not solver.stale
+    solver.renew_after = its - 1
+    solver.solve(hessian, free, b, 1e-10, 500)
+    assert solver.factorisations == 1 and solver.stale
+    solver.solve(hessian, free, b, 1e-10, 500)
+    assert solver.factorisations == 2
+    with pytest.raises(ValueError, match="preconditioner"):
+        direct.HostSolver("ilu")
+    with pytest.raises(ValueError, match="positions"):
+        direct.HostSolver("amg")
+

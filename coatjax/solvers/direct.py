@@ -21,6 +21,10 @@ Two factorisations, chosen once per scene from its pairs (``factorise``):
   the sample's cross-section, a minimum-degree LU's fill more slowly; see ``BAND_LIMIT``), or
   where round-off makes the band's Cholesky fail.
 
+Where even the band is too wide (a sample thick and wide as well as long: its band grows as its
+cross-section, the factor's work as the band's square), ``AlgebraicMultigrid`` takes the factor's
+place: a V-cycle whose cost grows with the matrix's nonzeros, renewed the same way.
+
 A ``HostSolver`` holds one run's pattern and factor: the loading loop that uses it runs on the
 host (``quasistatic.load``), calling compiled kernels for the pair terms and this module's
 CG for each Newton direction, so the factor is a plain Python object that the run makes,
@@ -238,6 +242,55 @@ def factorise(matrix, pattern):
                               options=dict(SymmetricMode=True))
 
 
+def rigid_modes(positions):
+    """The rigid-body displacement fields of particles at ``positions`` (N, dim), flat, as the
+    columns of a (N dim, dim (dim + 1) / 2) array: ``dim`` translations, then the rotations
+    (one in 2D, three in 3D), each rotation about the particles' centroid. They are the
+    near-null space of a bond network's Hessian, which smoothed aggregation keeps exactly on
+    every level (``AlgebraicMultigrid``)."""
+    x = np.asarray(positions, np.float64)
+    x = x - x.mean(axis=0)
+    n, dim = x.shape
+    planes = [(0, 1)] if dim == 2 else [(0, 1), (1, 2), (2, 0)]
+    modes = np.zeros((n, dim, dim + len(planes)))
+    modes[:, range(dim), range(dim)] = 1.0
+    for m, (a, b) in enumerate(planes, start=dim):
+        modes[:, a, m], modes[:, b, m] = -x[:, b], x[:, a]
+    return modes.reshape(n * dim, -1)
+
+
+class AlgebraicMultigrid:
+    """One V-cycle of smoothed-aggregation algebraic multigrid (pyamg) on ``matrix`` (from
+    ``assemble``), with the rigid-body modes of the particles as its near-null space and
+    symmetric Gauss-Seidel as its smoother: a symmetric positive definite preconditioner whose
+    CG iteration count barely grows with the sample's size, and whose set-up and cycle cost
+    grow as its nonzeros, where a band factor's grow as the band's square.
+
+    Why these choices (3D jittered cubic lattices at rn = 1, 5 % of the bonds broken, CG to
+    ``rtol`` 1e-6 on one right-hand side, ``benchmarks/solver_scaling.py``'s set-up): with the
+    rotations in the near-null space CG needs 15 iterations on 22^3 particles against 22 with
+    translations alone; point Gauss-Seidel needs as many as pyamg's 3 x 3 block Gauss-Seidel at
+    a quarter of the cycle's time (16 against 58 ms) and a third of Jacobi's iterations.
+    """
+
+    def __init__(self, matrix, modes):
+        import pyamg  # only runs on this path need it to be imported
+
+        smoother = ("gauss_seidel", {"sweep": "symmetric"})
+        self.hierarchy = pyamg.smoothed_aggregation_solver(
+            matrix.tocsr(), B=modes, symmetry="symmetric", presmoother=smoother, postsmoother=smoother,
+            max_coarse=COARSEST, coarse_solver="splu")
+        self.cycle = self.hierarchy.aspreconditioner(cycle="V")
+
+    def solve(self, r):
+        """One V-cycle from zero on ``r`` (flat)."""
+        return self.cycle.matvec(r)
+
+
+# Unknowns of the coarsest level, which SuperLU solves outright (pyamg's default, a pseudo-inverse by
+# SVD, fails to converge on the nearly singular coarse matrices of a broken network).
+COARSEST = 500
+
 # The band is factored where it holds at most this many times the matrix's own entries. Band
 # against SuperLU, factor and solve in ms (``_BandCholesky`` against ``factorise``'s ``splu``, one
 # process, medians of 5 and 30; the bonds of Zhu 77 % packings at rn = 1, seed 0): 3D
@@ -279,14 +332,33 @@ def _assemble(pattern, n, k, f_over_d, free):
 REFACTOR_AFTER = 8
 
 
+# A multigrid hierarchy is renewed once CG needs more than this many iterations with it. A fresh
+# one takes a Newton step's CG (``cg_rtol`` 1e-2) in 4 to 7 iterations on a lattice and in 30 to
+# 45 on a damaged packing, where its set-up costs about as much as 25 V-cycles. Tension to failure
+# of a 3D 60 x 8 x 8 packing (Zhu 77 %, rn = 1, seed 0): 61 s renewing after 12 or 20, 49 s after
+# 35 (and 98 s renewing only past twice a fresh hierarchy's count, where most solves hit
+# ``newton.MAX_CG_DIRECT``).
+RENEW_AMG_AFTER = 35
+
+
 class HostSolver:
     """Newton directions of one run: CG on the host, preconditioned by a direct factor of an
     earlier Hessian (``factorise``; both block terms in absolute value, so it is positive
-    definite), renewed before a solve once the last one needed more than ``REFACTOR_AFTER``
-    iterations. The pattern is made from the first Hessian's pairs (a run's pairs never change).
+    definite) or, with ``preconditioner="amg"``, by a multigrid V-cycle on it
+    (``AlgebraicMultigrid``, with the rigid-body modes of the particles at ``positions``). The
+    preconditioner is renewed before a solve once the last one needed more than
+    ``REFACTOR_AFTER`` (``RENEW_AMG_AFTER``) iterations. The pattern is made from the first
+    Hessian's pairs (a run's pairs never change).
     """
 
-    def __init__(self):
+    def __init__(self, preconditioner="factor", positions=None):
+        if preconditioner not in ("factor", "amg"):
+            raise ValueError(f"preconditioner must be 'factor' or 'amg', got {preconditioner!r}")
+        if preconditioner == "amg" and positions is None:
+            raise ValueError("preconditioner='amg' needs the particles' positions (its rigid-body modes)")
+        self.preconditioner = preconditioner
+        self.modes = rigid_modes(positions) if preconditioner == "amg" else None
+        self.renew_after = RENEW_AMG_AFTER if preconditioner == "amg" else REFACTOR_AFTER
         self.pattern = None
         self.factor = None
         self.stale = True
@@ -342,7 +414,9 @@ class HostSolver:
         with contextlib.nullcontext() if self._one_blas_thread else _blas.limit(limits=1, user_api="blas"):
             if self.stale or self.factor is None:
                 self.factor = None  # freed before its successor is made
-                self.factor = factorise(_assemble(pattern, n, np.abs(k), np.abs(f_over_d), free), pattern)
+                matrix = _assemble(pattern, n, np.abs(k), np.abs(f_over_d), free)
+                self.factor = (AlgebraicMultigrid(matrix, self.modes) if self.modes is not None
+                               else factorise(matrix, pattern))
                 self.factorisations += 1
             # The operator of ``newton._masked_system``: H on the free components, with its whisper
             # of Levenberg damping.
@@ -351,5 +425,5 @@ class HostSolver:
             precond = lambda r: self.factor.solve(r.reshape(-1)).reshape(b.shape) * free
             p, its = newton.pcg(matvec, b * free, precond, rtol, max_iter, xp=np, while_loop=newton.host_while)
         its = int(its)
-        self.stale = its > REFACTOR_AFTER
+        self.stale = its > self.renew_after
         return p, its

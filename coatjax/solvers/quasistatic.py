@@ -47,11 +47,14 @@ class QuasiStatic:
       tail: after failure, loading goes on to ``tail`` times the failure displacement.
       linear_solver: how each Newton step solves ``H p = -g``: ``"direct"`` (CG preconditioned by
         a reused direct factor on the host, ``solvers.direct.HostSolver``; the loading
-        loop then runs in Python around compiled steps), ``"iterative"`` (CG with the two-level
-        preconditioner; the whole loop is one XLA program, so it vmaps and runs on an
-        accelerator) or ``"auto"`` (the default): direct for a single run of at least
-        ``DIRECT_FROM`` position components on the CPU (``DIRECT_FROM_SMOOTH`` for the smooth
-        model), iterative otherwise (``resolved``).
+        loop then runs in Python around compiled steps), ``"amg"`` (the same host loop with CG
+        preconditioned by an algebraic multigrid V-cycle, ``direct.AlgebraicMultigrid``: cost
+        and memory in proportion to the sample, for samples whose factor's band would be too
+        wide), ``"iterative"`` (CG with the two-level preconditioner; the whole loop is one XLA
+        program, so it vmaps and runs on an accelerator) or ``"auto"`` (the default): a host
+        solver for a single run of at least ``DIRECT_FROM`` position components on the CPU
+        (``DIRECT_FROM_SMOOTH`` for the smooth model), multigrid where the band would hold more
+        than ``AMG_FROM_BAND`` entries, iterative otherwise (``resolved``).
       dtype: ``"float64"`` (default) or ``"float32"``: the precision the scene is solved in
         (the hard model only; results come back as float64). Float32 works because the state is
         displacements (``scene``); each equilibrium's force tolerance is raised to
@@ -82,7 +85,7 @@ class QuasiStatic:
     dtype: str = "float64"
 
     def __post_init__(self):
-        _validate.choice("linear_solver", self.linear_solver, ("auto", "direct", "iterative"))
+        _validate.choice("linear_solver", self.linear_solver, ("auto", "direct", "amg", "iterative"))
         _validate.choice("dtype", self.dtype, ("float64", "float32"))
         _validate.positive("step", self.step, upper=1.0)
         _validate.positive("break_tol", self.break_tol, upper=1.0)
@@ -178,6 +181,15 @@ DIRECT_FROM = 500
 # 60 x 12 (398) 2.78-2.96 against 3.99-4.28; 3D 30 x 6 x 6 (495) 22.4 against 92.2.
 DIRECT_FROM_SMOOTH = 225
 
+# Where ``auto`` takes algebraic multigrid rather than a direct factor: a band of more entries than
+# this (``band_entries``; 0.8 GB in float64). One Newton direction of a 3D jittered lattice
+# (``benchmarks/solver_scaling.py``, set-up then solve): 22^3 particles (band 4.9e7) factor 2.8 s
+# and 52 ms, multigrid 0.51 s and 76 ms; 30^3 (2.3e8, past ``direct.BAND_LIMIT``, so SuperLU)
+# factor 228 s and 0.64 s at 4.9 GB peak, multigrid 1.4 s and 0.20 s at 1.3 GB. On a long sample
+# the band stays narrow and the factor is 5 times faster at every length (1 000 x 10 x 10: 1.9
+# against 10.0 us per particle per solve).
+AMG_FROM_BAND = 10**8
+
 # Smallest step a cut-back may make, as a fraction of the first step (``_decide``).
 MIN_STEP = 1e-3
 
@@ -190,21 +202,35 @@ LOOSE_TOL = 1e-2
 
 def resolved(options: QuasiStatic, scene, batched=False) -> QuasiStatic:
     """``options`` with ``linear_solver="auto"`` replaced by the choice it makes for ``scene``:
-    the direct solver (a host loop, ``direct.HostSolver``) for one run of at least
-    ``DIRECT_FROM`` position components on the CPU (``DIRECT_FROM_SMOOTH`` for a scene of the
-    smooth model), the iterative one (all XLA) otherwise: for smaller runs, for vmapped batches
-    (a host loop runs one run at a time) and on an accelerator (where the host solves would copy
-    every Newton step off the device and back).
+    a host loop (``direct.HostSolver``) for one run of at least ``DIRECT_FROM`` position
+    components on the CPU (``DIRECT_FROM_SMOOTH`` for a scene of the smooth model), with a direct
+    factor (``"direct"``) unless its band would hold more than ``AMG_FROM_BAND`` entries, where
+    it is algebraic multigrid (``"amg"``: a sample thick and wide as well as long); the iterative
+    solver (all XLA) otherwise: for smaller runs, for vmapped batches (a host loop runs one run at
+    a time) and on an accelerator (where the host solves would copy every Newton step off the
+    device and back).
     """
-    if batched and options.linear_solver == "direct":
-        raise ValueError("linear_solver='direct' solves on the host, one run at a time; a vmapped batch needs "
-                         "linear_solver='iterative' or 'auto' (or run the rows one after another)")
+    if batched and on_host(options):
+        raise ValueError(f"linear_solver={options.linear_solver!r} solves on the host, one run at a time; a vmapped "
+                         "batch needs linear_solver='iterative' or 'auto' (or run the rows one after another)")
     if options.linear_solver != "auto":
         return options
     smallest = DIRECT_FROM_SMOOTH if scene.structure.smooth else DIRECT_FROM
     large = scene.x0.shape[-2] * scene.x0.shape[-1] >= smallest
-    use_direct = large and not batched and jax.default_backend() == "cpu"
-    return dataclasses.replace(options, linear_solver="direct" if use_direct else "iterative")
+    if not (large and not batched and jax.default_backend() == "cpu"):
+        return dataclasses.replace(options, linear_solver="iterative")
+    return dataclasses.replace(options, linear_solver="amg" if band_entries(scene) > AMG_FROM_BAND else "direct")
+
+
+def band_entries(scene) -> int:
+    """The entries of a band factor of ``scene``'s Hessian in the packing's own order (the
+    particles numbered along the sample): ``(dim (max |i - j| + 1)) x N dim`` over its pairs, an
+    upper bound of ``direct.HostSolver``'s band (which takes reverse Cuthill-McKee's order where
+    that is narrower)."""
+    i, j = (np.asarray(a) for a in scene_lib.pairs(scene))
+    n, dim = scene.x0.shape[-2:]
+    width = int(np.abs(i.astype(np.int64) - j).max(initial=0))
+    return dim * (width + 1) * n * dim
 
 
 def _measured(x, alive, scene, info):
@@ -264,7 +290,7 @@ def initial_tangent(scene, free, held, alive=None, options: QuasiStatic = QuasiS
     here), so that its pattern of the pairs is made once for every solve of the run."""
     free = free.copy()
     options = resolved(options, scene)
-    solver = (solver or _host_solver(options)) if options.linear_solver == "direct" else None
+    solver = (solver or _host_solver(options, scene.x0)) if on_host(options) else None
     f = lambda a: jnp.asarray(a, scene.x0.dtype)  # the scene's precision (float32 scenes stay so)
     alive = scene.bond_mask if alive is None else f(alive)
     probe = np.zeros(scene.x0.shape)
@@ -325,7 +351,8 @@ class Constraints:
         self.axis = load_axis(scene)
         self.options, self.counters = options, counters
         self.force_tol = options.force_tol * float(scene.A * scene.area)
-        self.host = _host_solver(options)
+        self.positions = np.asarray(scene.x0)
+        self.host = _host_solver(options, self.positions)
 
     def free_mask(self):
         free = (~self.prescribed).astype(float)
@@ -360,15 +387,24 @@ class Constraints:
 
     def close(self):
         """Drop the direct solver's factor (if any)."""
-        self.host = _host_solver(self.options)
+        self.host = _host_solver(self.options, self.positions)
 
 
-def _host_solver(options):
-    """A fresh ``direct.HostSolver`` for a run on the direct linear solver, else None."""
-    if options.linear_solver != "direct":
+def on_host(options: QuasiStatic) -> bool:
+    """Whether a run with these (``resolved``) options solves its Newton directions on the host,
+    in a Python loop around compiled steps (``linear_solver`` "direct" or "amg")."""
+    return options.linear_solver in ("direct", "amg")
+
+
+def _host_solver(options, positions):
+    """A fresh ``direct.HostSolver`` for a run of particles at ``positions`` (N, dim) on a host
+    linear solver, else None."""
+    if not on_host(options):
         return None
     from coatjax.solvers import direct
 
+    if options.linear_solver == "amg":
+        return direct.HostSolver("amg", positions=np.asarray(positions))
     return direct.HostSolver()
 
 
@@ -730,10 +766,8 @@ def _load_on_host(state, lane, options, failure_drop, axis, progress, chunk, sol
     """The loading loop of one lane with the direct solver: each minimisation is
     ``newton.iterate_on_host``'s, each settling of the supports and decision one compiled call
     (``_settle_or_decide``)."""
-    from coatjax.solvers import direct
-
     # The run's solver (its pattern made by the initial tangent), else one made here.
-    with contextlib.nullcontext(solver) if solver is not None else direct.HostSolver() as solver:
+    with contextlib.nullcontext(solver) if solver is not None else _host_solver(options, lane.scene.x0) as solver:
         solver.renew()  # the tangent's factor is of other free components
         trial, running, done = _trial_jit(state, lane), _running_jit(state, lane, options), 0
         start = _host_start(trial[2], state.alive, state.held, lane.scene, trial[3])
@@ -765,7 +799,7 @@ def load(lane: Lane, options: QuasiStatic, failure_drop, axis, *, progress=None,
     options = resolved(options, lane.scene, batched)
     start = jax.vmap(_start_jit, in_axes=(0, None)) if batched else _start_jit
     state = start(lane, options)
-    if options.linear_solver == "direct":
+    if on_host(options):
         return _load_on_host(state, lane, options, float(failure_drop), int(axis), progress, chunk, solver)
     advance = jax.vmap(_advance, in_axes=(0, 0, None, None, None, None)) if batched else _advance
     running = jax.jit(jax.vmap(_running, in_axes=(0, 0, None)), static_argnames="options") if batched else _running_jit
@@ -837,7 +871,7 @@ class Breakage:
             bar.show(float(last[0]), float(last[1]), int(last[3]))
 
         # One host solver for the run (where it has one): a pattern of its pairs, made once.
-        with _host_solver(resolved(options, scene)) or contextlib.nullcontext() as solver:
+        with _host_solver(resolved(options, scene), scene.x0) or contextlib.nullcontext() as solver:
             lane, tangent, t_tangent = prepare(scene, options, u_max, solver)
             # Frames are kept from the loop state after every equilibrium (chunks of one).
             state = load(lane, options, failure_drop, load_axis(scene), solver=solver, chunk=1 if frames else 64,
