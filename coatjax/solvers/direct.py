@@ -266,8 +266,8 @@ class AlgebraicMultigrid:
     CG iteration count barely grows with the sample's size, and whose set-up and cycle cost
     grow as its nonzeros, where a band factor's grow as the band's square.
 
-    Why these choices (3D jittered cubic lattices at rn = 1, 5 % of the bonds broken, CG to
-    ``rtol`` 1e-6 on one right-hand side, ``benchmarks/solver_scaling.py``'s set-up): with the
+    Why these choices (``benchmarks/solver_scaling.py``'s 3D jittered cubic lattice at rn = 1
+    with 5 % of the bonds broken, CG to ``rtol`` 1e-6 on a random right-hand side): with the
     rotations in the near-null space CG needs 15 iterations on 22^3 particles against 22 with
     translations alone; point Gauss-Seidel needs as many as pyamg's 3 x 3 block Gauss-Seidel at
     a quarter of the cycle's time (16 against 58 ms) and a third of Jacobi's iterations.

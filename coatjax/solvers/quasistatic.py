@@ -763,7 +763,7 @@ _trial_jit = jax.jit(_trial)
 
 
 def _load_on_host(state, lane, options, failure_drop, axis, progress, chunk, solver=None):
-    """The loading loop of one lane with the direct solver: each minimisation is
+    """The loading loop of one lane on a host linear solver: each minimisation is
     ``newton.iterate_on_host``'s, each settling of the supports and decision one compiled call
     (``_settle_or_decide``)."""
     # The run's solver (its pattern made by the initial tangent), else one made here.
