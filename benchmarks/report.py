@@ -359,7 +359,7 @@ def solver_scaling(res: Results) -> str:
     for r in data["results"]:
         if r.get("skipped") or r.get("failed"):
             why = r.get("skipped") or f"did not finish (exit {r.get('rc')}, {num(r.get('wall_s'), 3)} s)"
-            body.append([r["family"], r["side"], "", r["preconditioner"], why, "", "", "", "", "", ""])
+            body.append([r["family"], f"side {r['side']}", "", r["preconditioner"], why, "", "", "", "", "", ""])
             continue
         body.append([r["family"], "x".join(map(str, r["shape"])), r["particles"], r["preconditioner"],
                      r["uses"], r["bandwidth"], f"{r['iterations']} ({r['iterations_tight']})",

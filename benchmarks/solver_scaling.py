@@ -113,7 +113,7 @@ def child(family, side, preconditioner):
         t0 = time.perf_counter()
         _, its_tight = solver.solve_terms(i, j, terms, free, b, 1e-6, 10_000)
         out["solve_tight_s"] = time.perf_counter() - t0
-        out["uses"] = "amg" if preconditioner == "amg" else ("band" if pattern.banded else "superlu")
+        out["uses"] = "amg" if preconditioner == "amg" else ("band" if solver.pattern.banded else "superlu")
     out.update(first_solve_s=first, solve_s=statistics.median(times), iterations=int(its),
                iterations_tight=int(its_tight))
     out["setup_s"] = first - out["solve_s"]

@@ -9,7 +9,7 @@ equilibria. Rows whose scenes differ in structure (another packing size or dimen
 separate batches.
 
 ``vectorize=True`` runs a batch vmapped, on the iterative linear solver (all XLA; the direct
-solver's host loop runs one run at a time, so ``linear_solver="direct"`` with a vmapped batch is
+solver's host loop runs one run at a time, so ``linear_solver="direct"`` (or ``"amg"``) with a vmapped batch is
 refused). On a CPU that does not pay: what a row costs is its arithmetic, every level of the
 loading loop (cut-back steps, cascades, Newton steps) runs as long as its slowest row, and the
 iterative solver needs far more work per Newton step than the direct one

@@ -52,6 +52,19 @@ def test_host_product_is_the_masked_pair_hessian(dim, small_2d, small_3d):
     np.testing.assert_allclose(got, expected, rtol=1e-12, atol=1e-12 * np.abs(expected).max())
 
 
+def test_band_width_bounds_the_host_solvers_band(small_3d):
+    """``auto``'s width is the band's in the packing's own order, which the solver's band
+    (the narrower of that order and RCM's) never exceeds."""
+    scene = _scene(small_3d, True, "bridge")
+    hessian = newton.pair_hessian(jnp.zeros_like(scene.x0), jnp.ones(scene.bond_i.shape), scene)
+    pattern = direct._Pattern(np.asarray(hessian.i), np.asarray(hessian.j), *scene.x0.shape)
+    width = quasistatic.band_width(scene)
+    assert pattern.bandwidth + 1 <= width
+    rank = np.arange(scene.n)
+    own = direct._particle_bandwidth(rank, np.asarray(hessian.i), np.asarray(hessian.j))
+    assert width == 3 * (own + 1)
+
+
 def test_band_takes_the_narrower_of_the_packings_order_and_rcm(small_3d):
     """Packings are numbered along their longest axis; the band keeps that order where it is
     narrower than reverse Cuthill-McKee's, and takes RCM's where the numbers are shuffled."""
@@ -162,18 +175,21 @@ def test_a_run_on_the_direct_solver_keeps_no_host_state(small_2d, monkeypatch):
     assert all(ref() is None for ref in made)
 
 
-def test_direct_multigrid_and_iterative_runs_agree(small_2d):
+def test_direct_multigrid_and_iterative_runs_agree(small_2d, monkeypatch):
+    hierarchies = []
+    made = direct.AlgebraicMultigrid.__init__
+    monkeypatch.setattr(direct.AlgebraicMultigrid, "__init__", lambda self, *a: hierarchies.append(1) or made(self, *a))
     binder = cj.binder_from_table("zhu", 58)
     # At a force tolerance well below the default's, so that the linear solvers, not where each
     # Newton iteration happens to stop, decide the agreement.
     runs = {solver: cj.tension(small_2d, binder, rn=1.0,
                                solver_options=quasistatic.QuasiStatic(linear_solver=solver, force_tol=1e-6))
             for solver in ("direct", "amg", "iterative")}
+    assert hierarchies  # the "amg" run did solve by multigrid
     a = runs["direct"]
     assert a.info["broken"] > 0
     assert a.info["solver_stats"]["cg_steps"] < runs["iterative"].info["solver_stats"]["cg_steps"]
     for other in ("amg", "iterative"):
-        assert runs[other].options["solver_options"]["linear_solver"] == other
         for name in ("modulus", "max_stress", "strain_at_failure"):
             assert getattr(a, name) == pytest.approx(getattr(runs[other], name), rel=1e-6), (other, name)
 
@@ -200,13 +216,13 @@ def test_auto_picks_direct_only_for_large_single_runs_on_the_cpu(small_2d, monke
     for host in ("direct", "amg"):
         with pytest.raises(ValueError, match=f"linear_solver='{host}'.*vmapped batch"):
             quasistatic.resolved(quasistatic.QuasiStatic(linear_solver=host), batch, batched=True)
-    # A band past AMG_FROM_BAND (a pair from the first particle to the last) takes multigrid.
+    # A band wider than AMG_FROM_WIDTH (a pair from the first particle to the last) takes multigrid.
     monkeypatch.setattr(quasistatic.jax, "default_backend", lambda: "cpu")
     n = large.x0.shape[0]
-    assert quasistatic.band_entries(large) == 2 * 2 * n * 2
+    assert quasistatic.band_width(large) == 2 * 2
     wide = types.SimpleNamespace(x0=large.x0, structure=hard, bond_i=np.array([0, 0]), bond_j=np.array([1, n - 1]))
-    assert quasistatic.band_entries(wide) == 2 * n * n * 2
-    monkeypatch.setattr(quasistatic, "AMG_FROM_BAND", quasistatic.band_entries(wide) - 1)
+    assert quasistatic.band_width(wide) == 2 * n
+    monkeypatch.setattr(quasistatic, "AMG_FROM_WIDTH", quasistatic.band_width(wide) - 1)
     assert auto(wide) == "amg" and auto(large) == "direct"
     assert auto(types.SimpleNamespace(x0=np.zeros((3, n, 2)), structure=hard, bond_i=wide.bond_i,
                                       bond_j=wide.bond_j), batched=True) == "iterative"
@@ -308,4 +324,8 @@ def test_host_solver_with_multigrid_solves_and_renews(small_3d, monkeypatch):
         direct.HostSolver("ilu")
     with pytest.raises(ValueError, match="positions"):
         direct.HostSolver("amg")
+    with pytest.raises(ValueError, match="positions must be"):
+        direct.HostSolver("amg", positions=np.zeros(12))
+    with pytest.raises(ValueError, match="components"):
+        direct.HostSolver("amg", positions=scene.x0[:-1]).solve(hessian, free, b, 1e-10, 500)
 

@@ -333,7 +333,7 @@ REFACTOR_AFTER = 8
 
 
 # A multigrid hierarchy is renewed once CG needs more than this many iterations with it. A fresh
-# one takes a Newton step's CG (``cg_rtol`` 1e-2) in 4 to 7 iterations on a lattice and in 30 to
+# one takes a Newton step's CG (``cg_rtol`` 1e-2) in 3 to 7 iterations on a lattice and in 30 to
 # 45 on a damaged packing, where its set-up costs about as much as 25 V-cycles. Tension to failure
 # of a 3D 60 x 8 x 8 packing (Zhu 77 %, rn = 1, seed 0): 61 s renewing after 12 or 20, 49 s after
 # 35 (and 98 s renewing only past twice a fresh hierarchy's count, where most solves hit
@@ -356,6 +356,8 @@ class HostSolver:
             raise ValueError(f"preconditioner must be 'factor' or 'amg', got {preconditioner!r}")
         if preconditioner == "amg" and positions is None:
             raise ValueError("preconditioner='amg' needs the particles' positions (its rigid-body modes)")
+        if preconditioner == "amg" and (np.ndim(positions) != 2 or np.shape(positions)[1] not in (2, 3)):
+            raise ValueError(f"positions must be (N, 2) or (N, 3) particle centres, got shape {np.shape(positions)}")
         self.preconditioner = preconditioner
         self.modes = rigid_modes(positions) if preconditioner == "amg" else None
         self.renew_after = RENEW_AMG_AFTER if preconditioner == "amg" else REFACTOR_AFTER
@@ -402,6 +404,9 @@ class HostSolver:
     def solve_terms(self, i, j, terms, free, b, rtol, max_iter):
         """``solve`` with the Hessian's pair terms as one (P, dim + 2) array ``[n, k, f/d]`` of
         the pairs ``(i, j)`` (``newton.host_terms``: one copy off the device, not three)."""
+        if self.modes is not None and self.modes.shape[0] != np.size(free):
+            raise ValueError(f"the solver's positions give {self.modes.shape[0]} components, the system has "
+                             f"{np.size(free)}")
         if self.pattern is None:
             self.pattern = _Pattern(np.asarray(i), np.asarray(j), *np.shape(free))
         pattern = self.pattern

@@ -53,8 +53,8 @@ class QuasiStatic:
         wide), ``"iterative"`` (CG with the two-level preconditioner; the whole loop is one XLA
         program, so it vmaps and runs on an accelerator) or ``"auto"`` (the default): a host
         solver for a single run of at least ``DIRECT_FROM`` position components on the CPU
-        (``DIRECT_FROM_SMOOTH`` for the smooth model), multigrid where the band would hold more
-        than ``AMG_FROM_BAND`` entries, iterative otherwise (``resolved``).
+        (``DIRECT_FROM_SMOOTH`` for the smooth model), multigrid where the band would be wider
+        than ``AMG_FROM_WIDTH`` components, iterative otherwise (``resolved``).
       dtype: ``"float64"`` (default) or ``"float32"``: the precision the scene is solved in
         (the hard model only; results come back as float64). Float32 works because the state is
         displacements (``scene``); each equilibrium's force tolerance is raised to
@@ -181,14 +181,15 @@ DIRECT_FROM = 500
 # 60 x 12 (398) 2.78-2.96 against 3.99-4.28; 3D 30 x 6 x 6 (495) 22.4 against 92.2.
 DIRECT_FROM_SMOOTH = 225
 
-# Where ``auto`` takes algebraic multigrid rather than a direct factor: a band of more entries than
-# this (``band_entries``; 0.8 GB in float64). One Newton direction of a 3D jittered lattice
-# (``benchmarks/solver_scaling.py``, set-up then solve): 22^3 particles (band 4.9e7) factor 2.8 s
-# and 52 ms, multigrid 0.51 s and 76 ms; 30^3 (2.3e8, past ``direct.BAND_LIMIT``, so SuperLU)
-# factor 228 s and 0.64 s at 4.9 GB peak, multigrid 1.4 s and 0.20 s at 1.3 GB. On a long sample
-# the band stays narrow and the factor is 5 times faster at every length (1 000 x 10 x 10: 1.9
-# against 10.0 us per particle per solve).
-AMG_FROM_BAND = 10**8
+# Where ``auto`` takes algebraic multigrid rather than a direct factor: a band wider than this many
+# components (``band_width``). The width, not the band's size, decides: a factor's work per
+# particle grows with the width, and a long sample's width stays the same at any length. One
+# Newton direction of a 3D jittered lattice (``benchmarks/solver_scaling.py``, set-up then solve):
+# 22^3 particles (width 1 520) factor 2.8 s and 52 ms, multigrid 0.51 s and 76 ms; 30^3 (2 792,
+# past ``direct.BAND_LIMIT``, so SuperLU) factor 228 s and 0.64 s at 4.8 GB peak, multigrid 1.4 s
+# and 0.20 s at 1.3 GB; L x 10 x 10 (332) the factor 5 times faster at every length to 10^5
+# particles (1.9 against 10.0 us per particle per solve).
+AMG_FROM_WIDTH = 2000
 
 # Smallest step a cut-back may make, as a fraction of the first step (``_decide``).
 MIN_STEP = 1e-3
@@ -204,7 +205,7 @@ def resolved(options: QuasiStatic, scene, batched=False) -> QuasiStatic:
     """``options`` with ``linear_solver="auto"`` replaced by the choice it makes for ``scene``:
     a host loop (``direct.HostSolver``) for one run of at least ``DIRECT_FROM`` position
     components on the CPU (``DIRECT_FROM_SMOOTH`` for a scene of the smooth model), with a direct
-    factor (``"direct"``) unless its band would hold more than ``AMG_FROM_BAND`` entries, where
+    factor (``"direct"``) unless its band would be wider than ``AMG_FROM_WIDTH`` components, where
     it is algebraic multigrid (``"amg"``: a sample thick and wide as well as long); the iterative
     solver (all XLA) otherwise: for smaller runs, for vmapped batches (a host loop runs one run at
     a time) and on an accelerator (where the host solves would copy every Newton step off the
@@ -219,18 +220,16 @@ def resolved(options: QuasiStatic, scene, batched=False) -> QuasiStatic:
     large = scene.x0.shape[-2] * scene.x0.shape[-1] >= smallest
     if not (large and not batched and jax.default_backend() == "cpu"):
         return dataclasses.replace(options, linear_solver="iterative")
-    return dataclasses.replace(options, linear_solver="amg" if band_entries(scene) > AMG_FROM_BAND else "direct")
+    return dataclasses.replace(options, linear_solver="amg" if band_width(scene) > AMG_FROM_WIDTH else "direct")
 
 
-def band_entries(scene) -> int:
-    """The entries of a band factor of ``scene``'s Hessian in the packing's own order (the
-    particles numbered along the sample): ``(dim (max |i - j| + 1)) x N dim`` over its pairs, an
+def band_width(scene) -> int:
+    """The width in components of a band factor of ``scene``'s Hessian in the packing's own
+    order (the particles numbered along the sample), ``dim (max |i - j| + 1)`` over its pairs: an
     upper bound of ``direct.HostSolver``'s band (which takes reverse Cuthill-McKee's order where
     that is narrower)."""
     i, j = (np.asarray(a) for a in scene_lib.pairs(scene))
-    n, dim = scene.x0.shape[-2:]
-    width = int(np.abs(i.astype(np.int64) - j).max(initial=0))
-    return dim * (width + 1) * n * dim
+    return scene.x0.shape[-1] * (int(np.abs(i.astype(np.int64) - j).max(initial=0)) + 1)
 
 
 def _measured(x, alive, scene, info):
