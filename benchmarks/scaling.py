@@ -79,10 +79,16 @@ def _repeats(n, base):
 def lattice(n_target):
     """Simple cubic lattice of ``side^3 ~ n_target`` unit spheres, spacing 2.05, jittered."""
     side = max(4, int(round(n_target ** (1.0 / 3.0))))
-    g = (np.arange(side) + 0.5) * SPACING
-    x = np.stack(np.meshgrid(g, g, g, indexing="ij"), axis=-1).reshape(-1, 3)
+    return lattice_of((side, side, side))
+
+
+def lattice_of(shape):
+    """``(positions, radii, box)`` of a simple cubic lattice of ``shape`` (3 counts) unit spheres,
+    spacing 2.05, each coordinate jittered by up to 0.01 (seed ``SEED``)."""
+    g = [(np.arange(s) + 0.5) * SPACING for s in shape]
+    x = np.stack(np.meshgrid(*g, indexing="ij"), axis=-1).reshape(-1, 3)
     x += np.random.default_rng(SEED).uniform(-JITTER, JITTER, x.shape)
-    return x, np.ones(x.shape[0]), np.full(3, side * SPACING)
+    return x, np.ones(x.shape[0]), np.asarray(shape, float) * SPACING
 
 
 def kdtree_pairs_within_gap(positions, radii, box, max_gap):

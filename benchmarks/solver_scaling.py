@@ -46,14 +46,6 @@ DEFAULT_SIDES = {"cube": [10, 16, 22, 30, 46], "bar": [10, 100, 1000]}
 BROKEN, BROKEN_SEED = 0.05, 2
 
 
-def lattice(shape):
-    """``scaling.lattice``'s jittered simple cubic lattice, of ``shape`` particles."""
-    g = [(np.arange(s) + 0.5) * scaling.SPACING for s in shape]
-    x = np.stack(np.meshgrid(*g, indexing="ij"), axis=-1).reshape(-1, 3)
-    x += np.random.default_rng(scaling.SEED).uniform(-scaling.JITTER, scaling.JITTER, x.shape)
-    return x, np.ones(x.shape[0]), np.asarray(shape, float) * scaling.SPACING
-
-
 def child(family, side, preconditioner):
     """Build one scene and time one preconditioner on its Newton system; returns a dict."""
     import jax
@@ -65,12 +57,11 @@ def child(family, side, preconditioner):
     from coatjax.solvers import direct, newton
     from coatjax.tension import tension_setup
 
-    jax.config.update("jax_enable_x64", True)
     neighbours.pairs_within_gap = scaling.kdtree_pairs_within_gap  # this process only
     shape = FAMILIES[family](side)
     out = dict(family=family, side=side, shape=list(shape), preconditioner=preconditioner)
     t0 = time.perf_counter()
-    x, r, box = lattice(shape)
+    x, r, box = scaling.lattice_of(shape)
     binder = cj.binder_from_table("zhu", 58)
     setup = tension_setup(x, r, box, scaling.GRIP)
     scene = scene_lib.build_scene(cj.Packing(x, r, box), binder, rn=1.0, rb=1.0,
@@ -86,19 +77,20 @@ def child(family, side, preconditioner):
     b = -np.asarray(jax.grad(scene_lib.energy)(x_st, alive, scene)) * free
     i, j, terms = np.asarray(hessian.i), np.asarray(hessian.j), np.asarray(hessian.terms())
     out["scene_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
     pattern = direct._Pattern(i, j, *free.shape)
+    out["pattern_s"] = time.perf_counter() - t0
     out.update(particles=int(scene.n), bonds=int(scene.n_bonds), components=pattern.size,
                bandwidth=pattern.bandwidth, band_entries=(pattern.bandwidth + 1) * pattern.size,
                matrix_entries=int(pattern.indices.size), banded=bool(pattern.banded))
     del x_st, scene
     out["rss_scene_mb"] = scaling._rss_mb()
 
-    # Compiled kernels and imports warmed on a throwaway solver; the pattern timed on its own.
-    direct.HostSolver(preconditioner, positions=x).solve_terms(i, j, terms, free, b, 0.5, 1)
-    solver = direct.HostSolver(preconditioner, positions=x)
-    t0 = time.perf_counter()
-    solver.pattern = direct._Pattern(i, j, *free.shape)
-    out["pattern_s"] = time.perf_counter() - t0
+    # Compiled kernels and imports warmed on a throwaway solver; both take the pattern made above.
+    warm, solver = (direct.HostSolver(preconditioner, positions=x) for _ in range(2))
+    warm.pattern = solver.pattern = pattern
+    warm.solve_terms(i, j, terms, free, b, 0.5, 1)
+    del warm
     with solver:
         t0 = time.perf_counter()
         _, its = solver.solve_terms(i, j, terms, free, b, 1e-2, 10_000)

@@ -358,7 +358,6 @@ class HostSolver:
             raise ValueError("preconditioner='amg' needs the particles' positions (its rigid-body modes)")
         if preconditioner == "amg" and (np.ndim(positions) != 2 or np.shape(positions)[1] not in (2, 3)):
             raise ValueError(f"positions must be (N, 2) or (N, 3) particle centres, got shape {np.shape(positions)}")
-        self.preconditioner = preconditioner
         self.modes = rigid_modes(positions) if preconditioner == "amg" else None
         self.renew_after = RENEW_AMG_AFTER if preconditioner == "amg" else REFACTOR_AFTER
         self.pattern = None
