@@ -154,8 +154,8 @@ def test_a_run_on_the_direct_solver_keeps_no_host_state(small_2d, monkeypatch):
     host_solver, pattern = direct.HostSolver, direct._Pattern
 
     class Tracked(host_solver):
-        def __init__(self):
-            super().__init__()
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
             made.append(weakref.ref(self))
 
     class Counted(pattern):

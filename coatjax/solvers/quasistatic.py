@@ -402,9 +402,8 @@ def _host_solver(options, positions):
         return None
     from coatjax.solvers import direct
 
-    if options.linear_solver == "amg":
-        return direct.HostSolver("amg", positions=np.asarray(positions))
-    return direct.HostSolver()
+    preconditioner = "amg" if options.linear_solver == "amg" else "factor"
+    return direct.HostSolver(preconditioner, positions=np.asarray(positions))
 
 
 class Lane(NamedTuple):
