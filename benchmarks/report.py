@@ -529,6 +529,42 @@ def psd_study(res: Results) -> str:
     return "\n".join(out).rstrip()
 
 
+def width_study(res: Results) -> str:
+    """``width_study.json`` (benchmarks/width_study.py): 3D figures against width, free and periodic."""
+    name, command = "width_study.json", "python benchmarks/width_study.py --out docs/results"
+    out = ["## Sample width: free side faces and a periodic width", ""]
+    if not res.exists(name):
+        return "\n".join(out + [missing([name], command)])
+    d = res.json(name)
+    m = d["meta"]
+    res.exists("width_study.csv"), res.exists("width_study.png")  # rendered from the JSON; the CSV is for pandas
+    widths = ", ".join(f"{w:g}" for w in m["widths"])
+    out += [source(res, [name, "width_study.csv"], m.get("command", command), "benchmarks/width_study.py"), "",
+            f"3D tension and bending of {m['length']:g} x {m['thickness']:g} x W radii, W = {widths}, PVC "
+            f"{m['pvc']:g}, rn = rb = 1, seeds {', '.join(map(str, m['seeds']))}, binders {', '.join(m['binders'])}; "
+            "each packing run with free side faces and with `periodic_width=True`. The table gives the seed-mean "
+            "figure at each width over the widest periodic sample's, and the narrowest width from which every "
+            f"wider one is within {pct(m['tolerance'], 2)} of it (\"-\": not even the widest) "
+            f"({m['runs']} runs, {m['invalid']} not valid, {num(m['runs_s'] / 60, 3)} min of runs). In brackets: "
+            "the spread over seeds, (largest - smallest) / mean.", ""]
+    spread = lambda v: "" if v is None else f" ({pct(v, 2)})"
+    body = [[e["binder"], e["test"], FIGURE_NAMES[e["figure"]], "periodic" if e["periodic"] else "free",
+             *(num(r, 3) + spread(v) for r, v in zip(e["ratio"], e["spread"])),
+             "-" if e["within"] is None else f"{e['within']:g}"]
+            for e in d["convergence"]]
+    out.append(table(["binder", "test", "figure", "width", *(f"W = {w:g}" for w in m["widths"]), "within from W ="],
+                     body))
+    out += ["", "The cost of the free side faces: the free sample's figure over the periodic one's on the same "
+            "packing, mean over seeds (smallest to largest). Both runs share the packing, so its scatter drops out.",
+            ""]
+    body = [[e["binder"], e["test"], FIGURE_NAMES[e["figure"]],
+             *(f"{num(a, 3)} ({num(lo, 3)} to {num(hi, 3)})" for a, lo, hi in zip(e["mean"], e["min"], e["max"]))]
+            for e in d["side_faces"]]
+    out.append(table(["binder", "test", "figure", *(f"W = {w:g}" for w in m["widths"])], body))
+    out += figure("results/width_study.png", "the `width_study.png` of the same command")
+    return "\n".join(out)
+
+
 def _fit_label(targets) -> str:
     names = [f"{'T' if t == 'tension' else 'B'} {FIGURE_NAMES[q]}" for t, q in targets]
     return ", ".join(names)
@@ -1020,7 +1056,7 @@ def others(res: Results) -> str:
 
 
 SECTIONS = (speed_targets, answers, alternate, bench, sweep_throughput, scaling, solver_scaling, lammps_peer, specialisation, paper,
-            psd_study, twins,
+            psd_study, width_study, twins,
             ensembles, optional_sections)
 
 

@@ -91,10 +91,13 @@ def lattice_of(shape):
     return x, np.ones(x.shape[0]), np.asarray(shape, float) * SPACING
 
 
-def kdtree_pairs_within_gap(positions, radii, box, max_gap):
-    """Drop-in for ``neighbours.pairs_within_gap`` (same sorted ``(i, j, h)``) with a scipy k-d tree."""
+def kdtree_pairs_within_gap(positions, radii, box, max_gap, period=None):
+    """Drop-in for ``neighbours.pairs_within_gap`` (same sorted ``(i, j, h)``) with a scipy k-d tree,
+    in free space (the scaling lattices have no periodic width)."""
     from scipy.spatial import cKDTree
 
+    if period is not None:
+        raise ValueError("kdtree_pairs_within_gap searches free space only")
     positions, radii = np.asarray(positions, float), np.asarray(radii, float)
     pairs = cKDTree(positions).query_pairs(2.0 * radii.max() + max_gap, output_type="ndarray")
     lo, hi = pairs.min(axis=1).astype(np.int32), pairs.max(axis=1).astype(np.int32)  # as jax-md

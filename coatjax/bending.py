@@ -14,17 +14,19 @@ from __future__ import annotations
 import numpy as np
 
 from coatjax import _validate
-from coatjax.loading import Setup, run_test
+from coatjax.loading import Setup, run_test, width_period
 from coatjax.model import configure
 
 # Widths of each end support and of the pull-up zone (packing length units).
 SUPPORT, ZONE = 5.0, 20.0
 
 
-def bending_setup(x, radii, box, support: float, zone: float) -> Setup:
-    """Boundary conditions of the three-point bending test on a packing (positions ``x``)."""
+def bending_setup(x, radii, box, support: float, zone: float, periodic: bool = False) -> Setup:
+    """Boundary conditions of the three-point bending test on a packing (positions ``x``);
+    ``periodic``: a periodic width (``loading.width_period``)."""
     _validate.positive("support", support, upper=float(box[0]) / 4)
     _validate.positive("zone", zone, upper=float(box[0]) / 2)
+    period = width_period(box, periodic)
     pull = np.abs(x[:, 0] - box[0] / 2) < zone / 2
     ends = (x[:, 0] < support) | (x[:, 0] > box[0] - support)
     if not pull.any():
@@ -42,17 +44,20 @@ def bending_setup(x, radii, box, support: float, zone: float) -> Setup:
     span, d = float(box[0] - support), float(box[1])
     b = float(box[2]) if dim == 3 else 2.0 * float(radii.mean())
     return Setup(prescribed=prescribed, drive=drive, support=ends & ~pull,
-                 strain_per_u=6.0 * d / span**2, stress_per_load=3.0 * span / (2.0 * b * d**2),
+                 strain_per_u=6.0 * d / span**2, stress_per_load=3.0 * span / (2.0 * b * d**2), period=period,
                  geometry=dict(span=span, thickness=d, width=b, support=float(support), zone=float(zone),
+                               periodic_width=bool(periodic),
                                pulled_particles=int(pull.sum()), supported_particles=int(ends.sum())))
 
 
-def bending(packing, binder, rn=None, rb=None, *, support=SUPPORT, zone=ZONE, model=None, control=None,
-            progress=False, **options):
+def bending(packing, binder, rn=None, rb=None, *, support=SUPPORT, zone=ZONE, periodic_width=False, model=None,
+            control=None, progress=False, **options):
     """Three-point bending test of a coating layer to failure.
 
     Arguments as for ``tension``, except: ``support`` is the width of each end zone and ``zone``
-    the width of the pull-up zone (20 radii, as in the paper), both in the packing's length unit.
+    the width of the pull-up zone (20 radii, as in the paper), both in the packing's length unit;
+    ``periodic_width`` as for ``tension`` (the supports and the zone then run across a periodic
+    width ``b``).
     ``contact`` is on by default since the side opposite the tensile face is compressed.
 
     Returns:
@@ -61,6 +66,9 @@ def bending(packing, binder, rn=None, rb=None, *, support=SUPPORT, zone=ZONE, mo
     """
     _validate.positive("support", support)
     _validate.positive("zone", zone)
+    _validate.boolean("periodic_width", periodic_width)
     model, control = configure(model, control, rn=rn, rb=rb, **options)
-    return run_test("bending", lambda x, r, box: bending_setup(x, r, box, support, zone), packing, binder, model,
-                    control, extra_options=dict(support=float(support), zone=float(zone)), progress=progress)
+    return run_test("bending", lambda x, r, box: bending_setup(x, r, box, support, zone, periodic_width), packing,
+                    binder, model, control,
+                    extra_options=dict(support=float(support), zone=float(zone), periodic_width=bool(periodic_width)),
+                    progress=progress)

@@ -16,7 +16,6 @@ Bad input ends the command with ``coatjax: error: ...`` on stderr and exit statu
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import math
 import sys
@@ -153,6 +152,9 @@ def build_parser() -> argparse.ArgumentParser:
                            help="width of each end support, radii (default: library's, 5)")
             p.add_argument("--zone", type=_positive, default=None,
                            help="width of the pull-up zone, radii (default: library's, 20)")
+        p.add_argument("--periodic-width", action="store_true",
+                       help="3D: make the width (z) periodic, a strip of an infinitely wide layer held at its width, "
+                       "in place of two free side faces")
         p.add_argument("--solver", choices=("quasistatic", "dynamics"), default="quasistatic",
                        help="quasistatic (default) or dynamics")
         p.add_argument("--vtk", action="store_true",
@@ -313,6 +315,7 @@ def _cmd_test(args):
         _check_size(args)
     options = dict(grip=args.grip) if args.test == "tension" else dict(support=args.support, zone=args.zone)
     options["smooth"] = args.smooth
+    options["periodic_width"] = args.periodic_width
     run_one(args.test, args.binder, dim=args.dim, size=args.size, pvc=args.pvc, seed=args.seed, out=args.out,
             rn=args.rn, rb=args.rb, C=args.C, solver=args.solver, test_options=options, packing=args.packing,
             vtk=args.vtk, psd=args.psd)
@@ -449,7 +452,7 @@ def sweep_config(path) -> dict:
         raise ValueError(f"{path}: a binder sets A, B and stf; give either binder or {sorted(given & {'A', 'B', 'stf'})}")
     from coatjax.sweep import SHARED_OPTIONS
 
-    allowed = (("grip",) if cfg["test"] == "tension" else ("support", "zone")) + SHARED_OPTIONS
+    allowed = (("grip",) if cfg["test"] == "tension" else ("support", "zone")) + ("periodic_width",) + SHARED_OPTIONS
     unknown = sorted(set(cfg.get("options", {})) - set(allowed))
     if unknown:
         raise ValueError(f"{path}: unknown [options] keys {unknown} for a {cfg['test']} sweep; allowed: {list(allowed)} "

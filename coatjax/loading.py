@@ -32,6 +32,8 @@ class Setup:
       support: (N,) bool one-sided supports. strain_per_u: sample strain per unit ``u``.
       stress_per_load: stress per unit load (MPa per MPa * length^2). geometry: JSON-able
         description (gauge length, span, areas ...) for the result.
+      period: None for a sample in free space, or (dim,) lengths, > 0 along a periodic axis
+        (``scene.build_scene``; ``width_period`` below).
     """
 
     prescribed: np.ndarray
@@ -40,6 +42,22 @@ class Setup:
     strain_per_u: float
     stress_per_load: float
     geometry: dict
+    period: np.ndarray | None = None
+
+
+def width_period(box, periodic: bool):
+    """The ``Setup.period`` of a test: None, or with ``periodic`` the width (z, axis 2) of a 3D
+    sample periodic with length ``box_z``, its length and thickness keeping their free faces.
+
+    The period is fixed: the sample stands for a strip of a layer that is infinitely wide and
+    does not change its width (plane strain along z), where free side faces let it contract."""
+    _validate.boolean("periodic_width", periodic)
+    if not periodic:
+        return None
+    if len(box) != 3:
+        raise ValueError("periodic_width needs a 3D packing: a 2D monolayer has no width axis (its depth is one "
+                         "particle)")
+    return np.array([0.0, 0.0, float(box[2])])
 
 
 def check_packing(packing):
@@ -157,7 +175,8 @@ class Job:
                 jacobian = dict(zip(summary.FIGURES, (dict(zip(sensitivity.PARAMS, map(float, row)))
                                                       for row in (dmodulus, *dfigures))))
         balance = _balance_error(path)
-        missed = _check_overlaps(scene, path, self.contact, fail_strain / setup.strain_per_u if failed else np.inf)
+        missed = _check_overlaps(scene, path, self.contact, fail_strain / setup.strain_per_u if failed else np.inf,
+                                 setup.period)
         problems = _problems(path.stats, balance, missed, stress_curve)
         alive = path.alive
         real = np.asarray(scene.bond_mask) > 0  # the bonds, not the padded slots (``scene.build_scene``)
@@ -224,7 +243,7 @@ def prepare(name, make_setup, packing, binder, model: BondModel, control: LoadCo
                                     strain=model.strain, smooth=width is not None)
     scene = scene_lib.build_scene(packing, binder, rn=rn, rb=rb, C=C, prescribed=setup.prescribed,
                                   drive=setup.drive, support=setup.support, structure=structure, width=width or 0.0,
-                                  capacity=capacity)
+                                  capacity=capacity, period=setup.period)
     if not np.any(np.asarray(scene.bond_mask) > 0):
         raise ValueError(f"rn={rn} bonds no pair of this packing; rn must exceed the smallest gap "
                          f"({bonds.smallest_gap(x, radii, box):.3g} mean radii)")
@@ -289,7 +308,7 @@ def _problems(stats, balance, missed, stress=()) -> tuple:
     return tuple(problems)
 
 
-def _check_overlaps(scene, path, contact, u_failed) -> bool:
+def _check_overlaps(scene, path, contact, u_failed, period=None) -> bool:
     """Warn if surfaces overlapped before failure where nothing was there to repel them; True
     where contacts were missed by the set-up's search."""
     if contact:
@@ -302,7 +321,7 @@ def _check_overlaps(scene, path, contact, u_failed) -> bool:
         if not finite.all():
             warnings.warn(f"{int((~finite).sum())} particles ended at diverged positions (loose fragments after "
                           "failure); the figures come from the curve before", RuntimeWarning, stacklevel=3)
-        i, j = neighbours.overlapping_pairs(x, np.asarray(scene.radii), finite)
+        i, j = neighbours.overlapping_pairs(x, np.asarray(scene.radii), finite, period)
         known = set(zip(np.asarray(scene.contact_i).tolist(), np.asarray(scene.contact_j).tolist()))
         if any(pair not in known for pair in zip(i.tolist(), j.tolist())):
             warnings.warn("surfaces overlap that were not contact candidates at set-up: particles moved "

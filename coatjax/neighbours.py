@@ -2,8 +2,9 @@
 
 Three searches, for three kinds of geometry, all here:
 
-- ``pairs_within_gap``: a test sample in free space (real ends and surfaces), by jax-md's cell
-  list (``jax_md.partition.neighbor_list``): bonds and contact candidates at set-up.
+- ``pairs_within_gap``: a test sample in free space (real ends and surfaces), or with a periodic
+  width, by jax-md's cell list (``jax_md.partition.neighbor_list``): bonds and contact candidates
+  at set-up.
 - ``overlapping_pairs``: a deformed sample after a run, by scipy's k-d tree: its extent follows
   the deformation, which a cell list would compile anew for.
 - ``periodic_pairs``: the packing generator's periodic box, by a NumPy cell list: jamming
@@ -47,9 +48,6 @@ def _import_jax_md():
 partition, space = _import_jax_md()
 
 
-partition, space = _import_jax_md()
-
-
 @functools.lru_cache(maxsize=32)
 def _neighbor_fn(cell_box: tuple, cutoff: float):
     displacement, _ = space.free()
@@ -57,10 +55,14 @@ def _neighbor_fn(cell_box: tuple, cutoff: float):
                                    capacity_multiplier=1.5)
 
 
-def pairs_within_gap(positions, radii, box, max_gap: float):
+def pairs_within_gap(positions, radii, box, max_gap: float, period=None):
     """All pairs whose surface gap is below ``max_gap``, found with a jax-md neighbour list.
 
-    Free space (no periodic images): a test sample has real ends and surfaces.
+    Free space by default: a test sample has real ends and surfaces. ``period`` (dim,) makes the
+    axes where it is > 0 periodic with that length (a periodic width): the positions must lie in
+    ``[0, period)`` along them, and a pair's gap is that of its nearest image (``min_image``).
+    Each such period must be at least twice the search reach ``2 max(radii) + max_gap``, so that
+    no pair meets two images of the other particle (a ``ValueError`` says so otherwise).
 
     Returns ``(i, j, h)`` NumPy arrays, ``i < j``, with ``h`` the current surface gap, sorted
     by ``(i, j)``.
@@ -73,9 +75,68 @@ def pairs_within_gap(positions, radii, box, max_gap: float):
     # Rounded up to a 2^(1/16) grid (at most 4.4 % further; the filter below is exact): nearby
     # gaps, such as the rn of a fit, then share one compiled neighbour list.
     cutoff = 2.0 ** (math.ceil(16.0 * math.log2(2.0 * float(radii.max()) + float(max_gap))) / 16.0)
-    lo, hi, h = _search(positions, radii, box, cutoff)
+    if period is None:
+        lo, hi, h = _search(positions, radii, box, cutoff)
+    else:
+        lo, hi, h = _periodic_search(positions, radii, box, cutoff, _checked_period(period, positions,
+                                                                                     2.0 * float(radii.max()) + max_gap))
     sel = h < max_gap
     return lo[sel], hi[sel], h[sel]
+
+
+def min_image(d, period):
+    """Separations ``d`` (..., dim) with every periodic axis (``period > 0``) wrapped to the nearest
+    image, ``d - period round(d / period)``; free axes (``period == 0``) and ``period=None`` leave
+    ``d`` as it is."""
+    if period is None:
+        return d
+    period = np.asarray(period, dtype=float)
+    periodic = period > 0
+    length = np.where(periodic, period, 1.0)
+    return d - np.where(periodic, length * np.round(d / length), 0.0)
+
+
+def _checked_period(period, positions, reach):
+    period = np.asarray(period, dtype=float)
+    if period.shape != (positions.shape[1],) or not np.all(np.isfinite(period)) or np.any(period < 0):
+        raise ValueError(f"period must hold one length >= 0 per axis ({positions.shape[1]}), got {period!r}")
+    for axis in np.flatnonzero(period > 0):
+        along = positions[:, axis]
+        if along.min() < 0 or along.max() >= period[axis]:
+            raise ValueError(f"positions along the periodic axis {axis} must lie in [0, {period[axis]:g})")
+        if period[axis] < 2.0 * reach:
+            raise ValueError(f"a periodic width of {period[axis]:g} is too narrow for a pair search that reaches "
+                             f"{reach:.3g} (two largest radii plus the bond or contact gap): it must be at least "
+                             f"{2.0 * reach:.3g}, so that no pair is bonded to two images of the other particle")
+    return period
+
+
+def _periodic_search(positions, radii, box, cutoff, period):
+    """``_search`` with the axes where ``period > 0`` periodic: the particles within ``cutoff`` of
+    each face of such an axis are copied one period across it (after the axes before it, so that
+    edges and corners get their copies too), the free-space search runs on the particles and their
+    copies, and a pair with a copy is the pair of the originals at their nearest image. Every image
+    within ``cutoff`` of the box is then present, so each pair has a member that is no copy."""
+    n = positions.shape[0]
+    x, source = positions, np.arange(n)
+    for axis in np.flatnonzero(period > 0):
+        copies = []
+        for near, shift in ((x[:, axis] < cutoff, period[axis]), (x[:, axis] >= period[axis] - cutoff, -period[axis])):
+            moved = x[near].copy()
+            moved[:, axis] += shift
+            copies.append((moved, source[near]))
+        x = np.concatenate([x] + [m for m, _ in copies])
+        source = np.concatenate([source] + [s for _, s in copies])
+    lo, hi, _ = _search(x, np.concatenate([radii, radii[source[n:]]]), box, cutoff)
+    real = lo < n  # a pair of copies repeats a pair of originals (or of their images)
+    i, j = source[lo[real]], source[hi[real]]
+    lo, hi = np.minimum(i, j), np.maximum(i, j)
+    # A pair found both directly and through a copy (nearer than the reach one way only) is kept
+    # once; a particle's own copy is a period away, beyond the reach.
+    pairs = np.unique(np.stack([lo, hi], axis=1)[lo != hi], axis=0).reshape(-1, 2)  # sorted by (i, j)
+    lo, hi = pairs[:, 0], pairs[:, 1]
+    h = np.linalg.norm(min_image(positions[hi] - positions[lo], period), axis=1) - radii[lo] - radii[hi]
+    return lo, hi, h
 
 
 def _search(positions, radii, box, cutoff):
@@ -102,9 +163,10 @@ def _search(positions, radii, box, cutoff):
     return lo[order], hi[order], h[order]
 
 
-def overlapping_pairs(x, radii, keep=None):
+def overlapping_pairs(x, radii, keep=None, period=None):
     """``(i, j)``, ``i < j``, of the pairs whose surfaces overlap at ``x`` (NumPy), among the
-    particles where ``keep`` is true (default all).
+    particles where ``keep`` is true (default all); ``period`` as for ``pairs_within_gap`` (the
+    nearest image along a periodic axis).
 
     A k-d tree on the host (scipy's), not ``pairs_within_gap``: a jax-md cell list sized to the
     final, deformed sample would compile anew for nearly every run (its shapes follow the
@@ -113,9 +175,15 @@ def overlapping_pairs(x, radii, keep=None):
     from scipy.spatial import cKDTree  # a dependency of jax
 
     index = np.arange(x.shape[0]) if keep is None else np.flatnonzero(keep)
-    pairs = cKDTree(x[index]).query_pairs(2.0 * float(radii.max()), output_type="ndarray")
+    points, boxsize = x[index], None
+    if period is not None:
+        # scipy's toroidal tree: period 0 leaves an axis free, and a periodic one wants [0, period).
+        boxsize = np.asarray(period, dtype=float)
+        points = np.where(boxsize > 0, np.mod(points, np.where(boxsize > 0, boxsize, 1.0)), points)
+        points = np.where(boxsize > 0, np.minimum(points, np.nextafter(boxsize, 0.0)), points)
+    pairs = cKDTree(points, boxsize=boxsize).query_pairs(2.0 * float(radii.max()), output_type="ndarray")
     i, j = index[pairs.min(axis=1)], index[pairs.max(axis=1)]
-    overlap = np.linalg.norm(x[j] - x[i], axis=1) < radii[i] + radii[j]
+    overlap = np.linalg.norm(min_image(x[j] - x[i], period), axis=1) < radii[i] + radii[j]
     return i[overlap], j[overlap]
 
 

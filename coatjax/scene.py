@@ -67,7 +67,8 @@ class Scene:
       x0: (N, dim) reference positions (where ``disp = 0``).
       radii: (N,) radii as simulated.
       bond_i, bond_j: (M,) bonded pairs; h0, d0: their initial surface gap and centre distance;
-        sep0: (M, dim) their reference separation ``x0[j] - x0[i]``. ``M`` is the capacity: the
+        sep0: (M, dim) their reference separation ``x0[j] - x0[i]`` (at the nearest image across a
+        periodic width, ``build_scene``). ``M`` is the capacity: the
         real bonds first, then padding.
       bond_mask: (M,) 1.0 for a real bond, 0.0 for a padded slot.
       bond_size: (M,) each bond's pair size ``min(r_i, r_j) / r_mean`` (``bonds.pair_size``;
@@ -180,7 +181,7 @@ def _padded(values, capacity, fill):
 
 
 def build_scene(packing, binder, *, rn, rb, C, prescribed, drive, support, structure: Structure,
-                contact_skin: float = 0.5, width: float = 0.0, capacity: int | None = None) -> Scene:
+                contact_skin: float = 0.5, width: float = 0.0, capacity: int | None = None, period=None) -> Scene:
     """Find the bonds (and contact candidates) of ``packing`` and assemble a ``Scene``.
 
     ``rn``, ``rb`` and ``contact_skin`` are multiples of the mean radius as simulated (``rn`` and
@@ -204,6 +205,12 @@ def build_scene(packing, binder, *, rn, rb, C, prescribed, drive, support, struc
     are a harmless positive rest length and gap, so no strain or ``1/L0`` divides by zero and
     nothing overlaps; its energies are masked all the same (``bond_mask``, ``contact_mask``), and
     stiffness bounds skip padded slots.
+
+    ``period``: None for a sample in free space, or (dim,) lengths, > 0 along the axes that are
+    periodic (``neighbours.pairs_within_gap``). A pair across a periodic face is found at its
+    nearest image, and its reference separation ``sep0`` is that image's: every term of the
+    energy is then a function of ``disp[j] - disp[i] + sep0``, so the solvers need to know
+    nothing else of the period.
     """
     radii = np.asarray(packing.radii, dtype=float)
     x0 = np.asarray(packing.positions, dtype=float)
@@ -212,11 +219,15 @@ def build_scene(packing, binder, *, rn, rb, C, prescribed, drive, support, struc
     reach = rn * (1.0 + width) if structure.smooth else rn
     largest = bonds_lib.largest_pair_size(radii)
     i, j, h = neighbours.pairs_within_gap(x0, radii, packing.box,
-                                          max(reach * largest, contact_skin if structure.contact else 0) * r_mean)
+                                          max(reach * largest, contact_skin if structure.contact else 0) * r_mean,
+                                          period=period)
     if h.size and h.min() <= 0:
         k = int(np.argmin(h))
-        raise ValueError(f"packing particles {i[k]} and {j[k]} overlap (surface gap {h[k]:.3g}); every initial "
-                         "gap must be > 0, since a bridge's strain is measured on it")
+        across = "" if period is None else (" (at the nearest image across the periodic width: the packing must be "
+                                            "periodic along it, as coatjax.pack's are)")
+        raise ValueError(f"packing particles {i[k]} and {j[k]} overlap (surface gap {h[k]:.3g}){across}; every "
+                         "initial gap must be > 0, since a bridge's strain is measured on it")
+    separation = lambda a, b: neighbours.min_image(x0[b] - x0[a], period)
     size = bonds_lib.pair_size(radii, i, j)
     bonded = h < reach * r_mean * size
     table = bonds_lib.BondTable(i=i[bonded], j=j[bonded], h0=h[bonded])
@@ -230,7 +241,7 @@ def build_scene(packing, binder, *, rn, rb, C, prescribed, drive, support, struc
     bond_mask = _padded(np.ones(m), capacity, 0.0)
     bond_size = _padded(size[bonded], capacity, 1.0)
     bi, bj = _padded(table.i, capacity, 0), _padded(table.j, capacity, 0)
-    sep0 = np.concatenate([x0[table.j] - x0[table.i], np.zeros((capacity - m, x0.shape[1]))])
+    sep0 = np.concatenate([separation(table.i, table.j), np.zeros((capacity - m, x0.shape[1]))])
     d0 = np.linalg.norm(sep0[:m], axis=1)
     h0, d0 = _padded(table.h0, capacity, r_mean), _padded(d0, capacity, r_mean)
     if structure.contact:
@@ -257,7 +268,7 @@ def build_scene(packing, binder, *, rn, rb, C, prescribed, drive, support, struc
     else:
         ci, cj, contact_mask, contact_h0 = np.zeros(0, dtype=int), np.zeros(0, dtype=int), np.zeros(0), np.zeros(0)
     real = contact_mask > 0
-    contact_sep0 = np.where(real[:, None], x0[cj] - x0[ci], 0.0)
+    contact_sep0 = np.where(real[:, None], separation(ci, cj), 0.0)
     contact_d0 = np.where(real, np.linalg.norm(contact_sep0, axis=1), r_mean)
     aggregate, n_coarse = aggregates(x0)
     structure = dataclasses.replace(structure, coarse_cells=n_coarse if n_coarse > 1 else 0)

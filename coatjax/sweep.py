@@ -114,11 +114,12 @@ def _cell(value):
 
 
 def _geometry(test):
-    """The set-up options of a test and their defaults (packing length units)."""
+    """The set-up options of a test and their defaults (lengths in packing length units)."""
     from coatjax.bending import SUPPORT, ZONE
     from coatjax.tension import GRIP
 
-    return dict(grip=GRIP) if test == "tension" else dict(support=SUPPORT, zone=ZONE)
+    return dict(grip=GRIP, periodic_width=False) if test == "tension" else dict(support=SUPPORT, zone=ZONE,
+                                                                                 periodic_width=False)
 
 
 # The options a sweep takes, the same for every row: the bond model's and the load control's
@@ -133,8 +134,8 @@ def _setup(test, geometry):
     from coatjax.tension import tension_setup
 
     if test == "tension":
-        return lambda x, r, box: tension_setup(x, r, box, geometry["grip"])
-    return lambda x, r, box: bending_setup(x, r, box, geometry["support"], geometry["zone"])
+        return lambda x, r, box: tension_setup(x, r, box, geometry["grip"], geometry["periodic_width"])
+    return lambda x, r, box: bending_setup(x, r, box, geometry["support"], geometry["zone"], geometry["periodic_width"])
 
 
 def _rows(packing, params):
@@ -185,7 +186,8 @@ def sweep(test, packing, *, A, B, stf, rn=1.0, rb=1.0, pvc=None, progress=True, 
       executor: None to run here; else a ``dask.distributed.Client`` or a
         ``concurrent.futures`` executor, to which ``chunks`` chunks of rows (default: one per
         worker or 2) are submitted, each swept there.
-      options: the same for every row: the test's set-up (``grip``; ``support``, ``zone``) and
+      options: the same for every row: the test's set-up (``grip``; ``support``, ``zone``; and
+        ``periodic_width``) and
         the fields of ``BondModel`` and ``LoadControl`` (``SHARED_OPTIONS``: ``C``, ``contact``,
         ``compression``, ``strain``, ``solver_options``, ``max_strain``, ``failure_drop``). The
         hard model and the quasi-static solver only.
@@ -219,7 +221,8 @@ def _sweep_rows(test, packings, rows, options, progress=False, vectorize=None) -
     from coatjax.packing import with_pvc
 
     t_start = time.perf_counter()
-    geometry = {k: float(options.get(k, v)) for k, v in _geometry(test).items()}
+    geometry = {k: _validate.boolean(k, options.get(k, v)) if isinstance(v, bool) else float(options.get(k, v))
+                for k, v in _geometry(test).items()}
     make_setup = _setup(test, geometry)
     model, control = configure(**{k: v for k, v in options.items() if k not in geometry})
     solver_options = control.solver_options or quasistatic.QuasiStatic()

@@ -3,7 +3,7 @@
 The particles with ``x < grip`` are held fixed; those with ``x > box_x - grip`` are displaced by
 ``u`` in +x (their other components held). Stress is the x-force the moving grip needs,
 divided by ``box_y * box_z`` (3D) or ``box_y`` times one mean diameter (2D: a monolayer one
-particle deep). Strain is ``u / L`` with the gauge length ``L`` the initial x-distance between
+particle deep). With ``periodic_width`` the width ``box_z`` is one period of a wider layer. Strain is ``u / L`` with the gauge length ``L`` the initial x-distance between
 the innermost particle centres of the two grips.
 """
 from __future__ import annotations
@@ -11,16 +11,18 @@ from __future__ import annotations
 import numpy as np
 
 from coatjax import _validate
-from coatjax.loading import Setup, run_test
+from coatjax.loading import Setup, run_test, width_period
 from coatjax.model import configure
 
 # Width of each grip zone (packing length units).
 GRIP = 5.0
 
 
-def tension_setup(x, radii, box, grip: float) -> Setup:
-    """Boundary conditions of the tension test on a packing (positions ``x``)."""
+def tension_setup(x, radii, box, grip: float, periodic: bool = False) -> Setup:
+    """Boundary conditions of the tension test on a packing (positions ``x``); ``periodic``: a
+    periodic width (``loading.width_period``)."""
     _validate.positive("grip", grip, upper=float(box[0]) / 2)
+    period = width_period(box, periodic)
     left, right = x[:, 0] < grip, x[:, 0] > box[0] - grip
     if not left.any() or not right.any() or (left & right).any():
         raise ValueError(f"grip={grip} must leave particles in both grips and a gauge between them; "
@@ -37,13 +39,13 @@ def tension_setup(x, radii, box, grip: float) -> Setup:
     depth = float(box[2]) if dim == 3 else 2.0 * float(radii.mean())
     area = float(box[1]) * depth
     return Setup(prescribed=prescribed, drive=drive, support=np.zeros(x.shape[0], bool),
-                 strain_per_u=1.0 / gauge, stress_per_load=1.0 / area,
-                 geometry=dict(gauge_length=gauge, cross_section=area, grip=float(grip),
+                 strain_per_u=1.0 / gauge, stress_per_load=1.0 / area, period=period,
+                 geometry=dict(gauge_length=gauge, cross_section=area, grip=float(grip), periodic_width=bool(periodic),
                                fixed_particles=int(left.sum()), moving_particles=int(right.sum())))
 
 
-def tension(packing, binder, rn=None, rb=None, *, grip=GRIP, model=None, control=None, progress=False,
-            **options):
+def tension(packing, binder, rn=None, rb=None, *, grip=GRIP, periodic_width=False, model=None, control=None,
+            progress=False, **options):
     """Uniaxial tension test of a coating layer to failure.
 
     Args:
@@ -52,6 +54,11 @@ def tension(packing, binder, rn=None, rb=None, *, grip=GRIP, model=None, control
       rn: bond criterion in mean radii (``BondModel.rn``; default 1.0, or ``model``'s).
       rb: bridge radius in mean radii (``BondModel.rb``; default 1.0, or ``model``'s).
       grip: width of each grip zone, in the packing's length unit.
+      periodic_width: treat the width (z, 3D only) as periodic with length ``box_z``: bonds join
+        the particles across the two side faces, so the sample stands for a strip of an
+        infinitely wide layer held at its width (plane strain along z), not a bar with two free
+        side faces. The packing must be periodic along z (``coatjax.pack``'s are), and ``box_z``
+        at least twice the pair search's reach (about ``2 (2 + rn)`` mean radii).
       model: a ``BondModel`` (bridges and contacts); default ``BondModel()``.
       control: a ``LoadControl`` (solver, its options, ``max_strain``, ``failure_drop``).
       progress: show a progress bar.
@@ -69,6 +76,8 @@ def tension(packing, binder, rn=None, rb=None, *, grip=GRIP, model=None, control
       ``max_stress`` (MPa, the peak), ``strain_at_failure`` (fraction), ``to_dict()``.
     """
     _validate.positive("grip", grip)
+    _validate.boolean("periodic_width", periodic_width)
     model, control = configure(model, control, rn=rn, rb=rb, **options)
-    return run_test("tension", lambda x, r, box: tension_setup(x, r, box, grip), packing, binder, model, control,
-                    extra_options=dict(grip=float(grip)), progress=progress)
+    return run_test("tension", lambda x, r, box: tension_setup(x, r, box, grip, periodic_width), packing, binder,
+                    model, control, extra_options=dict(grip=float(grip), periodic_width=bool(periodic_width)),
+                    progress=progress)

@@ -62,6 +62,7 @@ def test_tension_writes_curve_summary_and_figure(tmp_path, capsys):
     (["tension", "--smooth", "0.7"], "smooth"),
     (["bending", "--smooth", "x"], "--smooth"),
     (["tension", "--vtk", "--solver", "dynamics"], "--vtk"),
+    (["bending", "--periodic-width"], "periodic_width needs a 3D packing"),
 ])
 def test_bad_input_exits_2_with_one_line(args, names, tmp_path, capsys):
     argv = list(args)
@@ -383,6 +384,9 @@ def test_a_sweep_config_takes_binders_by_name_in_any_case_or_by_their_film_data(
     assert [(r["A"], r["B"], r["stf"]) for r in cfg["rows"]] == [(9.4, 24.0, 2.0), (15.5, 29.0, 0.41)]
     assert [r["binder"] for r in cfg["rows"]] == ["Zhu-77", "A=15.5,B=29,stf=0.41"]
     assert cfg["options"] == {"support": 4.0}
+    config.write_text('test = "tension"\ndim = 3\nsize = [30, 6, 8]\n[grid]\nrn = [1.0]\n[options]\n'
+                      'periodic_width = true\n')
+    assert cli.sweep_config(config)["options"] == {"periodic_width": True}
     config.write_text('test = "bending"\ndim = 2\nsize = [24, 8]\n[grid]\nrn = [0.9, 1.1]\n'
                       '[params]\nbinder = ["zhu-38", "najafi-40"]\n')
     cfg = cli.sweep_config(config)  # one binder per row

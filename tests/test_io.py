@@ -82,7 +82,7 @@ def test_vtk_frames_hold_the_particles_and_bonds_meshio_reads_back(tmp_path):
     entries = ET.parse(series).getroot().find("Collection").findall("DataSet")
     assert [int(e.get("timestep")) for e in entries] == [0, 1]
     first, last = (meshio.read(series.parent / e.get("file")) for e in entries)
-    n, m = packing.n, len(res.bonds)
+    n = packing.n
     for mesh, x in ((first, res.reference_positions), (last, res.positions)):
         assert mesh.points.shape == (n, 3) and np.array_equal(mesh.points[:, :2], x) and not mesh.points[:, 2].any()
         assert np.array_equal(mesh.cells_dict["line"], res.bonds) and len(mesh.cells_dict["vertex"]) == n
