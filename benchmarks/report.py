@@ -544,7 +544,8 @@ def width_study(res: Results) -> str:
             f"{m['pvc']:g}, rn = rb = 1, seeds {', '.join(map(str, m['seeds']))}, binders {', '.join(m['binders'])}; "
             "each packing run with free side faces and with `periodic_width=True`. The table gives the seed-mean "
             "figure at each width over the widest periodic sample's, and the narrowest width from which every "
-            f"wider one is within {pct(m['tolerance'], 2)} of it (\"-\": not even the widest) "
+            f"wider one is within {pct(m['tolerance'], 2)} of it, the reference itself left out (\"-\": not the "
+            "widest free one, nor the periodic one below the reference) "
             f"({m['runs']} runs, {m['invalid']} not valid, {num(m['runs_s'] / 60, 3)} min of runs). In brackets: "
             "the spread over seeds, (largest - smallest) / mean.", ""]
     spread = lambda v: "" if v is None else f" ({pct(v, 2)})"

@@ -10,7 +10,7 @@ supports and zone.
 For each binder, test, figure and side condition it reports the seed-mean figure at every width
 over the widest sample's *with the periodic width* (the estimate of the infinitely wide layer),
 its spread over seeds, and the narrowest width from which every wider one is within
-``--tolerance`` (5 %) of it; and at every width the free sample's figure over the periodic one's
+``--tolerance`` (5 %) of it (that reference itself left out); and at every width the free sample's figure over the periodic one's
 on the same packing (the cost of the side faces, without the packings' scatter).
 
 Writes to ``--out`` (rewritten after every run; ``--resume`` keeps the runs it holds):
@@ -25,6 +25,7 @@ import csv
 import json
 import os
 import platform
+import sys
 import time
 import warnings
 from pathlib import Path
@@ -68,7 +69,9 @@ def _write(rows, path):
 def convergence(rows, tolerance):
     """Per binder, test, figure and side condition: the seed-mean figure at each width over the
     widest periodic sample's, and the narrowest width from which every wider one is within
-    ``tolerance`` of it (None if not even the widest is)."""
+    ``tolerance`` of it. The widest periodic sample is the reference itself, so for the periodic
+    runs the scan starts at the width below it; None where that (or, free, the widest) is not
+    within."""
     out = []
     for binder in sorted({r["binder"] for r in rows}):
         for test in ("tension", "bending"):
@@ -83,7 +86,7 @@ def convergence(rows, tolerance):
                 for periodic in (False, True):
                     ratio = [float(mean[(w, periodic, f)] / reference) for w in widths]
                     within = None
-                    for k in range(len(widths) - 1, -1, -1):
+                    for k in range(len(widths) - 1 - int(periodic), -1, -1):
                         if not abs(ratio[k] - 1.0) <= tolerance:
                             break
                         within = widths[k]
@@ -194,7 +197,8 @@ def main(argv=None):
               f"E {result.modulus:.5g} MPa, peak {result.max_stress:.5g} MPa, failure {result.strain_at_failure:.4g} "
               f"({result.run_time:.1f} s)", flush=True)
     summary, faces = convergence(rows, args.tolerance), side_faces(rows)
-    meta = dict(command="python benchmarks/width_study.py --out docs/results", length=args.length,
+    command = " ".join(["python benchmarks/width_study.py", *(sys.argv[1:] if argv is None else argv)])
+    meta = dict(command=command, length=args.length,
                 thickness=args.thickness, widths=args.widths, seeds=args.seeds, binders=args.binders, pvc=PVC,
                 tolerance=args.tolerance, cpus=os.cpu_count(), machine=platform.machine(),
                 python=platform.python_version(), wall_s=time.perf_counter() - t_start, pack_s=pack_times,

@@ -21,12 +21,12 @@ from coatjax.model import configure
 SUPPORT, ZONE = 5.0, 20.0
 
 
-def bending_setup(x, radii, box, support: float, zone: float, periodic: bool = False) -> Setup:
-    """Boundary conditions of the three-point bending test on a packing (positions ``x``);
-    ``periodic``: a periodic width (``loading.width_period``)."""
+def bending_setup(x, radii, box, support: float, zone: float, *, periodic_width: bool = False) -> Setup:
+    """Boundary conditions of the three-point bending test on a packing (positions ``x``), with a
+    periodic width or not (``loading.width_period``)."""
     _validate.positive("support", support, upper=float(box[0]) / 4)
     _validate.positive("zone", zone, upper=float(box[0]) / 2)
-    period = width_period(box, periodic)
+    period = width_period(box, periodic_width)
     pull = np.abs(x[:, 0] - box[0] / 2) < zone / 2
     ends = (x[:, 0] < support) | (x[:, 0] > box[0] - support)
     if not pull.any():
@@ -46,7 +46,7 @@ def bending_setup(x, radii, box, support: float, zone: float, periodic: bool = F
     return Setup(prescribed=prescribed, drive=drive, support=ends & ~pull,
                  strain_per_u=6.0 * d / span**2, stress_per_load=3.0 * span / (2.0 * b * d**2), period=period,
                  geometry=dict(span=span, thickness=d, width=b, support=float(support), zone=float(zone),
-                               periodic_width=bool(periodic),
+                               periodic_width=bool(periodic_width),
                                pulled_particles=int(pull.sum()), supported_particles=int(ends.sum())))
 
 
@@ -68,7 +68,8 @@ def bending(packing, binder, rn=None, rb=None, *, support=SUPPORT, zone=ZONE, pe
     _validate.positive("zone", zone)
     _validate.boolean("periodic_width", periodic_width)
     model, control = configure(model, control, rn=rn, rb=rb, **options)
-    return run_test("bending", lambda x, r, box: bending_setup(x, r, box, support, zone, periodic_width), packing,
-                    binder, model, control,
+    return run_test("bending",
+                    lambda x, r, box: bending_setup(x, r, box, support, zone, periodic_width=periodic_width),
+                    packing, binder, model, control,
                     extra_options=dict(support=float(support), zone=float(zone), periodic_width=bool(periodic_width)),
                     progress=progress)

@@ -450,9 +450,9 @@ def sweep_config(path) -> dict:
     given = {k for table in ("grid", "params") for k in cfg.get(table, {})}
     if "binder" in given and given & {"A", "B", "stf"}:
         raise ValueError(f"{path}: a binder sets A, B and stf; give either binder or {sorted(given & {'A', 'B', 'stf'})}")
-    from coatjax.sweep import SHARED_OPTIONS
+    from coatjax.sweep import SHARED_OPTIONS, _geometry
 
-    allowed = (("grip",) if cfg["test"] == "tension" else ("support", "zone")) + ("periodic_width",) + SHARED_OPTIONS
+    allowed = tuple(_geometry(cfg["test"])) + SHARED_OPTIONS
     unknown = sorted(set(cfg.get("options", {})) - set(allowed))
     if unknown:
         raise ValueError(f"{path}: unknown [options] keys {unknown} for a {cfg['test']} sweep; allowed: {list(allowed)} "

@@ -32,8 +32,8 @@ class Setup:
       support: (N,) bool one-sided supports. strain_per_u: sample strain per unit ``u``.
       stress_per_load: stress per unit load (MPa per MPa * length^2). geometry: JSON-able
         description (gauge length, span, areas ...) for the result.
-      period: None for a sample in free space, or (dim,) lengths, > 0 along a periodic axis
-        (``scene.build_scene``; ``width_period`` below).
+      period: None for a sample in free space, or (dim,) lengths (packing length), > 0 along a
+        periodic axis (``scene.build_scene``; ``width_period`` below).
     """
 
     prescribed: np.ndarray

@@ -58,8 +58,9 @@ def _neighbor_fn(cell_box: tuple, cutoff: float):
 def pairs_within_gap(positions, radii, box, max_gap: float, period=None):
     """All pairs whose surface gap is below ``max_gap``, found with a jax-md neighbour list.
 
-    Free space by default: a test sample has real ends and surfaces. ``period`` (dim,) makes the
-    axes where it is > 0 periodic with that length (a periodic width): the positions must lie in
+    Free space by default: a test sample has real ends and surfaces. ``period`` (dim,) lengths
+    (packing length) makes the axes where it is > 0 periodic with that length (a periodic width,
+    ``loading.width_period``): the positions must lie in
     ``[0, period)`` along them, and a pair's gap is that of its nearest image (``min_image``).
     Each such period must be at least twice the search reach ``2 max(radii) + max_gap``, so that
     no pair meets two images of the other particle (a ``ValueError`` says so otherwise).
@@ -78,8 +79,8 @@ def pairs_within_gap(positions, radii, box, max_gap: float, period=None):
     if period is None:
         lo, hi, h = _search(positions, radii, box, cutoff)
     else:
-        lo, hi, h = _periodic_search(positions, radii, box, cutoff, _checked_period(period, positions,
-                                                                                     2.0 * float(radii.max()) + max_gap))
+        period = _checked_period(period, positions, reach=2.0 * float(radii.max()) + float(max_gap))
+        lo, hi, h = _periodic_search(positions, radii, box, cutoff, period)
     sel = h < max_gap
     return lo[sel], hi[sel], h[sel]
 
@@ -129,10 +130,11 @@ def _periodic_search(positions, radii, box, cutoff, period):
         source = np.concatenate([source] + [s for _, s in copies])
     lo, hi, _ = _search(x, np.concatenate([radii, radii[source[n:]]]), box, cutoff)
     real = lo < n  # a pair of copies repeats a pair of originals (or of their images)
-    i, j = source[lo[real]], source[hi[real]]
+    i, j = source[lo[real]].astype(lo.dtype), source[hi[real]].astype(lo.dtype)  # the free search's index type
     lo, hi = np.minimum(i, j), np.maximum(i, j)
-    # A pair found both directly and through a copy (nearer than the reach one way only) is kept
-    # once; a particle's own copy is a period away, beyond the reach.
+    # Each pair across a face is found twice, as (a, copy of b) and (copy of a, b), and may also be
+    # found directly where the cutoff, rounded up, reaches both ways; it is kept once. A
+    # particle's own copy is a period away, beyond the cutoff.
     pairs = np.unique(np.stack([lo, hi], axis=1)[lo != hi], axis=0).reshape(-1, 2)  # sorted by (i, j)
     lo, hi = pairs[:, 0], pairs[:, 1]
     h = np.linalg.norm(min_image(positions[hi] - positions[lo], period), axis=1) - radii[lo] - radii[hi]

@@ -206,8 +206,8 @@ def build_scene(packing, binder, *, rn, rb, C, prescribed, drive, support, struc
     nothing overlaps; its energies are masked all the same (``bond_mask``, ``contact_mask``), and
     stiffness bounds skip padded slots.
 
-    ``period``: None for a sample in free space, or (dim,) lengths, > 0 along the axes that are
-    periodic (``neighbours.pairs_within_gap``). A pair across a periodic face is found at its
+    ``period``: None for a sample in free space, or (dim,) lengths (packing length), > 0 along the
+    axes that are periodic (``neighbours.pairs_within_gap``; ``widest_rn`` the largest rn it fits). A pair across a periodic face is found at its
     nearest image, and its reference separation ``sep0`` is that image's: every term of the
     energy is then a function of ``disp[j] - disp[i] + sep0``, so the solvers need to know
     nothing else of the period.
@@ -227,7 +227,10 @@ def build_scene(packing, binder, *, rn, rb, C, prescribed, drive, support, struc
                                             "periodic along it, as coatjax.pack's are)")
         raise ValueError(f"packing particles {i[k]} and {j[k]} overlap (surface gap {h[k]:.3g}){across}; every "
                          "initial gap must be > 0, since a bridge's strain is measured on it")
-    separation = lambda a, b: neighbours.min_image(x0[b] - x0[a], period)
+
+    def separation(a, b):
+        return neighbours.min_image(x0[b] - x0[a], period)
+
     size = bonds_lib.pair_size(radii, i, j)
     bonded = h < reach * r_mean * size
     table = bonds_lib.BondTable(i=i[bonded], j=j[bonded], h0=h[bonded])
@@ -284,6 +287,18 @@ def build_scene(packing, binder, *, rn, rb, C, prescribed, drive, support, struc
         r_mean=f(r_mean), kappa=jnp.zeros(capacity, dtype=float), width=f(width, dtype=float),
         structure=structure,
     )
+
+
+def widest_rn(radii, period: float, width: float = 0.0, contact_skin: float = 0.5) -> float:
+    """The largest ``rn`` (mean radii) whose pair search in ``build_scene`` fits a periodic length
+    ``period`` (packing length): the search reaches ``2 r_max + max(rn (1 + width) s_max,
+    contact_skin) r_mean`` (``s_max``: ``bonds.largest_pair_size``), and a period must hold twice
+    that (``neighbours.pairs_within_gap``). 0 where even the contact skin does not fit."""
+    radii = np.asarray(radii, dtype=float)
+    r_mean, room = float(radii.mean()), float(period) / 2.0 - 2.0 * float(radii.max())
+    if room < contact_skin * r_mean:
+        return 0.0
+    return room / (r_mean * bonds_lib.largest_pair_size(radii) * (1.0 + width))
 
 
 def bond_gap(s, scene: Scene):

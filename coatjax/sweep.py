@@ -118,8 +118,8 @@ def _geometry(test):
     from coatjax.bending import SUPPORT, ZONE
     from coatjax.tension import GRIP
 
-    return dict(grip=GRIP, periodic_width=False) if test == "tension" else dict(support=SUPPORT, zone=ZONE,
-                                                                                 periodic_width=False)
+    lengths = dict(grip=GRIP) if test == "tension" else dict(support=SUPPORT, zone=ZONE)
+    return dict(lengths, periodic_width=False)
 
 
 # The options a sweep takes, the same for every row: the bond model's and the load control's
@@ -134,8 +134,9 @@ def _setup(test, geometry):
     from coatjax.tension import tension_setup
 
     if test == "tension":
-        return lambda x, r, box: tension_setup(x, r, box, geometry["grip"], geometry["periodic_width"])
-    return lambda x, r, box: bending_setup(x, r, box, geometry["support"], geometry["zone"], geometry["periodic_width"])
+        return lambda x, r, box: tension_setup(x, r, box, geometry["grip"], periodic_width=geometry["periodic_width"])
+    return lambda x, r, box: bending_setup(x, r, box, geometry["support"], geometry["zone"],
+                                           periodic_width=geometry["periodic_width"])
 
 
 def _rows(packing, params):
@@ -221,7 +222,7 @@ def _sweep_rows(test, packings, rows, options, progress=False, vectorize=None) -
     from coatjax.packing import with_pvc
 
     t_start = time.perf_counter()
-    geometry = {k: _validate.boolean(k, options.get(k, v)) if isinstance(v, bool) else float(options.get(k, v))
+    geometry = {k: bool(_validate.boolean(k, options.get(k, v))) if isinstance(v, bool) else float(options.get(k, v))
                 for k, v in _geometry(test).items()}
     make_setup = _setup(test, geometry)
     model, control = configure(**{k: v for k, v in options.items() if k not in geometry})

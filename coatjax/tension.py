@@ -3,8 +3,9 @@
 The particles with ``x < grip`` are held fixed; those with ``x > box_x - grip`` are displaced by
 ``u`` in +x (their other components held). Stress is the x-force the moving grip needs,
 divided by ``box_y * box_z`` (3D) or ``box_y`` times one mean diameter (2D: a monolayer one
-particle deep). With ``periodic_width`` the width ``box_z`` is one period of a wider layer. Strain is ``u / L`` with the gauge length ``L`` the initial x-distance between
-the innermost particle centres of the two grips.
+particle deep). With ``periodic_width`` the width ``box_z`` is one period of a wider layer.
+Strain is ``u / L`` with the gauge length ``L`` the initial x-distance between the innermost
+particle centres of the two grips.
 """
 from __future__ import annotations
 
@@ -18,11 +19,11 @@ from coatjax.model import configure
 GRIP = 5.0
 
 
-def tension_setup(x, radii, box, grip: float, periodic: bool = False) -> Setup:
-    """Boundary conditions of the tension test on a packing (positions ``x``); ``periodic``: a
-    periodic width (``loading.width_period``)."""
+def tension_setup(x, radii, box, grip: float, *, periodic_width: bool = False) -> Setup:
+    """Boundary conditions of the tension test on a packing (positions ``x``), with a periodic
+    width or not (``loading.width_period``)."""
     _validate.positive("grip", grip, upper=float(box[0]) / 2)
-    period = width_period(box, periodic)
+    period = width_period(box, periodic_width)
     left, right = x[:, 0] < grip, x[:, 0] > box[0] - grip
     if not left.any() or not right.any() or (left & right).any():
         raise ValueError(f"grip={grip} must leave particles in both grips and a gauge between them; "
@@ -40,7 +41,8 @@ def tension_setup(x, radii, box, grip: float, periodic: bool = False) -> Setup:
     area = float(box[1]) * depth
     return Setup(prescribed=prescribed, drive=drive, support=np.zeros(x.shape[0], bool),
                  strain_per_u=1.0 / gauge, stress_per_load=1.0 / area, period=period,
-                 geometry=dict(gauge_length=gauge, cross_section=area, grip=float(grip), periodic_width=bool(periodic),
+                 geometry=dict(gauge_length=gauge, cross_section=area, grip=float(grip),
+                               periodic_width=bool(periodic_width),
                                fixed_particles=int(left.sum()), moving_particles=int(right.sum())))
 
 
@@ -58,7 +60,8 @@ def tension(packing, binder, rn=None, rb=None, *, grip=GRIP, periodic_width=Fals
         the particles across the two side faces, so the sample stands for a strip of an
         infinitely wide layer held at its width (plane strain along z), not a bar with two free
         side faces. The packing must be periodic along z (``coatjax.pack``'s are), and ``box_z``
-        at least twice the pair search's reach (about ``2 (2 + rn)`` mean radii).
+        at least twice the pair search's reach: ``rn`` at most ``scene.widest_rn`` (for equal
+        spheres ``box_z >= 2 (2 + rn)`` mean radii, ``rn (1 + smooth)`` with ``smooth``).
       model: a ``BondModel`` (bridges and contacts); default ``BondModel()``.
       control: a ``LoadControl`` (solver, its options, ``max_strain``, ``failure_drop``).
       progress: show a progress bar.
@@ -78,6 +81,6 @@ def tension(packing, binder, rn=None, rb=None, *, grip=GRIP, periodic_width=Fals
     _validate.positive("grip", grip)
     _validate.boolean("periodic_width", periodic_width)
     model, control = configure(model, control, rn=rn, rb=rb, **options)
-    return run_test("tension", lambda x, r, box: tension_setup(x, r, box, grip, periodic_width), packing, binder,
-                    model, control, extra_options=dict(grip=float(grip), periodic_width=bool(periodic_width)),
-                    progress=progress)
+    return run_test("tension", lambda x, r, box: tension_setup(x, r, box, grip, periodic_width=periodic_width),
+                    packing, binder, model, control,
+                    extra_options=dict(grip=float(grip), periodic_width=bool(periodic_width)), progress=progress)

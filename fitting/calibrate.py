@@ -143,7 +143,8 @@ def calibrate(targets, packing, *, stf, init, steps=20, optimizer=None, smooth=0
       residuals: ``"smooth"`` (fit the surrogate: residuals and Jacobian from one smooth run) or
         ``"hard"`` (fit the hard model: residuals from hard runs, the Jacobian from smooth ones).
       rn_range: ``(lo, hi)`` range of rn; default ``parameters.rn_range(packing)`` (for an
-        ensemble the narrowest: every packing keeps some bonds at its lower end).
+        ensemble the narrowest: every packing keeps some bonds at its lower end; with
+        ``periodic_width``, no higher than every packing's width allows, ``scene.widest_rn``).
       fixed: names of parameters held at their ``init`` value (e.g. ``("rn",)``; ``"A"`` holds
         every blend's A).
       progress: show loss and parameters while it runs.
@@ -175,7 +176,7 @@ def calibrate(targets, packing, *, stf, init, steps=20, optimizer=None, smooth=0
     packing = loss_lib.ensemble(packing)
     executor = loss_lib.schedule(executor)
     blends = tuple(dict.fromkeys(t.blend for t in targets))
-    space = Space(tuple(rn_range) if rn_range is not None else ensemble_rn_range(packing), blends)
+    space = Space(check_rn_range(rn_range, packing, options.get("periodic_width"), smooth), blends)
     free = np.array([n not in fixed for n in space.names()], dtype=float)
     stf = _per_blend("stf", stf, blends)
     values = np.array([t.value for t in targets], dtype=float)
@@ -294,11 +295,36 @@ def calibrate(targets, packing, *, stf, init, steps=20, optimizer=None, smooth=0
                                spread=np.asarray(state["spread"], dtype=float), schedule=executor.summary())
 
 
-def ensemble_rn_range(packings) -> tuple[float, float]:
+def ensemble_rn_range(packings, periodic_width=False, smooth=None) -> tuple[float, float]:
     """The rn range a fit may explore on every packing of an ensemble (``parameters.rn_range``
-    of each, intersected)."""
-    ranges = [packing_rn_range(p) for p in loss_lib.ensemble(packings)]
-    return max(lo for lo, _ in ranges), min(hi for _, hi in ranges)
+    of each, intersected). With ``periodic_width`` its upper end is also at most the largest rn
+    whose pair search fits each packing's width at the smooth width ``smooth``
+    (``scene.widest_rn``)."""
+    from coatjax import scene as scene_lib
+
+    packings = loss_lib.ensemble(packings)
+    ranges = [packing_rn_range(p) for p in packings]
+    lo, hi = max(lo for lo, _ in ranges), min(hi for _, hi in ranges)
+    if periodic_width is True:
+        hi = min([hi] + [scene_lib.widest_rn(p.radii, p.box[-1], smooth or 0.0) for p in packings])
+        if not hi > lo:
+            raise ValueError(f"periodic_width: no rn above {lo:.3g} fits the packings' widths; every width (box_z) "
+                             "must hold twice the pair search's reach (scene.widest_rn): use wider packings")
+    return lo, hi
+
+
+def check_rn_range(rn_range, packings, periodic_width=False, smooth=None) -> tuple[float, float]:
+    """``rn_range`` as given, or ``ensemble_rn_range``'s where it is None; refused where its upper
+    end is past what a periodic width allows."""
+    if rn_range is None:
+        return ensemble_rn_range(packings, periodic_width, smooth)
+    rn_range = tuple(rn_range)
+    if periodic_width is True and len(rn_range) == 2:
+        hi, allowed = _validate.scalar("rn_range[1]", rn_range[1]), ensemble_rn_range(packings, True, smooth)[1]
+        if hi > allowed:
+            raise ValueError(f"rn_range reaches rn = {hi:g}, but with periodic_width the packings' widths allow rn up "
+                             f"to {allowed:.4g} (scene.widest_rn): lower rn_range's upper end or use wider packings")
+    return rn_range
 
 
 def _values(space, z) -> np.ndarray:

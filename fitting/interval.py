@@ -35,7 +35,7 @@ import numpy as np
 
 from coatjax import _validate
 from fitting import loss as loss_lib
-from fitting.calibrate import Fit, _per_blend, ensemble_rn_range
+from fitting.calibrate import Fit, _per_blend, check_rn_range
 from fitting.parameters import Space
 
 
@@ -101,7 +101,8 @@ def rn_interval(fit, targets, packing, *, stf, level=0.95, smooth=None, step=0.0
       step: the smallest step away from the fit's rn (mean radii), > 0.
       refine: bisections of each crossing of the threshold (a whole number >= 0).
       ab_steps: Gauss-Newton steps in A, B at each rn at most (a whole number >= 0).
-      rn_range: ``(lo, hi)`` of rn, as for ``calibrate``; default ``ensemble_rn_range(packing)``.
+      rn_range: ``(lo, hi)`` of rn, as for ``calibrate``; default ``calibrate.ensemble_rn_range``
+        (with ``periodic_width``, at most ``scene.widest_rn``).
       executor: where the ensemble's members run, as for ``calibrate``.
       options: passed to ``cj.tension``/``cj.bending`` (the fit's own ``max_strain``, ``rb``, ...).
 
@@ -134,7 +135,7 @@ def rn_interval(fit, targets, packing, *, stf, level=0.95, smooth=None, step=0.0
         if len(bounds) != 2 or not 0.0 < _validate.scalar("rn_range[0]", bounds[0]) < _validate.scalar(
                 "rn_range[1]", bounds[1]):
             raise ValueError(f"rn_range must be (lo, hi) with 0 < lo < hi (mean radii), got {rn_range!r}")
-    space = Space(tuple(map(float, rn_range)) if rn_range is not None else ensemble_rn_range(packing), blends)
+    space = Space(check_rn_range(rn_range, packing, options.get("periodic_width"), smooth), blends)
     if space.labels != tuple(fit.labels):
         raise ValueError(f"the targets' blends give the labels {space.labels}, the fit's are {tuple(fit.labels)}")
     stf = _per_blend("stf", stf, blends)

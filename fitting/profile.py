@@ -106,8 +106,9 @@ def profile_rn(targets, packing, *, stf, init, inner=None, bounds=None, xtol=0.0
 
     packing = loss_lib.ensemble(packing)
     executor = loss_lib.schedule(executor)  # one for the whole search: its measurements carry over
-    lo, hi = tuple(map(float, bounds)) if bounds is not None else ensemble_rn_range(packing)
-    valid = ensemble_rn_range(packing)
+    valid = ensemble_rn_range(packing, options.get("periodic_width"),
+                              options.get("smooth", _CALIBRATE["smooth"].default))
+    lo, hi = tuple(map(float, bounds)) if bounds is not None else valid
     if not valid[0] <= lo < hi <= valid[1]:
         raise ValueError(f"bounds must satisfy {valid[0]:.4g} <= lo < hi <= {valid[1]:.4g} (rn_range of the packing), "
                          f"got ({lo}, {hi})")
@@ -189,7 +190,8 @@ def _rest_loss(rest, packing, params, stf, options, executor=None) -> tuple[floa
     kept = {k: v for k, v in options.items() if k not in defaults}  # the simulation's own options
     hard = options.get("residuals", defaults["residuals"].default) == "hard"
     blends = tuple(dict.fromkeys(t.blend for t in rest))
-    space = Space(ensemble_rn_range(packing), blends)
+    space = Space(ensemble_rn_range(packing, kept.get("periodic_width"), options.get("smooth", defaults["smooth"].default)),
+                  blends)
     prediction, _, spread, n = loss_lib.predict(
         rest, packing, space, space.to_z(params), stf=_per_blend("stf", stf, blends),
         smooth=None if hard else options.get("smooth", defaults["smooth"].default), executor=executor, **kept)

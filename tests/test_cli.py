@@ -384,7 +384,7 @@ def test_a_sweep_config_takes_binders_by_name_in_any_case_or_by_their_film_data(
     assert [(r["A"], r["B"], r["stf"]) for r in cfg["rows"]] == [(9.4, 24.0, 2.0), (15.5, 29.0, 0.41)]
     assert [r["binder"] for r in cfg["rows"]] == ["Zhu-77", "A=15.5,B=29,stf=0.41"]
     assert cfg["options"] == {"support": 4.0}
-    config.write_text('test = "tension"\ndim = 3\nsize = [30, 6, 8]\n[grid]\nrn = [1.0]\n[options]\n'
+    config.write_text('test = "tension"\ndim = 3\nsize = [30, 6, 8]\n[grid]\nbinder = ["zhu-77"]\n[options]\n'
                       'periodic_width = true\n')
     assert cli.sweep_config(config)["options"] == {"periodic_width": True}
     config.write_text('test = "bending"\ndim = 2\nsize = [24, 8]\n[grid]\nrn = [0.9, 1.1]\n'

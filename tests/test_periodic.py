@@ -1,21 +1,37 @@
 """The periodic width: its pair search, its exact lattice solution, and its invariance under a
 shift along the width (which a sample with free side faces does not have)."""
+import dataclasses
+import itertools
+
 import numpy as np
 import pytest
 
 import coatjax as cj
-from coatjax import neighbours
+from coatjax import loading, neighbours
+from coatjax.model import configure
+from coatjax.tension import tension_setup
 from conftest import lattice
 
 SPACING, GAP = 2.1, 0.1
 
 
 def _brute_pairs(x, radii, max_gap, period):
-    """Every pair i < j with nearest-image surface gap below ``max_gap``, by all N^2 separations."""
-    d = neighbours.min_image(x[None, :, :] - x[:, None, :], period)
-    h = np.linalg.norm(d, axis=-1) - radii[:, None] - radii[None, :]
+    """Every pair i < j with nearest-image surface gap below ``max_gap``: all N^2 separations, each
+    the shortest over the images shifted by -1, 0 and +1 periods along every periodic axis."""
+    shifts = [np.array(s) * period for s in itertools.product(*[(-1, 0, 1) if p > 0 else (0,) for p in period])]
+    d = x[None, :, :] - x[:, None, :]
+    dist = np.min([np.linalg.norm(d + s, axis=-1) for s in shifts], axis=0)
+    h = dist - radii[:, None] - radii[None, :]
     i, j = np.nonzero(np.triu(h < max_gap, 1))
     return i, j, h[i, j]
+
+
+def test_min_image_wraps_periodic_axes_only():
+    period = np.array([0.0, 0.0, 10.0])
+    d = np.array([[3.0, -7.0, 6.0], [0.0, 0.0, -6.0], [0.0, 0.0, 4.9], [1.0, 1.0, 25.0]])
+    np.testing.assert_allclose(neighbours.min_image(d, period), [[3.0, -7.0, -4.0], [0.0, 0.0, 4.0],
+                                                                 [0.0, 0.0, 4.9], [1.0, 1.0, 5.0]])
+    assert neighbours.min_image(d, None) is d
 
 
 def _shifted(packing, s):
@@ -38,6 +54,27 @@ def test_periodic_search_matches_brute_force(small_3d, periodic_axes, max_gap):
     np.testing.assert_allclose(got[2], want[2], rtol=0, atol=1e-12)
     free = neighbours.pairs_within_gap(x, radii, box, max_gap)
     assert got[0].size > free[0].size  # pairs across the faces are found
+
+
+def test_periodic_search_on_a_width_that_the_rounded_cutoff_spans_both_ways():
+    """A period of 6.3 against a reach of 3.1 (2 radii + a gap of 1.1) is allowed (6.3 >= 6.2), but
+    the neighbour list's cutoff, rounded up to 3.22, then meets some pairs both directly and across
+    the face: two layers 3.15 apart in z, jittered, so that some of those pairs are bonded."""
+    grid = np.stack(np.meshgrid(np.arange(8), np.arange(3), np.arange(2), indexing="ij"), -1).reshape(-1, 3)
+    x = np.column_stack([(grid[:, 0] + 0.5) * 2.1, (grid[:, 1] + 0.5) * 2.1, 0.8 + 3.15 * grid[:, 2]])
+    x += np.random.default_rng(0).uniform(-0.04, 0.04, x.shape)
+    radii, box, gap = np.ones(len(x)), np.array([16.8, 6.3, 6.3]), 1.1
+    period = np.array([0.0, 0.0, box[2]])
+    got = neighbours.pairs_within_gap(x, radii, box, gap, period=period)
+    want = _brute_pairs(x, radii, gap, period)
+    for g, w in zip(got, want):
+        np.testing.assert_allclose(g, w, rtol=0, atol=1e-12)
+    assert len(set(zip(got[0].tolist(), got[1].tolist()))) == got[0].size  # no pair twice
+    cutoff = 2.0 ** (np.ceil(16.0 * np.log2(2.0 + gap)) / 16.0)
+    dz = np.abs(x[got[1], 2] - x[got[0], 2])
+    both_ways = (dz > 1.0) & (np.hypot(dz, np.linalg.norm(x[got[1], :2] - x[got[0], :2], axis=1)) < cutoff) & (
+        np.hypot(box[2] - dz, np.linalg.norm(x[got[1], :2] - x[got[0], :2], axis=1)) < cutoff)
+    assert both_ways.any()  # the case this test is for did occur
 
 
 def test_overlaps_are_found_across_the_periodic_face():
@@ -64,8 +101,13 @@ def test_periodic_lattice_matches_free_lattice_and_hand_derivation(binder):
     free = cj.tension(packing, binder, rn=0.5, grip=1.5)
     closed = cj.tension(packing, binder, rn=0.5, grip=1.5, periodic_width=True)
     assert closed.info["bonds"] - free.info["bonds"] == shape[0] * shape[1]
-    assert closed.options["periodic_width"] is True and free.options["periodic_width"] is False
-    assert closed.info["geometry"]["periodic_width"] is True
+    # every bond, across the faces too, joins nearest neighbours: its reference length is the spacing
+    model, control = configure(None, None, rn=0.5)
+    job = loading.prepare("tension", lambda x, r, box: tension_setup(x, r, box, 1.5, periodic_width=True), packing,
+                          binder, model, control, extra_options={})
+    real = np.asarray(job.scene.bond_mask) > 0
+    np.testing.assert_allclose(np.asarray(job.scene.d0)[real], SPACING, rtol=1e-12)
+    np.testing.assert_allclose(np.abs(np.asarray(job.scene.sep0)[real]).sum(axis=1), SPACING, rtol=1e-12)
     for figure in ("modulus", "max_stress", "strain_at_failure"):
         assert getattr(closed, figure) == pytest.approx(getattr(free, figure), rel=1e-9)
     chains = shape[1] * shape[2]
@@ -140,15 +182,39 @@ def test_the_width_study_finds_the_narrowest_width_within_tolerance_of_the_wides
                  strain_at_failure=1.0) for (w, p), values in table.items() for k, v in enumerate(values)]
     found = {(e["figure"], e["periodic"]): e for e in study.convergence(rows, 0.05)}
     assert found[("modulus", True)]["ratio"] == pytest.approx([0.8, 0.97, 1.06, 1.0])
-    # 14 is 6 % off, so only 20 counts: "within from" needs every wider width within too
-    assert found[("modulus", True)]["within"] == 20.0
+    # the reference (periodic, 20) is left out, and 14 is 6 % off: no width shows convergence
+    assert found[("modulus", True)]["within"] is None
+    # free: 20 is within 5 %, 14 is not; "within from" needs every wider width within too
     assert found[("modulus", False)]["within"] == 20.0 and found[("modulus", False)]["ratio"][0] == pytest.approx(0.5)
-    assert found[("max_stress", False)]["within"] == 7.0
+    assert found[("max_stress", False)]["within"] == 7.0 and found[("max_stress", True)]["within"] == 7.0
     faces = {e["figure"]: e for e in study.side_faces(rows)}["modulus"]
     # paired by seed: width 10 has a free run for seed 0 only, so its periodic seed 1 is left out
     assert faces["mean"] == pytest.approx([0.5 / 0.8, 0.8 / 0.96, 0.9 / 1.06, 0.96 / 1.0])
     assert faces["seeds"] == [1, 1, 1, 1]
+    assert found[("modulus", True)]["seeds"] == 1
     rows = [r for r in rows if not (r["periodic"] is False and r["width"] == 20.0)]
     rows += [dict(rows[0], periodic=False, width=20.0, modulus=0.9)]
     assert {(e["figure"], e["periodic"]): e for e in study.convergence(rows, 0.05)}[("modulus", False)]["within"] is None
-    assert found[("modulus", True)]["seeds"] == 1
+
+
+def test_widest_rn_is_where_the_width_check_starts_and_fits_keep_below_it(small_3d):
+    from coatjax import scene as scene_lib
+    from fitting.calibrate import check_rn_range, ensemble_rn_range
+
+    binder = cj.binder_from_table("zhu", 58)
+    widest = scene_lib.widest_rn(small_3d.radii, small_3d.box[2])
+    assert 1.0 < widest < 2.0  # box_z = 8 radii: rn up to about 2
+    model, control = configure(None, None)
+    setup = lambda x, r, box: tension_setup(x, r, box, 5.0, periodic_width=True)
+    loading.prepare("tension", setup, small_3d, binder, dataclasses.replace(model, rn=widest * (1 - 1e-6)), control,
+                    extra_options={})
+    with pytest.raises(ValueError, match="too narrow"):
+        loading.prepare("tension", setup, small_3d, binder, dataclasses.replace(model, rn=widest * (1 + 1e-6)),
+                        control, extra_options={})
+    smooth_widest = scene_lib.widest_rn(small_3d.radii, small_3d.box[2], 0.05)
+    assert smooth_widest == pytest.approx(widest / 1.05)
+    assert ensemble_rn_range(small_3d, True, 0.05)[1] == pytest.approx(smooth_widest)
+    assert ensemble_rn_range(small_3d)[1] == 2.0
+    with pytest.raises(ValueError, match="rn_range reaches rn = 2"):
+        check_rn_range((0.5, 2.0), small_3d, True, 0.05)
+    assert check_rn_range((0.5, 1.5), small_3d, True, 0.05) == (0.5, 1.5)
