@@ -546,8 +546,9 @@ def width_study(res: Results) -> str:
             "figure at each width over the widest periodic sample's, and the narrowest width from which every "
             f"wider one is within {pct(m['tolerance'], 2)} of it, the reference itself left out (\"-\": not the "
             "widest free one, nor the periodic one below the reference) "
-            f"({m['runs']} runs, {m['invalid']} not valid, {num(m['runs_s'] / 60, 3)} min of runs). In brackets: "
-            "the spread over seeds, (largest - smallest) / mean.", ""]
+            f"({m['runs']} runs, {m['invalid']} not valid (`valid` false; the ratios include them), "
+            f"{num(m['runs_s'] / 60, 3)} min of runs). In brackets: the spread over seeds, (largest - smallest) / "
+            "mean.", ""]
     spread = lambda v: "" if v is None else f" ({pct(v, 2)})"
     body = [[e["binder"], e["test"], FIGURE_NAMES[e["figure"]], "periodic" if e["periodic"] else "free",
              *(num(r, 3) + spread(v) for r, v in zip(e["ratio"], e["spread"])),

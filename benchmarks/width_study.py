@@ -55,6 +55,7 @@ def _read(path):
         for k in ("width", "modulus", "max_stress", "strain_at_failure", "run_time", "binder_E"):
             r[k] = float(r[k])
         r["seed"], r["periodic"] = int(r["seed"]), r["periodic"] == "True"
+        r["failed"], r["valid"] = r["failed"] == "True", r["valid"] == "True"
         r["particles"], r["bonds"] = int(r["particles"]), int(r["bonds"])
     return rows
 
@@ -164,7 +165,7 @@ def main(argv=None):
     ap.add_argument("--length", type=float, default=60.0, help="sample length, radii (default 60)")
     ap.add_argument("--thickness", type=float, default=8.0, help="sample thickness, radii (default 8)")
     ap.add_argument("--widths", type=float, nargs="+", default=[7.0, 10.0, 14.0, 20.0, 28.0])
-    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--binders", nargs="+", default=["zhu-38", "zhu-77"], help="Table 1 names (stiff, soft)")
     ap.add_argument("--tolerance", type=float, default=0.05)
     ap.add_argument("--out", type=Path, default=Path("docs/results"))

@@ -168,7 +168,7 @@ def test_periodic_width_refuses_what_it_cannot_mean(small_2d):
         cj.tension(cut, binder, rn=0.5, grip=1.5, periodic_width=True)
 
 
-def test_the_width_study_finds_the_narrowest_width_within_tolerance_of_the_widest_periodic_one():
+def test_the_width_study_finds_the_narrowest_width_within_tolerance_of_the_widest_periodic_one(tmp_path):
     import importlib.util
     from pathlib import Path
 
@@ -178,8 +178,12 @@ def test_the_width_study_finds_the_narrowest_width_within_tolerance_of_the_wides
     # periodic: 0.80, 0.97, 1.06, 1 (the reference); free: 0.5, 0.8, 0.9, 0.96 (two seeds, averaged)
     table = {(7.0, True): [0.8], (10.0, True): [0.96, 0.98], (14.0, True): [1.06], (20.0, True): [1.0],
              (7.0, False): [0.5], (10.0, False): [0.8], (14.0, False): [0.9], (20.0, False): [0.96]}
-    rows = [dict(binder="b", test="tension", width=w, periodic=p, seed=k, modulus=v, max_stress=1.0,
-                 strain_at_failure=1.0) for (w, p), values in table.items() for k, v in enumerate(values)]
+    rows = [dict(binder="b", test="tension", width=w, periodic=p, seed=k, particles=10, bonds=20, modulus=v,
+                 max_stress=1.0, strain_at_failure=1.0, failed=True, valid=k == 0, run_time=1.0, binder_E=1.0)
+            for (w, p), values in table.items() for k, v in enumerate(values)]
+    # a resumed study reads its CSV back as it wrote it: booleans stay booleans (a "False" is not valid)
+    study._write(rows, tmp_path / "width_study.csv")
+    assert study._read(tmp_path / "width_study.csv") == rows
     found = {(e["figure"], e["periodic"]): e for e in study.convergence(rows, 0.05)}
     assert found[("modulus", True)]["ratio"] == pytest.approx([0.8, 0.97, 1.06, 1.0])
     # the reference (periodic, 20) is left out, and 14 is 6 % off: no width shows convergence
