@@ -50,7 +50,8 @@ def width_period(box, periodic: bool):
     sample periodic with length ``box_z``, its length and thickness keeping their free faces.
 
     The period is fixed: the sample stands for a strip of a layer that is infinitely wide and
-    does not change its width (plane strain along z), where free side faces let it contract."""
+    does not change its width (plane strain along z); free side faces instead let a sample
+    contract across its width."""
     _validate.boolean("periodic_width", periodic)
     if not periodic:
         return None

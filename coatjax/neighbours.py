@@ -60,8 +60,8 @@ def pairs_within_gap(positions, radii, box, max_gap: float, period=None):
 
     Free space by default: a test sample has real ends and surfaces. ``period`` (dim,) lengths
     (packing length) makes the axes where it is > 0 periodic with that length (a periodic width,
-    ``loading.width_period``): the positions must lie in
-    ``[0, period)`` along them, and a pair's gap is that of its nearest image (``min_image``).
+    ``loading.width_period``): the positions must lie in ``[0, period)`` along them, and a pair's
+    gap is that of its nearest image (``min_image``).
     Each such period must be at least twice the search reach ``2 max(radii) + max_gap``, so that
     no pair meets two images of the other particle (a ``ValueError`` says so otherwise).
 

@@ -207,10 +207,10 @@ def build_scene(packing, binder, *, rn, rb, C, prescribed, drive, support, struc
     stiffness bounds skip padded slots.
 
     ``period``: None for a sample in free space, or (dim,) lengths (packing length), > 0 along the
-    axes that are periodic (``neighbours.pairs_within_gap``; ``widest_rn`` the largest rn it fits). A pair across a periodic face is found at its
-    nearest image, and its reference separation ``sep0`` is that image's: every term of the
-    energy is then a function of ``disp[j] - disp[i] + sep0``, so the solvers need to know
-    nothing else of the period.
+    axes that are periodic (``neighbours.pairs_within_gap``; ``widest_rn`` is the largest rn a
+    period fits). A pair across a periodic face is found at its nearest image, and its reference
+    separation ``sep0`` is that image's: every term of the energy is then a function of
+    ``disp[j] - disp[i] + sep0``, so the solvers need to know nothing else of the period.
     """
     radii = np.asarray(packing.radii, dtype=float)
     x0 = np.asarray(packing.positions, dtype=float)

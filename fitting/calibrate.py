@@ -305,7 +305,7 @@ def ensemble_rn_range(packings, periodic_width=False, smooth=None) -> tuple[floa
     packings = loss_lib.ensemble(packings)
     ranges = [packing_rn_range(p) for p in packings]
     lo, hi = max(lo for lo, _ in ranges), min(hi for _, hi in ranges)
-    if periodic_width is True:
+    if periodic_width:
         hi = min([hi] + [scene_lib.widest_rn(p.radii, p.box[-1], smooth or 0.0) for p in packings])
         if not hi > lo:
             raise ValueError(f"periodic_width: no rn above {lo:.3g} fits the packings' widths; every width (box_z) "
@@ -319,7 +319,7 @@ def check_rn_range(rn_range, packings, periodic_width=False, smooth=None) -> tup
     if rn_range is None:
         return ensemble_rn_range(packings, periodic_width, smooth)
     rn_range = tuple(rn_range)
-    if periodic_width is True and len(rn_range) == 2:
+    if periodic_width and len(rn_range) == 2:
         hi, allowed = _validate.scalar("rn_range[1]", rn_range[1]), ensemble_rn_range(packings, True, smooth)[1]
         if hi > allowed:
             raise ValueError(f"rn_range reaches rn = {hi:g}, but with periodic_width the packings' widths allow rn up "
