@@ -65,13 +65,6 @@ def _read(path):
     return [r for r in rows if np.isfinite(r["modulus"])]
 
 
-def _write(rows, path):
-    with io.atomic(path) as tmp, open(tmp, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=COLUMNS)
-        w.writeheader()
-        w.writerows(rows)
-
-
 def plan(seeds, seeds_2d, binder_2d, size_3d):
     runs = []
     for seed in seeds:
@@ -198,7 +191,7 @@ def main(argv=None):
                          strain_at_failure=result.strain_at_failure, failed=bool(result.failed),
                          valid=bool(result.valid), run_time=result.run_time, binder_E=binder.E, binder_A=binder.A,
                          binder_stf=binder.stf))
-        _write(rows, csv_path)
+        io.write_rows_csv(rows, csv_path, COLUMNS)
         print(f"[{k + 1}/{len(todo)}] {part} {kind:5s} {name:10s} {test:8s} seed {seed}: {packing.n} particles, "
               f"E {result.modulus:.4g} MPa, peak {result.max_stress:.4g} MPa, eps_f {result.strain_at_failure:.3g}, "
               f"{result.run_time:.1f} s", flush=True)

@@ -28,7 +28,6 @@ Writes ``solver_scaling.json``, ``solver_scaling.csv`` and ``solver_scaling.png`
 Usage: ``python benchmarks/solver_scaling.py --out docs/results``.
 """
 import argparse
-import csv
 import json
 import os
 import statistics
@@ -207,11 +206,8 @@ def main():
     from coatjax import io
 
     io.write_json(dict(meta=meta, results=results), out / "solver_scaling.json")
-    with open(out / "solver_scaling.csv", "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=COLUMNS, extrasaction="ignore")
-        writer.writeheader()
-        for r in results:
-            writer.writerow({k: ("x".join(map(str, r[k])) if k == "shape" and k in r else r.get(k)) for k in COLUMNS})
+    io.write_rows_csv([{k: ("x".join(map(str, r[k])) if k == "shape" and k in r else r.get(k)) for k in COLUMNS}
+                       for r in results], out / "solver_scaling.csv", COLUMNS)
     plot(results, out / "solver_scaling.png")
     print(f"wrote {out / 'solver_scaling.json'}, .csv and .png")
 

@@ -22,7 +22,6 @@ Usage: ``python benchmarks/width_study.py --out docs/results``.
 """
 import argparse
 import csv
-import json
 import os
 import platform
 import sys
@@ -58,13 +57,6 @@ def _read(path):
         r["failed"], r["valid"] = r["failed"] == "True", r["valid"] == "True"
         r["particles"], r["bonds"] = int(r["particles"]), int(r["bonds"])
     return rows
-
-
-def _write(rows, path):
-    with io.atomic(path) as tmp, open(tmp, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=COLUMNS)
-        w.writeheader()
-        w.writerows(rows)
 
 
 def convergence(rows, tolerance):
@@ -193,7 +185,7 @@ def main(argv=None):
                          bonds=result.info["bonds"], modulus=result.modulus, max_stress=result.max_stress,
                          strain_at_failure=result.strain_at_failure, failed=bool(result.failed),
                          valid=bool(result.valid), run_time=result.run_time, binder_E=binder.E))
-        _write(rows, csv_path)
+        io.write_rows_csv(rows, csv_path, COLUMNS)
         print(f"[{k + 1}/{len(todo)}] {name} {test} width {width:g} {'periodic' if periodic else 'free'} seed {seed}: "
               f"E {result.modulus:.5g} MPa, peak {result.max_stress:.5g} MPa, failure {result.strain_at_failure:.4g} "
               f"({result.run_time:.1f} s)", flush=True)
@@ -205,8 +197,7 @@ def main(argv=None):
                 python=platform.python_version(), wall_s=time.perf_counter() - t_start, pack_s=pack_times,
                 runs_s=float(sum(r["run_time"] for r in rows)),
                 runs=len(rows), invalid=sum(not r["valid"] for r in rows))
-    with io.atomic(json_path) as tmp:
-        Path(tmp).write_text(json.dumps(dict(meta=meta, convergence=summary, side_faces=faces), indent=1))
+    io.write_json(dict(meta=meta, convergence=summary, side_faces=faces), json_path)
     figure(rows, args.out / "width_study.png", (args.length, args.thickness))
     for entry in summary:
         print(f"{entry['binder']} {entry['test']} {entry['figure']} {'periodic' if entry['periodic'] else 'free'}: "

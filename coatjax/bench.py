@@ -35,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
+from coatjax import io
 from coatjax.summary import FIGURES
 
 # Bending needs a sample at least two pull-up zones (40 radii) long, also at the size knob's 0.7.
@@ -242,11 +243,8 @@ def run(out, quick=False, repeats=3, dims=(2, 3), tests=("tension", "bending"), 
 
 
 def write_csv(rows, path) -> Path:
-    with open(path, "w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=list(COLUMNS))
-        writer.writeheader()
-        writer.writerows(rows)
-    return Path(path)
+    """``bench.csv``: one row per run, columns ``COLUMNS`` (``io.write_rows_csv``)."""
+    return io.write_rows_csv(rows, path, COLUMNS)
 
 
 def read_csv(path) -> list[dict]:

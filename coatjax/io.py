@@ -174,6 +174,17 @@ def write_summary_json(result, path, packing=None, extra: dict | None = None) ->
     return path
 
 
+def write_rows_csv(rows, path, columns) -> Path:
+    """Write ``rows`` (dicts) to ``path`` as CSV with the header ``columns``, atomically
+    (:func:`atomic`); keys outside ``columns`` are left out, missing ones left empty."""
+    path = Path(path)
+    with atomic(path) as tmp, open(tmp, "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=list(columns), extrasaction="ignore")
+        writer.writeheader()
+        writer.writerows(rows)
+    return path
+
+
 def write_json(data, path) -> Path:
     """Write any JSON-able dict (NumPy scalars and arrays allowed) to ``path``."""
     path = Path(path)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import coatjax as cj
-from coatjax import loading, neighbours
+from coatjax import io, loading, neighbours
 from coatjax.model import configure
 from coatjax.tension import tension_setup
 from conftest import lattice
@@ -182,7 +182,7 @@ def test_the_width_study_finds_the_narrowest_width_within_tolerance_of_the_wides
                  max_stress=1.0, strain_at_failure=1.0, failed=True, valid=k == 0, run_time=1.0, binder_E=1.0)
             for (w, p), values in table.items() for k, v in enumerate(values)]
     # a resumed study reads its CSV back as it wrote it: booleans stay booleans (a "False" is not valid)
-    study._write(rows, tmp_path / "width_study.csv")
+    io.write_rows_csv(rows, tmp_path / "width_study.csv", study.COLUMNS)
     assert study._read(tmp_path / "width_study.csv") == rows
     found = {(e["figure"], e["periodic"]): e for e in study.convergence(rows, 0.05)}
     assert found[("modulus", True)]["ratio"] == pytest.approx([0.8, 0.97, 1.06, 1.0])
