@@ -1,10 +1,11 @@
 """Cost per particle per step from 10^3 to 10^6 particles, and the bond update rate against memory bandwidth.
 
-Synthetic 3D scenes, not jammed packings (``cj.pack`` is far too slow at these sizes): a simple
-cubic lattice of unit spheres (radius 1) with centre spacing 2.05 (surface gaps 0.05), jittered
-by up to 0.01 per coordinate (fixed seed), in a cube of ``round(N^(1/3))`` particles a side. With
-``rn = 1`` (gap below one radius) each particle bonds to its 6 face and 12 edge neighbours
-(the edge gap is 2.05 sqrt 2 - 2 = 0.90), so about 9 bonds per particle (fewer at the surfaces).
+Synthetic 3D scenes, not jammed packings (``cj.pack`` takes 16 min at 10^5 particles and far
+longer at 10^6): a simple cubic lattice of unit spheres (radius 1) with centre spacing 2.05
+(surface gaps 0.05), jittered by up to 0.01 per coordinate (fixed seed), in a cube of
+``round(N^(1/3))`` particles a side. With ``rn = 1`` (gap below one radius) each particle bonds
+to its 6 face and 12 edge neighbours (the edge gap is 2.05 sqrt 2 - 2 = 0.90), so about 9 bonds
+per particle (fewer at the surfaces).
 The scene is built by ``scene.build_scene`` as a tension test (``tension_setup``, grip 5,
 ``rn = rb = 1``, ``Structure(dim=3, contact=False)``, Zhu 58 % binder); its bond search is
 jax-md's neighbour list (``neighbours.pairs_within_gap``), or with ``--search kdtree`` (also the

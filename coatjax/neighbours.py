@@ -7,8 +7,8 @@ Three searches, for three kinds of geometry, all here:
   at set-up.
 - ``overlapping_pairs``: a deformed sample after a run, by scipy's k-d tree: its extent follows
   the deformation, which a cell list would compile anew for.
-- ``periodic_pairs``: the packing generator's periodic box, by a NumPy cell list: jamming
-  rebuilds its list hundreds of times, and must round alike on every CPU (``packing``).
+- ``periodic_pairs``: the packing generator's periodic box, by a cell list compiled with numba:
+  jamming rebuilds its list hundreds of times, and must round alike on every CPU (``packing``).
 """
 from __future__ import annotations
 
@@ -21,6 +21,7 @@ import sys
 import types
 
 import jax.numpy as jnp
+import numba
 import numpy as np
 
 
@@ -192,45 +193,98 @@ def overlapping_pairs(x, radii, keep=None, period=None):
 def periodic_pairs(positions: np.ndarray, box: np.ndarray, reach: float):
     """All pairs ``i < j`` whose minimum-image distance is below ``reach`` (periodic box).
 
-    A NumPy cell list: cells of side >= reach, each pair of neighbouring cells visited once, the
-    candidates generated without padding (``np.repeat`` over cell occupancies). An axis with fewer
-    than 3 such cells is kept as one cell (all pairs along it are candidates), which keeps thin
-    boxes exact. jax-md's neighbour list does the same job, but on a CPU its rebuild costs
-    ~50 ms for 1500 particles and the first relaxation from random centres needs hundreds.
+    A cell list compiled with numba: cells of side >= reach, each pair of neighbouring cells
+    visited once. An axis with fewer than 3 such cells is kept as one cell (all pairs along it
+    are candidates), which keeps thin boxes exact. jax-md's neighbour list does the same job,
+    but on a CPU its rebuild costs ~50 ms for 1500 particles and the first relaxation from
+    random centres needs hundreds.
 
-    Returns (i, j) int arrays.
+    The pairs come in a fixed order: by cell offset (in ``itertools.product`` order, each pair
+    of cells once), then by particle ``a``, then by the other particle's index within its cell.
+    The jamming sums its forces in this order, so the order is part of what makes a seed's
+    packing the same everywhere (``packing._Relaxer``).
+
+    Returns (i, j) int64 arrays.
     """
-    n, dim = positions.shape
+    positions = np.ascontiguousarray(positions, dtype=np.float64)
+    box = np.ascontiguousarray(box, dtype=np.float64)
     cells = np.floor(box / reach).astype(np.int64)
     cells = np.where(cells >= 3, cells, 1)
-    coord = np.minimum((positions / box * cells).astype(np.int64), cells - 1)
-    flat = np.ravel_multi_index(coord.T, cells)
-    ncell = int(np.prod(cells))
-    order = np.argsort(flat, kind="stable")
-    counts = np.bincount(flat, minlength=ncell)
-    starts = np.cumsum(counts) - counts
-    cell_coord = np.array(np.unravel_index(np.arange(ncell), cells)).T  # (ncell, dim)
     axes = [(-1, 0, 1) if c >= 3 else (0,) for c in cells]
-    out_i, out_j = [], []
-    for offset in itertools.product(*axes):
-        nonzero = [o for o in offset if o != 0]
-        if nonzero and nonzero[0] < 0:
-            continue  # the opposite offset visits this pair of cells
-        other = np.ravel_multi_index(((cell_coord + offset) % cells).T, cells)[flat]  # per particle
-        cnt = counts[other]
-        a = np.repeat(np.arange(n), cnt)
-        k = np.arange(a.size) - np.repeat(np.cumsum(cnt) - cnt, cnt)
-        b = order[np.repeat(starts[other], cnt) + k]
-        if not nonzero:
-            keep = a < b
-            a, b = a[keep], b[keep]
-        d = positions[a] - positions[b]
-        d -= box * np.round(d / box)
-        close = squared_norms(d) < reach**2
-        out_i.append(a[close])
-        out_j.append(b[close])
-    i, j = np.concatenate(out_i), np.concatenate(out_j)
-    return np.minimum(i, j), np.maximum(i, j)
+    # Each pair of neighbouring cells once: the offsets whose first nonzero entry is positive.
+    offsets = np.array([o for o in itertools.product(*axes) if next((x for x in o if x), 1) > 0],
+                       dtype=np.int64).reshape(-1, box.size)
+    # Room for 1.25 times the pairs of a uniform density, so that one pass fills it; a second
+    # pass, sized by the first's count, where the particles are more clustered than that.
+    n, dim = positions.shape
+    ball = math.pi * reach**2 if dim == 2 else 4.0 / 3.0 * math.pi * reach**3
+    room = min(int(1.25 * n * n * ball / (2.0 * float(np.prod(box)))) + 64, n * (n - 1) // 2)
+    i, j = np.empty(room, np.int64), np.empty(room, np.int64)
+    count = _cell_pairs(positions, box, cells, offsets, float(reach), i, j)
+    if count > room:
+        i, j = np.empty(count, np.int64), np.empty(count, np.int64)
+        _cell_pairs(positions, box, cells, offsets, float(reach), i, j)
+    return i[:count], j[:count]
+
+
+@numba.njit(cache=True, nogil=True)
+def _cell_pairs(positions, box, cells, offsets, reach, out_i, out_j):
+    """The cell-list pass of ``periodic_pairs``: counts the pairs closer than ``reach`` and
+    writes (``min, max`` of the two indices) as many of them as ``out_i`` and ``out_j`` hold.
+    Distances round as NumPy's ``d - box round(d / box)`` and a left-to-right sum of squares do."""
+    n, dim = positions.shape
+    ncell = 1
+    for c in range(dim):
+        ncell *= cells[c]
+    coord = np.empty((n, dim), np.int64)
+    flat = np.empty(n, np.int64)
+    for a in range(n):
+        f = 0
+        for c in range(dim):
+            k = min(np.int64(positions[a, c] / box[c] * np.float64(cells[c])), cells[c] - 1)
+            coord[a, c] = k
+            f = f * cells[c] + k
+        flat[a] = f
+    counts = np.zeros(ncell, np.int64)
+    for a in range(n):
+        counts[flat[a]] += 1
+    starts = np.empty(ncell, np.int64)
+    total = 0
+    for q in range(ncell):
+        starts[q] = total
+        total += counts[q]
+    order = np.empty(n, np.int64)  # particles by cell, in index order within a cell
+    fill = starts.copy()
+    for a in range(n):
+        order[fill[flat[a]]] = a
+        fill[flat[a]] += 1
+    reach2 = reach * reach
+    m = 0
+    for o in range(offsets.shape[0]):
+        same_cell = True
+        for c in range(dim):
+            if offsets[o, c] != 0:
+                same_cell = False
+        for a in range(n):
+            other = 0
+            for c in range(dim):
+                other = other * cells[c] + (coord[a, c] + offsets[o, c]) % cells[c]
+            for k in range(counts[other]):
+                b = order[starts[other] + k]
+                if same_cell and b <= a:
+                    continue
+                d2 = 0.0
+                for c in range(dim):
+                    x = positions[a, c] - positions[b, c]
+                    if 2.0 * abs(x) >= box[c]:  # else rint(x / L) = 0 and x is its own image
+                        x = x - box[c] * np.rint(x / box[c])
+                    d2 = x * x if c == 0 else d2 + x * x
+                if d2 < reach2:
+                    if m < out_i.size:
+                        out_i[m] = min(a, b)
+                        out_j[m] = max(a, b)
+                    m += 1
+    return m
 
 
 def squared_norms(d):

@@ -53,8 +53,9 @@ import functools
 import itertools
 import math
 import operator
-from typing import Optional, Sequence
+from typing import Callable, NamedTuple, Optional, Sequence
 
+import numba
 import numpy as np
 
 from coatjax import _validate
@@ -67,7 +68,7 @@ __all__ = ["Packing", "pack", "with_pvc", "packing_report", "MIN_PVC", "DEFAULT_
 #: Lowest pigment volume concentration accepted by :func:`pack` and :func:`with_pvc`.
 MIN_PVC = 0.05
 #: Most particles :func:`pack` makes with a size distribution (a guard against a box far larger
-#: than the particles; the jamming costs about 0.3 ms per particle and relaxation step).
+#: than the particles; the jamming costs about 0.7 us per particle and FIRE step with one).
 MAX_PARTICLES = 1_000_000
 #: CPVC that a pressed 2D monolayer stands for (the area fraction of discs is not a PVC).
 DEFAULT_CPVC = 0.63
@@ -298,8 +299,10 @@ def pack(
     diameter and a last relaxation just below it where every overlap vanishes; then the common
     radius ``r* = d_min / (2 + min_gap)`` (see the module docstring). In 2D the result is a
     monolayer of discs "pressed into the region"; equal discs partly crystallise into hexagonal
-    patches. Costs ~5 s of CPU for (100, 10, 10) (1528 spheres) or (300, 30) (2492 discs) on
-    two cores, including ~1.5 s of compilation per new box shape.
+    patches. Costs about 3 s for (100, 10, 10) (1528 spheres) and 7 s for (300, 30) (2492
+    discs) on a 2-core machine; the time grows as the particles times the FIRE steps, which grow
+    with the box (docs/performance.md, *Packing cost*). The compiled passes are built once per
+    machine (about 4 s) and cached on disk by numba.
 
     Args:
       dim: 2 or 3.
@@ -493,15 +496,18 @@ class _Relaxer:
     over a Verlet list of the pairs within ``cutoff + skin`` (``cutoff`` the largest contact
     distance used; ``_skin``), rebuilt once some particle has moved half the skin.
 
-    Written in NumPy, not JAX, so that a seed gives the same packing on every CPU. Jamming is
+    NumPy and numba, not JAX, so that a seed gives the same packing on every CPU. Jamming is
     chaotic in the last bit of the forces, and XLA compiles for the host's instruction set:
     seed 0 of a 3D 20 x 5 x 5 box jammed to different centres (and radii differing in the 10th
     digit) with ``XLA_FLAGS=--xla_cpu_max_isa=AVX`` and with AVX2, whose fused multiply-adds
     round once instead of twice, and 3D 100 x 10 x 10 gave 8 788 bonds on an AMD EPYC (AVX2)
-    against 8 800 on an earlier machine. Every step here is element-wise ufuncs, ``bincount``
-    and ``sum`` reductions, which NumPy rounds alike on every CPU (no ``einsum`` or BLAS,
-    which may fuse). It compiles nothing, but a step costs about 0.7 ms at 2 492 particles
-    (2D 300 x 30): a 2D packing of that size takes tens of seconds.
+    against 8 800 on an earlier machine. Every step here is element-wise ufuncs and ``sum``
+    reductions, which NumPy rounds alike on every CPU (no ``einsum`` or BLAS, which may fuse),
+    and passes compiled with numba (``_fire_passes``, ``_pair_forces``, and the pair search
+    ``neighbours.periodic_pairs``), which round as the NumPy expressions they replace, bit for
+    bit (tested): numba fuses no multiply-add unless asked to (``fastmath``), and each of their
+    sums runs in one fixed order. They make a step two to three times cheaper than those
+    expressions (``benchmarks/packing_scaling.py``).
     """
 
     def __init__(self, box: np.ndarray, n: int, cutoff: float, sizes: Optional[np.ndarray] = None):
@@ -551,14 +557,10 @@ class _Relaxer:
     def force(self, R, diameter):
         """Net pair force on each particle at ``diameter`` (length, unit stiffness)."""
         F = np.zeros_like(R)
-        diameter = self.contact(diameter)
-        for d in self.separations(R):
-            d2 = neighbours.squared_norms(d)
-            touching = (d2 < diameter**2) & (d2 > 0.0)
-            scale = np.where(touching, diameter / np.sqrt(np.where(touching, d2, 1.0)) - 1.0, 0.0)
-            for c in range(R.shape[1]):
-                f = scale * d[:, c]
-                F[:, c] += np.bincount(self.i, f, self.n) - np.bincount(self.j, f, self.n)
+        contact = np.reshape(np.asarray(self.contact(diameter), dtype=np.float64), -1)
+        kernel, shifted = _pair_forces(R.shape[1]), len(self.shifts) > 1
+        for shift in self.shifts:  # one image at a time, in the order ``separations`` lists them
+            kernel(R, self.i, self.j, self.box, shift, shifted, contact, F)
         return F
 
     def stats(self, R, diameter):
@@ -578,32 +580,141 @@ class _Relaxer:
         for ``max_steps`` steps (velocity Verlet, then FIRE's velocity mixing). Returns
         ``(R, steps)``."""
         p, half_skin_sq = _FIRE, (0.5 * self.skin) ** 2
+        R = np.array(R, dtype=np.float64)  # moved in place below: the caller's states stay as they are
         self.build(R)
         V, F = np.zeros_like(R), self.force(R, diameter)
+        FV, FF, VV = (np.empty_like(R) for _ in range(3))  # the products the FIRE sums take
+        largest = neighbours.squared_norms(F).max()
         dt, alpha, n_pos = p["dt_start"], p["alpha_start"], 0
+        fire = _fire_passes(R.shape[1])
         for step in range(max_steps):
-            if neighbours.squared_norms(F).max() <= ftol**2:
+            if largest <= ftol**2:
                 return R, step
-            V = V + (0.5 * dt) * F
-            R = np.mod(R + dt * V, self.box)
-            if neighbours.squared_norms(self.min_image(R - self.reference)).max() > half_skin_sq:
+            if fire.drift(R, V, F, 0.5 * dt, dt, self.box, self.reference) > half_skin_sq:
                 self.build(R)
             F = self.force(R, diameter)
-            V = V + (0.5 * dt) * F
+            largest = fire.kick(V, F, 0.5 * dt, FV, FF, VV)
             # FIRE: steer the velocity toward the force while the power F.V is positive; on an
             # overshoot stop dead and shorten the step. The norms carry no floor (jax-md's FIRE
             # adds 1e-6 under the root), since near jamming the forces are ~1e-8 and a floor
-            # would switch the steering off.
-            if np.sum(F * V) <= 0:
+            # would switch the steering off. The sums are NumPy's (pairwise, as ``np.sum(F * V)``).
+            if np.sum(FV) <= 0:
                 V[:] = 0.0
                 dt, alpha, n_pos = dt * p["f_dec"], p["alpha_start"], 0
                 continue
-            f_norm, v_norm = math.sqrt(np.sum(F * F)), math.sqrt(np.sum(V * V))
-            V = (1.0 - alpha) * V + (alpha * v_norm / (f_norm if f_norm > 0 else 1.0)) * F
+            f_norm, v_norm = math.sqrt(np.sum(FF)), math.sqrt(np.sum(VV))
+            fire.mix(V, F, 1.0 - alpha, alpha * v_norm / (f_norm if f_norm > 0 else 1.0))
             if n_pos >= p["n_min"]:
                 dt, alpha = min(dt * p["f_inc"], p["dt_max"]), alpha * p["f_alpha"]
             n_pos += 1
         return R, max_steps
+
+
+class _FirePasses(NamedTuple):
+    drift: Callable
+    kick: Callable
+    mix: Callable
+
+
+@functools.cache
+def _fire_passes(dim: int) -> _FirePasses:
+    """A FIRE step's passes over the particles, compiled with numba for ``dim`` components,
+    each in place and each rounding as the NumPy expression given (every element is one
+    operation or two, in the same order, so exactly):
+
+    - ``drift(R, V, F, half_dt, dt, box, reference)``: ``V <- V + half_dt F``,
+      ``R <- mod(R + dt V, box)``; returns the largest squared distance (nearest image) of a
+      particle from ``reference``, the state of the last neighbour list;
+    - ``kick(V, F, half_dt, FV, FF, VV)``: ``V <- V + half_dt F``, then the products ``F V``,
+      ``F F`` and ``V V`` into the last three, for NumPy's sums; returns ``max_k |F_k|^2``;
+    - ``mix(V, F, a, b)``: ``V <- a V + b F``.
+
+    One pass each instead of NumPy's 20 or so per step."""
+
+    @numba.njit(cache=True, nogil=True)
+    def drift(R, V, F, half_dt, dt, box, reference):
+        largest = 0.0
+        for k in range(R.shape[0]):
+            moved = 0.0
+            for c in range(dim):
+                V[k, c] = V[k, c] + half_dt * F[k, c]
+                r = R[k, c] + dt * V[k, c]
+                R[k, c] = r if 0.0 < r < box[c] else np.mod(r, box[c])  # mod is r itself there
+                x = R[k, c] - reference[k, c]
+                if 2.0 * abs(x) >= box[c]:
+                    x = x - np.rint(x / box[c]) * box[c]
+                moved = x * x if c == 0 else moved + x * x
+            largest = max(largest, moved)
+        return largest
+
+    @numba.njit(cache=True, nogil=True)
+    def kick(V, F, half_dt, FV, FF, VV):
+        largest = 0.0
+        for k in range(V.shape[0]):
+            norm = 0.0
+            for c in range(dim):
+                f = F[k, c]
+                v = V[k, c] + half_dt * f
+                V[k, c] = v
+                FV[k, c] = f * v
+                FF[k, c] = f * f
+                VV[k, c] = v * v
+                norm = f * f if c == 0 else norm + f * f
+            largest = max(largest, norm)
+        return largest
+
+    @numba.njit(cache=True, nogil=True)
+    def mix(V, F, a, b):
+        for k in range(V.shape[0]):
+            for c in range(dim):
+                V[k, c] = a * V[k, c] + b * F[k, c]
+
+    return _FirePasses(drift, kick, mix)
+
+
+@functools.cache
+def _pair_forces(dim: int):
+    """The jamming's force pass, compiled with numba for ``dim`` components (a constant, so the
+    loops over components unroll) and cached on disk.
+
+    ``kernel(R, i, j, box, shift, shifted, contact, F)`` adds to ``F`` the forces of the listed
+    pairs at one image ``shift`` (added to the minimum image when ``shifted``), with contact
+    distance ``contact[0]`` (equal particles) or ``contact[p]`` per pair. It rounds as the
+    NumPy expression ``bincount(i, f) - bincount(j, f)`` with ``f = (D / d - 1) (x_i - x_j)``
+    does: each particle's terms are summed in pair order, from zero, the ``i`` and ``j`` sums
+    apart; so a seed gives the same packing as that expression would, on every CPU."""
+
+    @numba.njit(cache=True, nogil=True)
+    def kernel(R, i, j, box, shift, shifted, contact, F):
+        n = R.shape[0]
+        as_i = np.zeros((n, dim))
+        as_j = np.zeros((n, dim))
+        d = np.empty(dim)
+        per_pair = contact.size > 1
+        for p in range(i.size):
+            a, b = i[p], j[p]
+            d2 = 0.0
+            for c in range(dim):
+                x = R[a, c] - R[b, c]
+                if 2.0 * abs(x) >= box[c]:  # else the nearest image is itself: rint(x / L) = 0
+                    x = x - np.rint(x / box[c]) * box[c]
+                if shifted:
+                    x = x + shift[c]
+                d[c] = x
+                d2 = x * x if c == 0 else d2 + x * x
+            D = contact[p] if per_pair else contact[0]
+            if d2 < D * D and d2 > 0.0:
+                scale = D / np.sqrt(d2) - 1.0
+                for c in range(dim):
+                    f = scale * d[c]
+                    as_i[a, c] += f
+                    as_j[b, c] += f
+        for k in range(n):
+            for c in range(dim):
+                F[k, c] += as_i[k, c] - as_j[k, c]
+        return F
+
+    return kernel
 
 
 def _jam(start: np.ndarray, box: np.ndarray, progress: bool = False, sizes: Optional[np.ndarray] = None):

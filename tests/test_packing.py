@@ -170,6 +170,148 @@ def test_periodic_pair_search_matches_brute_force(box, n):
     assert set(zip(i.tolist(), j.tolist())) == set(zip(bi.tolist(), bj.tolist()))
 
 
+def test_periodic_pair_search_of_clustered_particles():
+    # Far denser than the box's mean density: more pairs than the search makes room for at first.
+    box = np.array([30.0, 30.0, 30.0])
+    x = np.random.default_rng(4).uniform(size=(300, 3)) * 4.0 + 28.0
+    x = np.mod(x, box)  # a cluster across the periodic corner
+    i, j = neighbours.periodic_pairs(x, box, 2.37)
+    ref_i, ref_j = _numpy_periodic_pairs(x, box, 2.37)
+    assert i.size > 1.25 * 300 * 300 * (4 / 3 * math.pi * 2.37**3) / (2 * 30.0**3) + 64
+    np.testing.assert_array_equal(i, ref_i)
+    np.testing.assert_array_equal(j, ref_j)
+
+
+def _numpy_periodic_pairs(positions, box, reach):
+    """The periodic cell list in plain NumPy, visiting cells and particles in the order the
+    compiled one documents (offsets in ``itertools.product`` order, then particle, then the
+    other particle's index within its cell)."""
+    import itertools
+
+    n, dim = positions.shape
+    cells = np.floor(box / reach).astype(np.int64)
+    cells = np.where(cells >= 3, cells, 1)
+    coord = np.minimum((positions / box * cells).astype(np.int64), cells - 1)
+    flat = np.ravel_multi_index(coord.T, cells)
+    order = np.argsort(flat, kind="stable")
+    members = {c: order[flat[order] == c] for c in np.unique(flat)}
+    out = []
+    for offset in itertools.product(*[(-1, 0, 1) if c >= 3 else (0,) for c in cells]):
+        nonzero = [o for o in offset if o != 0]
+        if nonzero and nonzero[0] < 0:
+            continue
+        for a in range(n):
+            other = np.ravel_multi_index(tuple((coord[a] + offset) % cells), cells)
+            for b in members.get(int(other), ()):
+                if not nonzero and b <= a:
+                    continue
+                d = positions[a] - positions[b]
+                d -= box * np.round(d / box)
+                if neighbours.squared_norms(d[None])[0] < reach**2:
+                    out.append((min(a, b), max(a, b)))
+    return np.array(out, dtype=np.int64).reshape(-1, 2).T
+
+
+@pytest.mark.parametrize("box, n", [((40.0, 10.0, 10.0), 300), ((30.0, 9.0), 200), ((12.0, 4.0, 4.0), 40)])
+def test_periodic_pair_search_lists_pairs_in_its_documented_order(box, n):
+    # The jamming sums forces in this order, so a different order would change the packings.
+    box = np.asarray(box)
+    x = np.random.default_rng(5).uniform(size=(n, box.size)) * box
+    x[0] = np.nextafter(box, 0.0)  # a particle at the far corner, in the last cell on every axis
+    i, j = neighbours.periodic_pairs(x, box, 2.37)
+    ref_i, ref_j = _numpy_periodic_pairs(x, box, 2.37)
+    np.testing.assert_array_equal(i, ref_i)
+    np.testing.assert_array_equal(j, ref_j)
+
+
+def _numpy_forces(relaxer, R, diameter):
+    """The jamming's pair forces as the NumPy expression the compiled pass rounds like."""
+    F = np.zeros_like(R)
+    contact = relaxer.contact(diameter)
+    for d in relaxer.separations(R):
+        d2 = neighbours.squared_norms(d)
+        touching = (d2 < contact**2) & (d2 > 0.0)
+        scale = np.where(touching, contact / np.sqrt(np.where(touching, d2, 1.0)) - 1.0, 0.0)
+        for c in range(R.shape[1]):
+            f = scale * d[:, c]
+            F[:, c] += np.bincount(relaxer.i, f, relaxer.n) - np.bincount(relaxer.j, f, relaxer.n)
+    return F
+
+
+@pytest.mark.parametrize(
+    "box, n, sizes, reach",
+    [((20.0, 8.0, 8.0), 250, False, 1.0), ((30.0, 9.0), 180, False, 1.0), ((20.0, 8.0, 8.0), 250, True, 1.5),
+     ((5.0, 4.5), 12, False, 2.0)],
+)
+def test_compiled_jamming_steps_round_as_numpy_does(box, n, sizes, reach):
+    # Bit for bit, on a dense random state (many overlaps), with sizes, and on a box thin enough
+    # to need extra images (5 x 4.5 at a reach of two diameters): the packings then do not
+    # depend on the compiled code.
+    box = np.asarray(box)
+    rng = np.random.default_rng(2)
+    R = rng.uniform(size=(n, box.size)) * box
+    s = rng.uniform(0.5, 1.5, n) if sizes else None
+    diameter = packing._diameter_at(0.8, n, box, s)
+    relaxer = packing._Relaxer(box, n, diameter * reach, s)
+    relaxer.build(R)
+    assert (len(relaxer.shifts) > 1) == (box[1] == 4.5)
+    np.testing.assert_array_equal(relaxer.force(R, diameter), _numpy_forces(relaxer, R, diameter))
+
+    fire = packing._fire_passes(box.size)
+    V, F = rng.normal(size=R.shape), rng.normal(size=R.shape)
+    V[0], F[0] = -1e-3, 0.0
+    R[0] = 1e-17  # drifts just below zero: mod must give NumPy's wrap there too
+    reference = np.mod(R + rng.normal(scale=0.2, size=R.shape), box)
+    want_V = V + 0.05 * F
+    want_R = np.mod(R + 0.1 * want_V, box)
+    d = want_R - reference
+    d -= box * np.round(d / box)
+    largest = fire.drift(R, V, F, 0.05, 0.1, box, reference)
+    np.testing.assert_array_equal(V, want_V)
+    np.testing.assert_array_equal(R, want_R)
+    assert largest == neighbours.squared_norms(d).max()
+
+    F = rng.normal(size=R.shape)
+    want_V = V + 0.05 * F
+    FV, FF, VV = (np.empty_like(R) for _ in range(3))
+    largest = fire.kick(V, F, 0.05, FV, FF, VV)
+    np.testing.assert_array_equal(V, want_V)
+    assert (np.sum(FV), np.sum(FF), np.sum(VV)) == (np.sum(F * V), np.sum(F * F), np.sum(V * V))
+    assert largest == neighbours.squared_norms(F).max()
+    want_V = (1.0 - 0.07) * V + (0.07 * 1.3) * F
+    fire.mix(V, F, 1.0 - 0.07, 0.07 * 1.3)
+    np.testing.assert_array_equal(V, want_V)
+
+
+def test_packing_benchmark_counts_the_steps_of_one_packing():
+    import importlib.util
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    spec = importlib.util.spec_from_file_location("packing_scaling", root / "benchmarks" / "packing_scaling.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    relax = packing._Relaxer.relax
+    steps = []
+    row = bench.child("3d", 8, 3, str(root))
+    assert packing._Relaxer.relax is relax  # the count is undone
+    p = packing._generate.__wrapped__(3, (8.0, 8.0, 8.0), 3, 0.005)  # the same packing, counted here
+
+    def counted(self, *args, **kwargs):
+        R, n_steps = relax(self, *args, **kwargs)
+        steps.append(n_steps)
+        return R, n_steps
+
+    try:
+        packing._Relaxer.relax = counted
+        packing._generate.__wrapped__(3, (8.0, 8.0, 8.0), 3, 0.005)
+    finally:
+        packing._Relaxer.relax = relax
+    assert row["particles"] == p.n and row["relaxations"] == len(steps) and row["fire_steps"] == sum(steps) > 0
+    assert row["volume_fraction"] == pytest.approx(p.volume_fraction, rel=1e-12)
+    assert row["us_per_step"] == pytest.approx(1e6 * row["pack_s"] / (p.n * row["fire_steps"]))
+
+
 # ------------------------------------------------------------------------------------------------
 # pack(): the generated packings
 # ------------------------------------------------------------------------------------------------
@@ -202,9 +344,10 @@ def test_pack_is_deterministic_and_seed_dependent(capsys):
 
 
 def test_pack_is_the_same_without_the_cpus_vector_extensions(tmp_path):
-    """A seed gives one packing whatever the CPU: the same arithmetic with NumPy's and XLA's
-    dispatch to the host's wider vector units and fused multiply-adds switched off (XLA's FMA
-    changed the jamming, when it ran in JAX, and so the packing)."""
+    """A seed gives one packing whatever the CPU: the same arithmetic with NumPy's, XLA's and
+    numba's use of the host's wider vector units and fused multiply-adds switched off (an FMA
+    rounds once where a multiply and an add round twice, and the jamming is chaotic in the last
+    bit)."""
     try:
         from numpy._core import _multiarray_umath as umath
     except ImportError:  # NumPy 1
@@ -215,7 +358,8 @@ def test_pack_is_the_same_without_the_cpus_vector_extensions(tmp_path):
         pytest.skip("this CPU has no vector extension beyond NumPy's baseline to switch off")
     script = ("import sys, numpy as np; from coatjax import packing; "
               "p = packing._generate(3, (8.0, 4.0, 4.0), 0, 0.005); np.save(sys.argv[1], p.positions)")
-    env = dict(os.environ, NPY_DISABLE_CPU_FEATURES=" ".join(found), XLA_FLAGS="--xla_cpu_max_isa=SSE4_2")
+    env = dict(os.environ, NPY_DISABLE_CPU_FEATURES=" ".join(found), XLA_FLAGS="--xla_cpu_max_isa=SSE4_2",
+               NUMBA_CPU_NAME="generic")
     out = tmp_path / "positions.npy"
     run = subprocess.run([sys.executable, "-c", script, str(out)], env=env, capture_output=True, text=True)
     assert run.returncode == 0, run.stderr
