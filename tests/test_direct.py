@@ -329,3 +329,43 @@ def test_host_solver_with_multigrid_solves_and_renews(small_3d, monkeypatch):
     with pytest.raises(ValueError, match="components"):
         direct.HostSolver("amg", positions=scene.x0[:-1]).solve(hessian, free, b, 1e-10, 500)
 
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_pattern_of_lone_particles_padding_and_repeated_pairs(dim):
+    """The block-level pattern against a dense assembly: particles without pairs keep only their
+    diagonal, padded self-pairs are left out, a pair listed twice (or both ways) adds twice."""
+    rng = np.random.default_rng(8)
+    n, lone = 40, 5
+    i = rng.integers(0, n - lone, 120)
+    j = (i + rng.integers(1, 9, 120)) % (n - lone)
+    i, j = np.concatenate([i, j[:10], [0, 0, 0]]), np.concatenate([j, i[:10], [0, 0, 0]])  # repeats, padding
+    pattern = direct._Pattern(i, j, n, dim)
+    assert pattern.i.size == i.size - 3
+    m = pattern.i.size
+    nv = rng.standard_normal((m, dim))
+    nv /= np.linalg.norm(nv, axis=1, keepdims=True)
+    k, fod = rng.uniform(1.0, 2.0, m), rng.uniform(-0.3, 0.3, m)
+    free = (rng.uniform(size=n * dim) > 0.2).astype(float)
+    matrix = pattern.matrix(nv, k, fod, free)
+    expected = np.zeros((n * dim, n * dim))
+    D = free.reshape(n, dim)
+    for p, (a, b) in enumerate(zip(pattern.i, pattern.j)):
+        block = (k[p] - fod[p]) * np.outer(nv[p], nv[p]) + fod[p] * np.eye(dim)
+        for r, c, sign in ((a, a, 1), (b, b, 1), (a, b, -1), (b, a, -1)):
+            expected[r * dim:(r + 1) * dim, c * dim:(c + 1) * dim] += sign * D[r][:, None] * block * D[c][None, :]
+    np.testing.assert_allclose(matrix.toarray(), expected, rtol=1e-13, atol=1e-13 * np.abs(expected).max())
+    blocks = {(a, b) for a, b in zip(pattern.i, pattern.j)} | {(b, a) for a, b in zip(pattern.i, pattern.j)}
+    blocks |= {(a, a) for a, _ in blocks}
+    assert matrix.nnz == dim * dim * len(blocks) + dim * lone and matrix.has_sorted_indices
+    for c in range(n * dim):  # every column's diagonal entry, where ``diagonal`` says
+        s = pattern.diagonal[c]
+        assert matrix.indptr[c] <= s < matrix.indptr[c + 1] and matrix.indices[s] == c
+    for c in range((n - lone) * dim, n * dim):  # a lone particle's column holds its diagonal only
+        assert matrix.indptr[c + 1] - matrix.indptr[c] == 1
+    rank = np.argsort(pattern.order)
+    coo = matrix.tocoo()
+    assert np.abs(rank[coo.row] - rank[coo.col]).max() == pattern.bandwidth
+    pattern.band_positions()
+    rows, cols = rank[matrix.indices], rank[np.repeat(np.arange(n * dim), np.diff(matrix.indptr))]
+    np.testing.assert_array_equal(pattern.lower, rows >= cols)

@@ -56,10 +56,16 @@ _blas = threadpoolctl.ThreadpoolController()
 class _Pattern:
     """What of a pair-block Hessian depends only on its pairs (a run's pairs never change): the
     CSC sparsity over ``n * dim`` components (each pair's four blocks and the whole diagonal)
-    with the slot every block entry lands in, so that filling a matrix is one pass (``_kernels``)
+    with where every block lands in it, so that filling a matrix is one pass (``_kernels``)
     instead of a COO sort; the real pairs' indices (for ``_masked_product``); and the band
     form's particle order. Padded slots (self-pairs, zero blocks) are left out of the matrix:
-    it, and so the factor to the last bit, does not depend on the scene's capacity."""
+    it, and so the factor to the last bit, does not depend on the scene's capacity.
+
+    The sparsity is found at the particles' level, one ``dim x dim`` block per pair of
+    particles (4 P keys for P pairs; a sort of the components' entries takes ``dim^2`` times as
+    many), and the band form's slots only where a band is made. For a jittered 10^5-particle
+    cubic lattice (46^3, rn = 1) that takes 1.2 s and 0.35 GB over the process's own, against
+    6.4 s and 2.1 GB for the components' sort; at 10^6 (100^3) 13 s and 3.0 GB."""
 
     def __init__(self, i, j, n, dim):
         real = np.flatnonzero(i != j)
@@ -70,15 +76,34 @@ class _Pattern:
         # Copies: the arguments may be views of XLA's buffers.
         self.i, self.j = np.array(i[self.take]), np.array(j[self.take])
         self.size = n * dim
+        # The (ii, jj, ij, ji) blocks of every pair, each at (row particle, column particle), in
+        # column-major order: a block's rank among the blocks of its column is its place there.
+        rows = np.concatenate([self.i, self.j, self.i, self.j]).astype(np.int64)
+        cols = np.concatenate([self.i, self.j, self.j, self.i]).astype(np.int64)
+        keys, block = np.unique(cols * n + rows, return_inverse=True)
+        block_col = keys // n
+        per_col = np.bincount(block_col, minlength=n)  # blocks in each particle's column
+        first = np.cumsum(per_col) - per_col
+        rank = np.arange(keys.size) - first[block_col]
+        # Each component column of a particle with blocks holds dim entries per block; a
+        # particle without pairs keeps only its diagonal entries (one per column).
+        nnz = np.where(per_col > 0, dim * per_col, 1)
+        col_start = np.concatenate([[0], np.cumsum(np.repeat(nnz, dim))])
+        if col_start[-1] >= 2**31:
+            raise ValueError(f"a Hessian of {col_start[-1]} entries is past the int32 indices of SciPy's sparse matrices")
+        self.indptr = col_start.astype(np.int32)
+        self.stride = (dim * per_col).astype(np.int64)  # from one component column to the next
+        # Entry (r, c) of block u sits at row dim * row + r of column dim * col + c, at
+        # ``base[u] + c * stride[col] + r``.
+        base = col_start[dim * block_col] + dim * rank
+        self.block_slot = base[block].reshape(4, -1)  # (4, P): the pair's ii, jj, ij, ji blocks
+        self.indices = _pattern_indices(keys % n, block_col, base, self.stride, per_col, col_start, dim)
+        # Diagonal entries: entry (c, c) of a particle's own block, or the lone entry of its column.
+        own = np.searchsorted(keys, np.arange(n, dtype=np.int64) * (n + 1))
+        own = base[np.minimum(own, keys.size - 1)] if keys.size else np.zeros(n, np.int64)
         comp = np.arange(dim)
-        ri, rj = self.i[:, None] * dim + comp, self.j[:, None] * dim + comp
-        # Entry (a, b) of a pair's block sits at row a, column b of its (ii, jj, ij, ji) block.
-        rows = np.concatenate([np.repeat(r, dim, axis=1).ravel() for r in (ri, rj, ri, rj)] + [np.arange(self.size)])
-        cols = np.concatenate([np.tile(c, (1, dim)).ravel() for c in (ri, rj, rj, ri)] + [np.arange(self.size)])
-        keys, self.slot = np.unique(cols.astype(np.int64) * self.size + rows, return_inverse=True)
-        self.indices = (keys % self.size).astype(np.int32)
-        self.indptr = np.searchsorted(keys // self.size, np.arange(self.size + 1)).astype(np.int32)
-        self.diagonal = self.slot[-self.size:]
+        self.diagonal = np.where((per_col == 0)[:, None], col_start[:-1].reshape(n, dim),
+                                 own[:, None] + comp * (self.stride[:, None] + 1)).ravel()
         # Band form, each particle's components together: particles in their own order or in
         # reverse Cuthill-McKee order, whichever band is narrower. A packing's own order runs along
         # its length (``packing.pack``), which beats RCM's on long samples: 3D 100 x 10 x 10, 146
@@ -87,19 +112,30 @@ class _Pattern:
         rcm = csgraph.reverse_cuthill_mckee((graph + graph.T).tocsr(), symmetric_mode=True).astype(np.int64)
         order = min((np.arange(n), rcm), key=lambda o: _particle_bandwidth(o, self.i, self.j))
         self.order = (order[:, None] * dim + comp).ravel()
+        # A block between particles w apart in the order spans w dim + dim - 1 components below
+        # the diagonal (its first row's last column to its last row's first).
+        width = _particle_bandwidth(order, self.i, self.j)
+        self.bandwidth = width * dim + dim - 1 if self.i.size else 0
+        self.banded = (self.bandwidth + 1) * self.size <= BAND_LIMIT * self.indices.size
+        self.lower = self.band_slot = None
+        if self.banded:
+            self.band_positions()
+
+    def band_positions(self):
+        """``lower`` (the matrix entries on or below the diagonal in the band order) and
+        ``band_slot`` (where each lands in LAPACK's lower band storage), for ``_BandCholesky``."""
         rank = np.empty(self.size, np.int64)
         rank[self.order] = np.arange(self.size)
         row, col = rank[self.indices], rank[np.repeat(np.arange(self.size), np.diff(self.indptr))]
         self.lower = row >= col
-        self.bandwidth = int((row - col)[self.lower].max(initial=0))
         self.band_slot = ((row - col) * self.size + col)[self.lower]
-        self.banded = (self.bandwidth + 1) * self.size <= BAND_LIMIT * self.indices.size
 
     def matrix(self, n, k, f_over_d, free):
         """``D H D`` as CSC, ``H`` made of the real pairs' blocks ``k n n^T + (f/d)(I - n n^T)``
         (``n`` (P, dim), ``k``, ``f_over_d`` taken at ``take``), ``D = diag(free)`` (flat)."""
         data = np.zeros(self.indices.size)
-        _kernels(n.shape[1]).fill(self.slot, self.i, self.j, n, k, f_over_d, free.reshape(-1, n.shape[1]), data)
+        _kernels(n.shape[1]).fill(self.block_slot, self.stride, self.i, self.j, n, k, f_over_d,
+                                  free.reshape(-1, n.shape[1]), data)
         return sparse.csc_matrix((data, self.indices, self.indptr), shape=(self.size, self.size))
 
 
@@ -160,21 +196,19 @@ def _kernels(dim):
         return out
 
     @numba.njit(cache=True, nogil=True)
-    def fill(slot, i, j, n, k, f_over_d, free, data):
-        """Add each pair's four masked blocks ``+-D_a B D_b`` to the CSC ``data`` at the
-        pattern's ``slot`` (its order: the (ii, jj, ij, ji) blocks of every pair, entry (r, c)
-        of each at row r)."""
-        size = i.size * dim * dim
+    def fill(block_slot, stride, i, j, n, k, f_over_d, free, data):
+        """Add each pair's four masked blocks ``+-D_a B D_b`` to the CSC ``data``: entry (r, c)
+        of the pair's (ii, jj, ij, ji) block at ``block_slot[.., p] + c stride[column] + r``
+        (``_Pattern``)."""
         for p in range(i.size):
             a, b = i[p], j[p]
             for r in range(dim):
                 for c in range(dim):
                     block = (k[p] - f_over_d[p]) * n[p, r] * n[p, c] + (f_over_d[p] if r == c else 0.0)
-                    e = p * dim * dim + r * dim + c
-                    data[slot[e]] += free[a, r] * block * free[a, c]
-                    data[slot[size + e]] += free[b, r] * block * free[b, c]
-                    data[slot[2 * size + e]] -= free[a, r] * block * free[b, c]
-                    data[slot[3 * size + e]] -= free[b, r] * block * free[a, c]
+                    data[block_slot[0, p] + c * stride[a] + r] += free[a, r] * block * free[a, c]
+                    data[block_slot[1, p] + c * stride[b] + r] += free[b, r] * block * free[b, c]
+                    data[block_slot[2, p] + c * stride[b] + r] -= free[a, r] * block * free[b, c]
+                    data[block_slot[3, p] + c * stride[a] + r] -= free[b, r] * block * free[a, c]
 
     return _Kernels(product, fill)
 
@@ -189,6 +223,23 @@ def _masked_product(v, free, pattern, n, k, f_over_d, damping):
     out *= free
     out += damping * v
     return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _pattern_indices(block_row, block_col, base, stride, per_col, col_start, dim):
+    """The CSC row indices of ``_Pattern``: block u (at particles ``block_row[u]``,
+    ``block_col[u]``) holds rows ``dim block_row + r`` at ``base[u] + c stride + r``; a particle
+    without blocks holds its own diagonal entries."""
+    indices = np.empty(col_start[-1], np.int32)
+    for u in range(block_row.size):
+        for c in range(dim):
+            for r in range(dim):
+                indices[base[u] + c * stride[block_col[u]] + r] = dim * block_row[u] + r
+    for a in range(per_col.size):
+        if per_col[a] == 0:
+            for c in range(dim):
+                indices[col_start[dim * a + c]] = dim * a + c
+    return indices
 
 
 def _particle_bandwidth(order, i, j):
