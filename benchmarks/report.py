@@ -348,15 +348,22 @@ def solver_scaling(res: Results) -> str:
         return "\n".join(out + [missing(files[1:], command)])
     data = res.json(files[1])
     res.exists(files[0]), res.exists("solver_scaling.png")  # rendered from the JSON; the CSV is for pandas
+    # A million particles take their own invocation (7 to 8 min, 13 GB): its file, where there is one.
+    million = "solver_scaling_1e6.json"
+    extra = res.json(million) if res.exists(million) else None
     out += [source(res, files, command, "benchmarks/solver_scaling.py"), "",
             "One Newton direction (`H_ff p = -g_f`) of a 3D jittered cubic lattice at rn = 1 with "
             f"{num(100 * data['meta']['broken'], 2)} % of its bonds broken, in tension: *cube* s x s x s particles, "
             "*bar* L x 10 x 10 (a coating sample's shape). *Set-up*: assembly and factor (band Cholesky, or "
             "SuperLU where the band is too wide) or multigrid hierarchy; *solve*: CG to the Newton steps' "
             f"relative residual {data['meta']['cg_rtol']:g} with it, median of 3; *to 1e-6*: CG iterations to a "
-            "relative residual of 1e-6; *peak*: the process's resident memory. Each run in its own process.", ""]
+            "relative residual of 1e-6; *peak*: the process's resident memory. Each run in its own process."]
+    if extra is not None:
+        out += ["", f"The last rows are `docs/results/{million}`: the `solver_scaling.json` that "
+                f"`{extra['meta']['command']}` wrote, under this name."]
+    out.append("")
     body = []
-    for r in data["results"]:
+    for r in data["results"] + (extra["results"] if extra is not None else []):
         if r.get("skipped") or r.get("failed"):
             why = r.get("skipped") or f"did not finish (exit {r.get('rc')}, {num(r.get('wall_s'), 3)} s)"
             body.append([r["family"], f"side {r['side']}", "", r["preconditioner"], why, "", "", "", "", "", ""])
@@ -368,6 +375,50 @@ def solver_scaling(res: Results) -> str:
     out.append(table(["sample", "shape", "particles", "preconditioner", "uses", "band (components)",
                       "CG iterations (to 1e-6)", "set-up", "solve", "solve (us / particle)", "peak memory"], body))
     out += figure("results/solver_scaling.png", "the `solver_scaling.png` of the same command")
+    return "\n".join(out)
+
+
+def packing_scaling(res: Results) -> str:
+    """``packing_scaling.json`` (benchmarks/packing_scaling.py): ``cj.pack``'s cost against size."""
+    name, command = "packing_scaling.json", "python benchmarks/packing_scaling.py --out docs/results"
+    out = ["## Packing cost", ""]
+    if not res.exists(name):
+        return "\n".join(out + [missing([name], command)])
+    d = res.json(name)
+    m = d["meta"]
+    res.exists("packing_scaling.csv")  # rendered from the JSON; the CSV is for pandas
+    out += [source(res, [name, "packing_scaling.csv"], m.get("command", command), "benchmarks/packing_scaling.py"),
+            "",
+            f"`cj.pack` of cubes (3D) and squares (2D) of side *size* radii, seed {m['seed']}, each in a fresh "
+            "process (loading the compiled passes included), and of cubes of the PSD study's distribution "
+            "(`3d-psd`, the side in its diameters' unit). *Steps*: FIRE steps of the whole jamming; *per step*: "
+            "time per particle per step; *peak memory*: the process's, `packing_report`'s bond search included; "
+            "*bonds*: bonds per particle at rn = 1; *gaps*: the 5 % and 50 % quantiles of the bonded gaps, in mean "
+            "radii.", ""]
+    body = []
+    for r in d["rows"]:
+        if r.get("checkout") != "this":
+            continue
+        if r.get("failed"):
+            body.append([r["family"], r["size"], "", f"did not finish ({r['rc']}, {num(r['wall_s'], 3)} s)",
+                         "", "", "", "", "", ""])
+            continue
+        body.append([r["family"], r["size"], r["particles"], num(r["pack_s"], 3) + " s",
+                     f"{r['fire_steps']} ({r['relaxations']})", num(r["us_per_step"], 3) + " us",
+                     num(r["rss_peak_mb"] / 1024, 2) + " GB", num(r["volume_fraction"], 4),
+                     num(r["bonds_per_particle"], 4), f"{num(r['gap_p05'], 3)}, {num(r['gap_p50'], 3)}"])
+    out.append(table(["family", "size", "particles", "time", "steps (relaxations)", "per step", "peak memory",
+                      "volume fraction", "bonds", "gaps"], body))
+    if d.get("alternation"):
+        other = f"commit {m['against_commit'][:12]}" if m.get("against_commit") else f"`{m['against']}`"
+        out += ["", f"Against the checkout of {other}, alternated in one run (this, other, this, other ...): this "
+                "checkout's time over the other's, median over the rounds, and whether the two packings are the "
+                "same to the last bit.", ""]
+        out.append(table(["family", "size", "particles", "this (s)", "other (s)", "this / other", "same packing"],
+                         [[a["family"], a["size"], a["particles"], ", ".join(num(t, 3) for t in a["this_s"]),
+                           ", ".join(num(t, 3) for t in a["other_s"]), num(a["median_ratio"], 3),
+                           "yes" if a["same_packing"] else "no"] for a in d["alternation"]]))
+    out += figure("results/packing_scaling.png", "the `packing_scaling.png` of the same command")
     return "\n".join(out)
 
 
@@ -1057,7 +1108,8 @@ def others(res: Results) -> str:
                       ", ".join(f"`{n}`" for n in rest) + "."])
 
 
-SECTIONS = (speed_targets, answers, alternate, bench, sweep_throughput, scaling, solver_scaling, lammps_peer, specialisation, paper,
+SECTIONS = (speed_targets, answers, alternate, bench, sweep_throughput, scaling, solver_scaling, packing_scaling,
+            lammps_peer, specialisation, paper,
             psd_study, width_study, twins,
             ensembles, optional_sections)
 
