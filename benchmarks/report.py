@@ -386,7 +386,7 @@ def packing_scaling(res: Results) -> str:
         return "\n".join(out + [missing([name], command)])
     d = res.json(name)
     m = d["meta"]
-    res.exists("packing_scaling.csv")  # rendered from the JSON; the CSV is for pandas
+    res.exists("packing_scaling.csv"), res.exists("packing_scaling.png")  # rendered from the JSON; the CSV is for pandas
     out += [source(res, [name, "packing_scaling.csv"], m.get("command", command), "benchmarks/packing_scaling.py"),
             "",
             f"`cj.pack` of cubes (3D) and squares (2D) of side *size* radii, seed {m['seed']}, each in a fresh "
