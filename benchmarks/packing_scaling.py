@@ -18,8 +18,9 @@ the mean radius).
 
 ``--against OTHER_CHECKOUT`` also packs the sizes of at most ``--against-max`` particles with
 that checkout's coatjax (its root on PYTHONPATH, the import checked), alternated with this one
-(this, other, this, other ...) for ``--repeat`` rounds, and reports the median time ratio and whether the two packings are the
-same to the last bit.
+(this, other, this, other ...) for ``--repeat`` rounds, and reports the median time ratio and
+whether the two packings are the same to the last bit. The default sizes take about 45 minutes
+on two cores, most of it the two 10^5-particle packings (16 and 18 min).
 
 Writes ``packing_scaling.json`` (the command, the machine, the rows, the alternation; rewritten
 after every size, and ``--resume`` keeps the sizes it holds), ``packing_scaling.csv`` (one row
