@@ -68,7 +68,7 @@ __all__ = ["Packing", "pack", "with_pvc", "packing_report", "MIN_PVC", "DEFAULT_
 #: Lowest pigment volume concentration accepted by :func:`pack` and :func:`with_pvc`.
 MIN_PVC = 0.05
 #: Most particles :func:`pack` makes with a size distribution (a guard against a box far larger
-#: than the particles; the jamming costs about 0.7 us per particle and FIRE step with one).
+#: than the particles; the jamming costs about 0.3 us per particle and FIRE step with one).
 MAX_PARTICLES = 1_000_000
 #: CPVC that a pressed 2D monolayer stands for (the area fraction of discs is not a PVC).
 DEFAULT_CPVC = 0.63
@@ -504,10 +504,10 @@ class _Relaxer:
     against 8 800 on an earlier machine. Every step here is element-wise ufuncs and ``sum``
     reductions, which NumPy rounds alike on every CPU (no ``einsum`` or BLAS, which may fuse),
     and passes compiled with numba (``_fire_passes``, ``_pair_forces``, and the pair search
-    ``neighbours.periodic_pairs``), which round as the NumPy expressions they replace, bit for
+    ``neighbours.periodic_pairs``), which round as the NumPy expressions they stand for, bit for
     bit (tested): numba fuses no multiply-add unless asked to (``fastmath``), and each of their
-    sums runs in one fixed order. They make a step two to three times cheaper than those
-    expressions (``benchmarks/packing_scaling.py``).
+    sums runs in one fixed order. A packing costs about a third of what those expressions take
+    (``benchmarks/packing_scaling.py``, alternated).
     """
 
     def __init__(self, box: np.ndarray, n: int, cutoff: float, sizes: Optional[np.ndarray] = None):
