@@ -41,7 +41,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "benchmarks"))
-import scaling  # noqa: E402  (the memory probe)
+import scaling  # noqa: E402  (the memory probe and the subprocess runner)
 
 FAMILIES = ("3d", "2d", "3d-psd")
 DEFAULTS = {"3d": [20, 40, 60, 86], "2d": [60, 190, 600], "3d-psd": [20, 40]}
@@ -97,17 +97,11 @@ def child(family, side, seed, root):
 def run(family, side, seed, root, timeout):
     """One size in a fresh process with ``root``'s coatjax first on the path."""
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(root)] + os.environ.get("PYTHONPATH", "").split(os.pathsep)))
-    t0 = time.perf_counter()
-    try:
-        proc = subprocess.run([sys.executable, __file__, "--child", family, str(side), str(seed), str(root)],
-                              env=env, capture_output=True, text=True, timeout=timeout)
-        rc, out, err = proc.returncode, proc.stdout, proc.stderr
-    except subprocess.TimeoutExpired:
-        rc, out, err = "timeout", "", f"over {timeout} s"
-    wall = time.perf_counter() - t0
-    if rc != 0:
-        return dict(family=family, size=side, failed=True, rc=rc, tail=(err or "")[-800:], wall_s=wall)
-    return dict(json.loads(out.strip().splitlines()[-1]), wall_s=wall)
+    result, rc, tail, wall = scaling.run_child(__file__, ["--child", family, str(side), str(seed), str(root)], timeout,
+                                               env=env)
+    if result is None:
+        return dict(family=family, size=side, failed=True, rc=rc, tail=tail[-800:], wall_s=wall)
+    return dict(result, wall_s=wall)
 
 
 def commit_of(root):
@@ -209,11 +203,11 @@ def main(argv=None):
     parser.add_argument("--timeout", type=float, default=7200, help="seconds allowed per packing")
     parser.add_argument("--resume", action="store_true",
                         help="keep the sizes of these lists that --out's JSON holds (same seed), run the others")
-    parser.add_argument("--child", nargs=4, help=argparse.SUPPRESS)
+    parser.add_argument("--child", nargs=5, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.child:
-        family, side, seed, root = args.child
-        print(json.dumps(child(family, int(side), int(seed), root)))
+        family, side, seed, root, path = args.child
+        Path(path).write_text(json.dumps(child(family, int(side), int(seed), root)))
         return 0
     from coatjax import io
 

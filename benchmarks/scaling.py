@@ -240,15 +240,16 @@ def child(n_target, search, repeat_base, equilibrium_upto):
     return out
 
 
-def run_child(script, arguments, timeout):
-    """Run ``script`` with ``arguments`` in a fresh Python process that writes one JSON result to the
-    path passed after them: ``(result or None, exit code or "timeout", stderr's tail, seconds)``."""
+def run_child(script, arguments, timeout, env=None):
+    """Run ``script`` with ``arguments`` in a fresh Python process (environment ``env``, else this
+    one's) that writes one JSON result to the path passed after them: ``(result or None, exit code
+    or "timeout", stderr's tail, seconds)``."""
     with tempfile.NamedTemporaryFile(suffix=".json", delete=False) as f:
         path = f.name
     t0 = time.perf_counter()
     try:
         proc = subprocess.run([sys.executable, script, *arguments, path], timeout=timeout, capture_output=True,
-                              text=True)
+                              text=True, env=env)
         rc, tail = proc.returncode, (proc.stderr or "")[-1500:]
     except subprocess.TimeoutExpired:
         rc, tail = "timeout", f"over {timeout} s"

@@ -110,11 +110,12 @@ class _Pattern:
         # against 191 components, factored in 0.77 and solved in 0.72 of the time.
         graph = sparse.csr_matrix((np.ones(self.i.size), (self.i, self.j)), shape=(n, n))
         rcm = csgraph.reverse_cuthill_mckee((graph + graph.T).tocsr(), symmetric_mode=True).astype(np.int64)
-        order = min((np.arange(n), rcm), key=lambda o: _particle_bandwidth(o, self.i, self.j))
+        orders = (np.arange(n), rcm)
+        widths = [_particle_bandwidth(o, self.i, self.j) for o in orders]
+        order, width = orders[int(np.argmin(widths))], min(widths)  # the packing's own order on a tie
         self.order = (order[:, None] * dim + comp).ravel()
         # A block between particles w apart in the order spans w dim + dim - 1 components below
         # the diagonal (its first row's last column to its last row's first).
-        width = _particle_bandwidth(order, self.i, self.j)
         self.bandwidth = width * dim + dim - 1 if self.i.size else 0
         self.banded = (self.bandwidth + 1) * self.size <= BAND_LIMIT * self.indices.size
         self.lower = self.band_slot = None
